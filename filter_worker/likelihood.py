@@ -1,0 +1,62 @@
+"""The measurement model: similarity → likelihood (ALGORITHM.md §4).
+
+For particle i and codebook rotation j the scorer returns the cosine similarity S_ij of the particle's RoI
+code and the rotation's code. The likelihood is
+
+    L_ij = exp(-(S_ij / S_max - 1)² / (2σ²)),    S_max = the frame's best similarity,
+
+so only *relative* similarities matter and the best hypothesis of the frame has L = 1.
+
+Similarities arrive as float16 (the wire format). A float16 has only 65,536 bit patterns, so L is computed
+once per frame for all of them (:func:`likelihood_table`) and the (N, S) matrix is a table look-up; the
+table also maps NaN, ±inf and values outside [-1, 1] to NaN, so a corrupt reply shows up as a NaN sum and is
+rejected without a separate scan. Other float dtypes take the direct formula.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["SIMILARITY_LIMIT", "likelihood_table", "similarity_likelihood", "log_similarity_likelihood"]
+
+SIMILARITY_LIMIT = 1.001  # cosine similarities beyond ±this are invalid (float16 rounding allowed)
+
+# Every float16 bit pattern as float64, computed once.
+_F16_VALUES = np.arange(1 << 16, dtype=np.uint32).astype(np.uint16).view(np.float16).astype(np.float64)
+_F16_INVALID = ~np.isfinite(_F16_VALUES) | (np.abs(_F16_VALUES) > SIMILARITY_LIMIT)
+
+
+def _check(s_max: float, sigma: float) -> None:
+    if not np.isfinite(s_max) or s_max <= 0:
+        raise ValueError(f"S_max must be a positive finite similarity, got {s_max!r}")
+    if not np.isfinite(sigma) or sigma <= 0:
+        raise ValueError(f"likelihood sigma must be positive, got {sigma!r}")
+
+
+def likelihood_table(s_max: float, sigma: float) -> np.ndarray:
+    """L for every float16 bit pattern (65536,) float64; NaN where the pattern is not a valid similarity."""
+    _check(s_max, sigma)
+    x = _F16_VALUES / s_max - 1.0
+    table = np.exp(x * x * (-0.5 / (sigma * sigma)))
+    table[_F16_INVALID] = np.nan
+    return table
+
+
+def similarity_likelihood(sims: np.ndarray, s_max: float, sigma: float) -> np.ndarray:
+    """Likelihoods (same shape) float64 of similarities ``sims``; NaN marks invalid similarities."""
+    sims = np.asarray(sims)
+    if sims.dtype == np.float16:
+        return likelihood_table(s_max, sigma).take(sims.view(np.uint16))
+    _check(s_max, sigma)
+    s = sims.astype(np.float64)
+    x = s / s_max - 1.0
+    out = np.exp(x * x * (-0.5 / (sigma * sigma)))
+    out[~np.isfinite(s) | (np.abs(s) > SIMILARITY_LIMIT)] = np.nan
+    return out
+
+
+def log_similarity_likelihood(sims: np.ndarray, s_max: float, sigma: float) -> np.ndarray:
+    """log L (same shape) float64, for rows where every L underflows to 0."""
+    _check(s_max, sigma)
+    x = np.asarray(sims, dtype=np.float64) / s_max - 1.0
+    return x * x * (-0.5 / (sigma * sigma))

@@ -1,0 +1,69 @@
+"""Translation motion models in (u, v, z) (ALGORITHM.md §5).
+
+A particle's translation is parametrised as its image centre (u, v) in pixels and depth z in metres. The
+noise figures of :class:`~rbpose.filter_worker.params.FilterParams` (σ_uv, σ_z) are per reference frame
+interval dt_ref; frames can be skipped or arrive at another rate, so every prediction takes the real
+interval dt:
+
+- ``random_walk``: ``uvz += N(0, diag(σ_uv, σ_uv, σ_z)²) · sqrt(dt / dt_ref)`` (a Wiener process: the
+  variance grows linearly with time).
+- ``constant_velocity`` (damped): ``uvz += α · v̄ · (dt / dt_ref) + noise`` with the same noise scaling, where
+  ``v̄`` is the track's mean displacement per reference interval estimated from consecutive estimates
+  (:func:`velocity_from_means`) and α the damping.
+
+Depth is clipped to ``[min_depth_m, max_depth_m]`` so no particle ever sits behind the camera.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from rbpose.filter_worker.params import FilterParams
+
+__all__ = ["interval_ratio", "motion_noise_std", "predict_uvz", "velocity_from_means"]
+
+
+def interval_ratio(dt: float, params: FilterParams) -> float:
+    """``dt / dt_ref`` after checking ``dt`` (s) is a finite positive interval."""
+    if not isinstance(dt, (int, float)) or not math.isfinite(dt) or dt <= 0:
+        raise ValueError(f"frame interval dt must be a finite positive number of seconds, got {dt!r}")
+    return float(dt) / params.frame_interval_s
+
+
+def motion_noise_std(dt: float, params: FilterParams, inflation: float = 1.0) -> np.ndarray:
+    """Per-axis noise std (3,) = (σ_u px, σ_v px, σ_z m) for an interval ``dt`` (s), scaled by ``inflation``."""
+    scale = math.sqrt(interval_ratio(dt, params)) * inflation
+    return np.array([params.sigma_uv_px, params.sigma_uv_px, params.sigma_z_m]) * scale
+
+
+def predict_uvz(
+    uvz: np.ndarray,
+    dt: float,
+    params: FilterParams,
+    rng: np.random.Generator,
+    velocity: np.ndarray | None = None,
+    inflation: float = 1.0,
+) -> np.ndarray:
+    """Predicted particles (N, 3) (u px, v px, z m) after an interval ``dt`` (s).
+
+    ``velocity`` (3,) is the track's displacement per reference interval (used by ``constant_velocity``
+    only; None means at rest); ``inflation`` multiplies the noise (a lost track searches wider).
+    """
+    uvz = np.asarray(uvz, dtype=np.float64)
+    if uvz.ndim != 2 or uvz.shape[1] != 3:
+        raise ValueError(f"uvz must be (N, 3), got {uvz.shape}")
+    ratio = interval_ratio(dt, params)
+    std = motion_noise_std(dt, params, inflation)
+    out = uvz + rng.standard_normal(uvz.shape) * std
+    if params.motion_model == "constant_velocity" and velocity is not None:
+        out += params.velocity_damping * ratio * np.asarray(velocity, dtype=np.float64)
+    np.clip(out[:, 2], params.min_depth_m, params.max_depth_m, out=out[:, 2])
+    return out
+
+
+def velocity_from_means(previous: np.ndarray, current: np.ndarray, elapsed_s: float, params: FilterParams) -> np.ndarray:
+    """Mean displacement (3,) per reference interval between two estimates (u, v, z) ``elapsed_s`` apart."""
+    ratio = interval_ratio(elapsed_s, params)
+    return (np.asarray(current, dtype=np.float64) - np.asarray(previous, dtype=np.float64)) / ratio

@@ -1,0 +1,166 @@
+"""Filter parameters: one documented configuration with the reference defaults (ALGORITHM.md §1–7).
+
+:class:`FilterParams` is a frozen dataclass. Every field has the PoseRBPF reference default (NVlabs/PoseRBPF
+configs for YCB-Video) or, where the reference has none, a value chosen for this implementation; the field
+comments give units. Per-object or per-track overrides go through :meth:`FilterParams.from_dict` (e.g. a
+``params`` dict of a track command) or :meth:`FilterParams.override`; both validate and raise
+:class:`ParamsError` naming the offending field.
+
+>>> p = FilterParams().override(n_particles=200, motion_model="constant_velocity")
+>>> p.n_particles, p.ess_threshold
+(200, 0.5)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+__all__ = ["FilterParams", "ParamsError", "MOTION_MODELS"]
+
+MOTION_MODELS = ("random_walk", "constant_velocity")
+
+
+class ParamsError(ValueError):
+    """A filter parameter is unknown, of the wrong type or out of range."""
+
+
+@dataclass(frozen=True)
+class FilterParams:
+    """Configuration of one RBPF track. Units: px (pixels), m (metres), s (seconds), deg (degrees)."""
+
+    # --- particles (ALGORITHM §1, §7)
+    n_particles: int = 100  # N translation particles while tracking
+    n_init: int = 300  # candidates scored against the full codebook when initialising from a 2D box
+
+    # --- measurement (§4)
+    likelihood_sigma: float = 0.05  # σ of L = exp(-(S/S_max - 1)² / (2σ²)), in units of S/S_max
+    global_top_k: int = 8  # per-particle global top-k codebook entries requested with every scoring plan
+    topk_floor: float = 1e-3  # minimum probability given to a particle's global top-k entries (new modes)
+
+    # --- translation motion (§5), per reference frame interval
+    motion_model: str = "random_walk"  # "random_walk" | "constant_velocity"
+    sigma_uv_px: float = 5.0  # image-centre noise (px) per reference interval
+    sigma_z_m: float = 0.015  # depth noise (m) per reference interval
+    velocity_damping: float = 0.5  # α of the damped constant-velocity model: uvz += α · Δuvz̄ per interval
+    frame_interval_s: float = 1.0 / 30.0  # reference frame interval dt_ref (s) the noise figures refer to
+    min_depth_m: float = 0.05  # particle depths are clipped to [min_depth_m, max_depth_m]
+    max_depth_m: float = 10.0
+
+    # --- rotation motion (§4): diffusion over codebook neighbours
+    rotation_diffusion_deg: float = 10.0  # σ of the neighbour kernel per reference interval (0 = none)
+    max_diffusion_steps: int = 4  # long gaps are diffused in at most this many neighbour steps
+
+    # --- sparse rotation support (§4)
+    support_max_size: int = 1000  # rotations kept per track after each update (before dilation)
+    support_min_mass: float = 1e-6  # rotations whose weight-summed probability falls below this are dropped
+
+    # --- resampling and estimate (§6)
+    ess_threshold: float = 0.5  # resample when ESS < ess_threshold · N
+    estimate_top_k: int = 300  # K most probable rotations averaged for the estimate (capped at |support|)
+    mode_separation_deg: float = 30.0  # rotations farther than this from a mode seed start a new mode
+    mode_min_mass: float = 0.1  # modes holding less than this fraction of the top-K mass are not reported
+    max_modes: int = 8
+
+    # --- confidence and loss (§6, §7)
+    confidence_threshold: float = 0.6  # best similarity below this counts as a bad frame (encoder-specific)
+    lost_after_frames: int = 5  # consecutive bad frames before the track is "lost"
+    lost_noise_factor: float = 3.0  # translation noise multiplier while lost
+
+    # --- initialisation from a 2D box (§7)
+    box_uv_spread_px: float = 20.0  # candidate centres: box centre ± U(box_uv_spread_px)
+    box_depth_spread: float = 0.25  # candidate depths: z0 · U(1 - spread, 1 + spread)
+    box_to_crop_ratio: float = 1.0  # codebook crop side / detector box side at the same depth
+
+    # --- detector-free global search (§7)
+    search_depths_m: tuple[float, ...] = field(default=(0.5, 0.75, 1.1, 1.6))
+    search_stride: float = 0.25  # grid step as a fraction of the crop side at each depth
+    search_max_rois: int = 2048  # the stride grows until the grid fits
+    search_interval_frames: int = 10  # frames between global searches while lost
+
+    # ------------------------------------------------------------------------------------------------
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise :class:`ParamsError` naming the first field that is out of range."""
+        ints_pos = ("n_particles", "n_init", "estimate_top_k", "max_modes", "lost_after_frames",
+                    "support_max_size", "max_diffusion_steps", "search_max_rois", "search_interval_frames")
+        for name in ints_pos:
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ParamsError(f"{name} must be a positive integer, got {v!r}")
+        if not isinstance(self.global_top_k, int) or isinstance(self.global_top_k, bool) or not (
+            0 <= self.global_top_k <= 64
+        ):
+            raise ParamsError(f"global_top_k must be an integer in [0, 64], got {self.global_top_k!r}")
+        floats_pos = ("likelihood_sigma", "frame_interval_s", "min_depth_m", "max_depth_m",
+                      "lost_noise_factor", "box_to_crop_ratio", "search_stride", "mode_separation_deg")
+        for name in floats_pos:
+            v = getattr(self, name)
+            if not _is_real(v) or v <= 0:
+                raise ParamsError(f"{name} must be a positive number, got {v!r}")
+        floats_nonneg = ("sigma_uv_px", "sigma_z_m", "rotation_diffusion_deg", "box_uv_spread_px")
+        for name in floats_nonneg:
+            v = getattr(self, name)
+            if not _is_real(v) or v < 0:
+                raise ParamsError(f"{name} must be a non-negative number, got {v!r}")
+        unit = (("velocity_damping", 0.0, 1.0), ("ess_threshold", 0.0, 1.0), ("topk_floor", 0.0, 0.5),
+                ("support_min_mass", 0.0, 0.1), ("mode_min_mass", 0.0, 1.0), ("box_depth_spread", 0.0, 0.95),
+                ("confidence_threshold", -1.0, 1.0))
+        for name, lo, hi in unit:
+            v = getattr(self, name)
+            if not _is_real(v) or not (lo <= v <= hi):
+                raise ParamsError(f"{name} must be a number in [{lo}, {hi}], got {v!r}")
+        if self.motion_model not in MOTION_MODELS:
+            raise ParamsError(f"motion_model must be one of {MOTION_MODELS}, got {self.motion_model!r}")
+        if self.min_depth_m >= self.max_depth_m:
+            raise ParamsError(f"min_depth_m ({self.min_depth_m}) must be below max_depth_m ({self.max_depth_m})")
+        depths = self.search_depths_m
+        if not isinstance(depths, tuple) or not depths or not all(_is_real(d) and d > 0 for d in depths):
+            raise ParamsError(f"search_depths_m must be a non-empty tuple of positive depths (m), got {depths!r}")
+
+    # ------------------------------------------------------------------------------------------------
+    @classmethod
+    def from_dict(cls, values: dict[str, Any] | None, base: FilterParams | None = None) -> FilterParams:
+        """Parameters from a (JSON/YAML) dict of overrides on top of ``base`` (the defaults if None).
+
+        Ints given as floats with an integral value are accepted, lists become tuples; unknown keys raise.
+        """
+        base = cls() if base is None else base
+        if values is None:
+            return base
+        if not isinstance(values, dict):
+            raise ParamsError(f"filter parameters must be a dict, got {type(values).__name__}")
+        return base.override(**values)
+
+    def override(self, **changes: Any) -> FilterParams:
+        """A copy with ``changes`` applied (validated)."""
+        fields = {f.name: f for f in dataclasses.fields(self)}
+        unknown = sorted(set(changes) - set(fields))
+        if unknown:
+            raise ParamsError(f"unknown filter parameter(s) {unknown}; valid: {sorted(fields)}")
+        coerced: dict[str, Any] = {}
+        for name, v in changes.items():
+            default = getattr(self, name)
+            if isinstance(default, bool):
+                coerced[name] = v
+            elif isinstance(default, int) and isinstance(v, float) and v.is_integer():
+                coerced[name] = int(v)
+            elif isinstance(default, float) and isinstance(v, int) and not isinstance(v, bool):
+                coerced[name] = float(v)
+            elif isinstance(default, tuple) and isinstance(v, list):
+                coerced[name] = tuple(float(x) if _is_real(x) else x for x in v)
+            else:
+                coerced[name] = v
+        return dataclasses.replace(self, **coerced)
+
+    def to_dict(self) -> dict[str, Any]:
+        """All fields as a JSON-able dict (tuples as lists)."""
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
+
+
+def _is_real(v: object) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)

@@ -1,0 +1,1 @@
+"""rbpose.gpu_worker."""

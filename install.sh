@@ -1,0 +1,42 @@
+#!/usr/bin/env bash
+# Install everything rbpose needs on a fresh Debian/Ubuntu machine, into ./.venv:
+#   1. system libraries for headless EGL rendering (Mesa llvmpipe on CPU, the NVIDIA driver's EGL on a GPU);
+#   2. a virtual environment with the package and its pinned dependencies (torch 2.13.0: an unpinned torch
+#      pulls a multi-GB CUDA build; pyrender 0.1.45 with --no-deps beside PyOpenGL 3.1.10);
+#   3. the object meshes and background images (`rbpose assets fetch`, cached in ./assets).
+# Re-running it is cheap: every step is idempotent.
+set -euo pipefail
+cd "$(dirname "$0")"
+PY=${PYTHON:-python3}
+APT_PACKAGES="libegl1 libegl-mesa0 libgl1-mesa-dri libgl1 libopengl0 libgbm1"
+
+missing=""
+for p in $APT_PACKAGES; do
+  dpkg -s "$p" >/dev/null 2>&1 || missing="$missing $p"
+done
+if [ -n "$missing" ]; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    echo "==> apt-get install$missing"
+    apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $missing
+  elif command -v sudo >/dev/null && command -v apt-get >/dev/null; then
+    sudo apt-get update -qq
+    sudo DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $missing
+  else
+    echo "WARNING: install these system packages for headless rendering:$missing" >&2
+  fi
+fi
+
+if [ ! -x .venv/bin/python ]; then
+  echo "==> creating .venv"
+  "$PY" -m venv .venv
+fi
+echo "==> installing rbpose and its dependencies"
+.venv/bin/python -m pip install -q --disable-pip-version-check -e ".[test]"
+# pyrender pins PyOpenGL==3.1.0, which breaks offscreen rendering: install it without its pins
+# (its own dependencies are listed in pyproject.toml).
+.venv/bin/python -m pip install -q --disable-pip-version-check --no-deps pyrender==0.1.45
+
+echo "==> fetching assets"
+.venv/bin/rbpose assets fetch
+echo "==> done: .venv/bin/rbpose --help"

@@ -1,0 +1,37 @@
+"""rbpose.proto — the wire protocol: versioned key expressions, typed messages, the one codec.
+
+``keys`` builds every key expression; ``messages`` defines the typed messages; ``codec`` packs and
+validates them. Decoding untrusted bytes returns a message or raises :class:`ProtocolError`.
+"""
+
+from . import keys
+from .codec import ProtocolError
+from .messages import (
+    ALL_MESSAGES,
+    Frame,
+    FrameInfo,
+    GroundTruth,
+    ObjectPose,
+    PoseEstimate,
+    ScoreReply,
+    ScoreRequest,
+    TrackCommand,
+    TrackList,
+    WorkerStatus,
+)
+
+__all__ = [
+    "keys",
+    "ProtocolError",
+    "ALL_MESSAGES",
+    "Frame",
+    "FrameInfo",
+    "GroundTruth",
+    "ObjectPose",
+    "PoseEstimate",
+    "ScoreReply",
+    "ScoreRequest",
+    "TrackCommand",
+    "TrackList",
+    "WorkerStatus",
+]

@@ -1,0 +1,38 @@
+"""Shared test fixtures: free loopback ports and Zenoh configs with multicast off (no mocks anywhere)."""
+
+from __future__ import annotations
+
+import os
+import socket
+import sys
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "tests"))
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that is free right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def endpoint() -> str:
+    """A fresh ``tcp/127.0.0.1:PORT`` endpoint for one test's rendezvous peer."""
+    return f"tcp/127.0.0.1:{free_port()}"
+
+
+@pytest.fixture
+def bus_env(endpoint: str) -> dict[str, str]:
+    """Environment for child processes joining the test's bus as peers of ``endpoint``."""
+    env = dict(os.environ)
+    env["RBPOSE_ZENOH_CONNECT"] = endpoint
+    env["RBPOSE_ZENOH_LISTEN"] = "tcp/127.0.0.1:0"
+    env["RBPOSE_ZENOH_MULTICAST"] = "0"
+    return env

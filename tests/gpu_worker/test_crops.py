@@ -1,0 +1,182 @@
+"""RoI crop geometry (ALGORITHM.md §3): pixel-centre convention, scale with depth, cv2 vs grid_sample."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from rbpose.common.geometry import uvz_to_translation
+from rbpose.gpu_worker.crops import (
+    CropGeometry,
+    crop_rois,
+    crop_rois_cv2,
+    crop_rois_grid_sample,
+    expected_box,
+    expected_boxes,
+    roi_centres_and_sides,
+)
+
+torch.set_num_threads(2)
+
+GEOM = CropGeometry(crop_side_px=200.0, d_render_m=1.2, f_ref_px=800.0, input_size=64)
+K = np.array([[612.0, 0.0, 318.5], [0.0, 608.0, 242.25], [0.0, 0.0, 1.0]])
+F_CAM = 0.5 * (K[0, 0] + K[1, 1])
+
+
+def textured_image(h: int = 480, w: int = 640, seed: int = 0) -> np.ndarray:
+    """A frame with fine texture, smooth gradients and hard edges (worst case for interpolation)."""
+    rng = np.random.default_rng(seed)
+    img = cv2.GaussianBlur(rng.integers(0, 256, (h, w, 3), dtype=np.uint8), (0, 0), 1.5)
+    cv2.rectangle(img, (100, 80), (260, 300), (255, 255, 255), -1)
+    cv2.circle(img, (420, 250), 90, (10, 200, 60), -1)
+    return img
+
+
+def random_translations(n: int, seed: int = 1) -> np.ndarray:
+    """Particles spread over (and partly beyond) a 640×480 frame, 0.4–2.0 m deep."""
+    rng = np.random.default_rng(seed)
+    uvz = np.stack([rng.uniform(-40, 680, n), rng.uniform(-40, 520, n), rng.uniform(0.4, 2.0, n)], axis=1)
+    return uvz_to_translation(uvz, K).astype(np.float32)
+
+
+def depth_for_side(side_px: float) -> float:
+    """Depth (m) at which the RoI side is ``side_px``."""
+    return GEOM.d_render_m * GEOM.crop_side_px * F_CAM / (GEOM.f_ref_px * side_px)
+
+
+def test_methods_agree_within_one_grey_level() -> None:
+    img = textured_image()
+    t = random_translations(150)
+    a = crop_rois(img, K, t, GEOM, method="cv2")
+    b = crop_rois(img, K, t, GEOM, method="grid_sample")
+    assert a.shape == b.shape == (150, 64, 64, 3) and a.dtype == b.dtype == np.uint8
+    diff = np.abs(a.astype(np.int16) - b.astype(np.int16))
+    assert diff.max() <= 1, f"max difference {diff.max()} grey levels"
+    assert diff.mean() < 0.05
+
+
+def test_unit_scale_crop_is_an_exact_sub_image() -> None:
+    """Side == S and centre on the pixel grid's half-offset: both methods must copy pixels exactly.
+
+    This pins the pixel-centre convention: output pixel i samples x = u - s/2 + (i + 0.5) s / S.
+    """
+    img = textured_image()
+    S = GEOM.input_size
+    z = depth_for_side(S)
+    x0, y0 = 201, 117
+    u, v = x0 + S / 2 - 0.5, y0 + S / 2 - 0.5
+    t = uvz_to_translation(np.array([[u, v, z]]), K)
+    _, sides = roi_centres_and_sides(K, t, GEOM)
+    assert sides[0] == pytest.approx(S, rel=1e-9)
+    want = img[y0 : y0 + S, x0 : x0 + S]
+    for method in ("cv2", "grid_sample"):
+        got = crop_rois(img, K, t, GEOM, method=method)[0]
+        assert np.array_equal(got, want), method
+
+
+@pytest.mark.parametrize("method", ["cv2", "grid_sample"])
+@pytest.mark.parametrize("z_factor", [1.0, 1.3])
+def test_disc_lands_centred_with_the_metric_size(method: str, z_factor: float) -> None:
+    """A disc of metric radius r at the particle's true place appears centred in its RoI with the codebook's
+    radius r · f_ref / d_render · S / crop_side, whatever the depth and camera focal length; a particle on the
+    same ray but 1.3× too deep gets a 1.3× smaller crop, so the disc fills it 1.3× larger (the depth cue).
+    """
+    r_m, z = 0.05, 0.9
+    t_true = uvz_to_translation(np.array([[250.3, 190.7, z]]), K)[0]
+    # Anti-aliased disc drawn analytically (cv2.circle draws ~0.6 px too large): coverage ramp of 1 px.
+    ys, xs = np.mgrid[0:480, 0:640]
+    dist = np.hypot(xs - 250.3, ys - 190.7)
+    coverage = np.clip(r_m * F_CAM / z - dist + 0.5, 0.0, 1.0)
+    img = np.repeat(np.round(coverage * 255).astype(np.uint8)[:, :, None], 3, axis=2)
+    particle = t_true.copy()
+    particle[2] *= z_factor
+    particle[:2] *= z_factor  # same ray, further away
+    crop = crop_rois(img, K, particle[None], GEOM, method=method)[0, :, :, 0].astype(np.float64) / 255.0
+    S = GEOM.input_size
+    ys, xs = np.mgrid[0:S, 0:S]
+    mass = crop.sum()
+    cx, cy = (crop * xs).sum() / mass, (crop * ys).sum() / mass
+    radius = np.sqrt(mass / np.pi)
+    want = r_m * GEOM.f_ref_px / GEOM.d_render_m * S / GEOM.crop_side_px * z_factor
+    assert cx == pytest.approx((S - 1) / 2, abs=0.1) and cy == pytest.approx((S - 1) / 2, abs=0.1)
+    assert radius == pytest.approx(want, rel=0.02)
+
+
+def test_expected_box_of_the_codebook_view_is_the_reference_crop() -> None:
+    """At t = (0, 0, d_render) with f = f_ref the box is the codebook crop around the principal point."""
+    Kref = np.array([[GEOM.f_ref_px, 0, 320.0], [0, GEOM.f_ref_px, 240.0], [0, 0, 1]])
+    x, y, w, h = expected_box(np.array([0.0, 0.0, GEOM.d_render_m]), Kref, GEOM)
+    s = GEOM.crop_side_px
+    assert (x, y, w, h) == pytest.approx((320 - s / 2, 240 - s / 2, s, s))
+    # Inverse use: depth from a box side.
+    t = np.array([0.1, -0.05, 0.7])
+    x, y, w, h = expected_box(t, K, GEOM)
+    assert depth_for_side(w) == pytest.approx(0.7)
+    assert (x + w / 2, y + h / 2) == pytest.approx(
+        (K[0, 0] * t[0] / t[2] + K[0, 2], K[1, 1] * t[1] / t[2] + K[1, 2])
+    )
+    boxes = expected_boxes(random_translations(5), K, GEOM)
+    assert boxes.shape == (5, 4) and np.all(boxes[:, 2] == boxes[:, 3])
+
+
+def test_outside_the_image_is_black() -> None:
+    img = np.full((100, 100, 3), 200, np.uint8)
+    t = uvz_to_translation(np.array([[-500.0, 50.0, 1.0], [50.0, 50.0, 1.0]]), K)
+    for method in ("cv2", "grid_sample"):
+        crops = crop_rois(img, K, t, GEOM, method=method)
+        assert crops[0].max() == 0, method
+        assert crops[1, 32, 32].tolist() == [200, 200, 200], method
+
+
+def test_output_follows_the_input_type_and_empty_batches_work() -> None:
+    img = textured_image()
+    t = random_translations(4)
+    timg = torch.from_numpy(img)
+    assert isinstance(crop_rois(timg, K, t, GEOM), torch.Tensor)
+    assert isinstance(crop_rois(timg, K, t, GEOM, method="grid_sample"), torch.Tensor)
+    assert isinstance(crop_rois(img, K, t, GEOM, method="grid_sample"), np.ndarray)
+    assert np.array_equal(crop_rois(timg, K, t, GEOM, method="cv2").numpy(), crop_rois_cv2(img, K, t, GEOM))
+    assert crop_rois_grid_sample(timg, K, t, GEOM).device == timg.device
+    for method in ("cv2", "grid_sample"):
+        assert crop_rois(img, K, np.zeros((0, 3)), GEOM, method=method).shape == (0, 64, 64, 3)
+
+
+def test_geometry_is_read_from_any_codebook_like_object() -> None:
+    class Book:
+        crop_side_px, d_render_m, f_ref_px, input_size = 200.0, 1.2, 800.0, 64
+
+    assert CropGeometry.of(Book()) == GEOM
+    with pytest.raises(ValueError, match="lacks 'input_size'"):
+        CropGeometry.of(type("Partial", (), {"crop_side_px": 1.0, "d_render_m": 1.0, "f_ref_px": 1.0})())
+    with pytest.raises(ValueError, match="d_render_m"):
+        CropGeometry(crop_side_px=200.0, d_render_m=float("nan"), f_ref_px=800.0, input_size=64)
+    with pytest.raises(ValueError, match="input_size"):
+        CropGeometry(crop_side_px=200.0, d_render_m=1.0, f_ref_px=800.0, input_size=0)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"translations": np.zeros((4, 2))}, r"translations must have shape \(N, 3\)"),
+        ({"translations": np.array([[0.0, 0.0, np.nan]])}, "NaN"),
+        ({"translations": np.array([[0.0, 0.0, 1.0], [0.0, 0.0, -0.5]])}, r"z > 0 m\); rows \[1\]"),
+        ({"translations": np.array([[0.0, 0.0, 0.0]])}, "in front of the camera"),
+        ({"K": np.eye(4)}, r"K must be a \(3, 3\)"),
+        ({"K": np.diag([np.inf, 1.0, 1.0])}, "K contains NaN"),
+        ({"K": np.diag([-600.0, 600.0, 1.0])}, "positive focal"),
+        ({"image": np.zeros((480, 640), np.uint8)}, r"\(H, W, 3\) uint8"),
+        ({"image": np.zeros((480, 640, 3), np.float32)}, r"\(H, W, 3\) uint8"),
+        ({"image": torch.zeros((480, 640, 4), dtype=torch.uint8)}, r"\(H, W, 3\) uint8"),
+        ({"image": [[0]]}, "numpy array or a torch tensor"),
+        ({"method": "nearest"}, "method must be"),
+    ],
+)
+def test_bad_inputs_raise_clear_errors(kwargs: dict, message: str) -> None:
+    args = {"image": textured_image(), "K": K, "translations": random_translations(3), "method": "auto"}
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=message):
+        crop_rois(args["image"], args["K"], args["translations"], GEOM, method=args["method"])
+    with pytest.raises(ValueError):
+        expected_box(np.zeros(2), K, GEOM)

@@ -1,0 +1,171 @@
+"""Round trips of every message kind and each invalid case the validator must refuse."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import msgpack
+import numpy as np
+import pytest
+from factories import K, examples, frame
+
+from rbpose.proto import ALL_MESSAGES, Frame, PoseEstimate, ProtocolError, ScoreReply, ScoreRequest, TrackCommand
+from rbpose.proto.codec import array_to_wire
+
+
+def _equal(a, b) -> bool:
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return np.array_equal(np.asarray(a), np.asarray(b))
+    if dataclasses.is_dataclass(a):
+        return all(_equal(getattr(a, f.name), getattr(b, f.name)) for f in dataclasses.fields(a))
+    if isinstance(a, list | tuple):
+        return len(a) == len(b) and all(_equal(x, y) for x, y in zip(a, b, strict=True))
+    return a == b
+
+
+@pytest.mark.parametrize("name", sorted(examples()))
+def test_round_trip(name):
+    msg = examples()[name]
+    back = type(msg).decode(msg.encode())
+    assert _equal(msg, back), name
+
+
+def test_every_kind_has_an_example():
+    kinds = {type(m) for m in examples().values()}
+    assert kinds == set(ALL_MESSAGES)
+
+
+def test_frame_pixels_and_jpeg():
+    f = frame()
+    assert np.array_equal(Frame.decode(f.encode()).rgb(), f.rgb())
+    j = examples()["frame_jpeg"]
+    img = Frame.decode(j.encode()).rgb()
+    assert img.shape == (16, 16, 3) and abs(int(img.mean()) - 90) <= 2
+
+
+def _wire(msg) -> dict:
+    d = msg.to_wire()
+    d["k"], d["v"] = msg.KIND, 1
+    return d
+
+
+def _refused(cls, d: dict, field: str) -> ProtocolError:
+    with pytest.raises(ProtocolError) as ei:
+        cls.decode(msgpack.packb(d, use_bin_type=True))
+    assert ei.value.field.startswith(field), (ei.value.field, str(ei.value))
+    return ei.value
+
+
+def test_truncated_and_random_bytes():
+    data = frame().encode()
+    for n in (0, 1, 10, len(data) // 2, len(data) - 1):
+        with pytest.raises(ProtocolError):
+            Frame.decode(data[:n])
+    with pytest.raises(ProtocolError):
+        Frame.decode(np.random.default_rng(1).integers(0, 256, 5000, dtype=np.uint8).tobytes())
+
+
+def test_oversize_refused_before_decoding():
+    big = b"\x00" * (TrackCommand.MAX_BYTES + 1)
+    err = pytest.raises(ProtocolError, TrackCommand.decode, big).value
+    assert "cap" in str(err)
+
+
+def test_wrong_kind_and_version():
+    d = _wire(examples()["track_command"])
+    d["k"] = "frame"
+    _refused(TrackCommand, d, "k")
+    d = _wire(examples()["track_command"])
+    d["v"] = 2
+    _refused(TrackCommand, d, "v")
+
+
+def test_extension_types_refused():
+    d = _wire(examples()["track_command_stop"])
+    d["track"] = msgpack.ExtType(5, b"xx")
+    with pytest.raises(ProtocolError):
+        TrackCommand.decode(msgpack.packb(d, use_bin_type=True))
+
+
+def test_rgb_size_mismatch():
+    d = _wire(frame())
+    d["data"] = d["data"][:-3]
+    assert "h*w*c" in str(_refused(Frame, d, "data"))
+
+
+def test_wrong_dtype_and_shape():
+    d = _wire(examples()["score_request"])
+    d["translations"] = array_to_wire(np.ones((10, 3)), "<f8")
+    _refused(ScoreRequest, d, "translations")
+    d["translations"] = array_to_wire(np.ones((10, 2)), "<f4")
+    _refused(ScoreRequest, d, "translations")
+    d["translations"] = {"dtype": "<f4", "shape": [10, 3], "data": b"\x00" * 12}
+    _refused(ScoreRequest, d, "translations")
+    d["translations"] = [[1.0, 2.0, 3.0]]  # nested lists are not arrays
+    _refused(ScoreRequest, d, "translations")
+
+
+def test_particle_count_above_maximum():
+    d = _wire(examples()["score_request"])
+    d["translations"] = array_to_wire(np.ones((5000, 3)), "<f4")
+    assert "maximum" in str(_refused(ScoreRequest, d, "translations"))
+
+
+def test_nan_and_infinity():
+    d = _wire(examples()["score_request"])
+    t = np.ones((4, 3), np.float32)
+    t[1, 0] = np.nan
+    d["translations"] = array_to_wire(t, "<f4")
+    assert "NaN" in str(_refused(ScoreRequest, d, "translations"))
+    d = _wire(examples()["pose_estimate"])
+    d["confidence"] = float("inf")
+    _refused(PoseEstimate, d, "confidence")
+    d = _wire(examples()["score_reply"])
+    s = np.ones((100, 50), np.float16)
+    s[0, 0] = np.inf
+    d["support_sims"] = array_to_wire(s, "<f2")
+    _refused(ScoreReply, d, "support_sims")
+
+
+def test_non_unit_quaternion():
+    d = _wire(examples()["pose_estimate"])
+    d["quaternion_wxyz"] = array_to_wire(np.array([1.0, 0.1, 0.0, 0.0]), "<f8")
+    assert "unit quaternion" in str(_refused(PoseEstimate, d, "quaternion_wxyz"))
+
+
+def test_box_outside_image():
+    d = _wire(examples()["track_command"])
+    d["bbox"] = array_to_wire(np.array([600.0, 20.0, 100.0, 100.0]), "<f8")
+    assert "outside" in str(_refused(TrackCommand, d, "bbox"))
+    d["bbox"] = array_to_wire(np.array([10.0, 20.0, -5.0, 100.0]), "<f8")
+    _refused(TrackCommand, d, "bbox")
+
+
+def test_unknown_enum_values():
+    d = _wire(examples()["track_command"])
+    d["action"] = "explode"
+    _refused(TrackCommand, d, "action")
+    d = _wire(examples()["pose_estimate"])
+    d["status"] = "great"
+    _refused(PoseEstimate, d, "status")
+    d = _wire(frame())
+    d["encoding"] = "bgr8"
+    _refused(Frame, d, "encoding")
+
+
+def test_bad_identifiers_and_missing_fields():
+    d = _wire(examples()["track_command"])
+    d["track"] = "a/b"
+    _refused(TrackCommand, d, "track")
+    d = _wire(examples()["track_command"])
+    del d["object"]
+    _refused(TrackCommand, d, "object")
+    d = _wire(frame())
+    d["K"] = array_to_wire(np.zeros((3, 3)), "<f8")
+    _refused(Frame, d, "K")
+
+
+def test_encoder_refuses_oversize_message():
+    huge = Frame("cam0", 0, 0, K, 4096, 4096, "rgb8", b"\x00" * (4096 * 4096 * 3), np.zeros((4096, 4096), np.float32))
+    with pytest.raises(ProtocolError):
+        huge.encode()
