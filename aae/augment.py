@@ -26,6 +26,7 @@ import torch.nn.functional as F
 __all__ = [
     "AugmentConfig",
     "BackgroundPool",
+    "crop_affine",
     "geometric_jitter",
     "random_occlusion_masks",
     "photometric",
@@ -42,7 +43,9 @@ class AugmentConfig:
     scale_max: float = 1.25
     shift_frac: float = 0.08  # max centre shift, fraction of the crop side
     p_occlusion: float = 0.5
-    max_occlusion: float = 0.3  # fraction of the object's area
+    min_occlusion: float = 0.05  # the per-image occlusion budget is drawn in [min, max] ...
+    max_occlusion: float = 0.3  # ... as a fraction of the object's area
+    n_occluders: int = 3
     p_dropout: float = 0.3
     brightness: float = 0.15
     contrast: tuple[float, float] = (0.6, 1.4)
@@ -132,14 +135,29 @@ class BackgroundPool:
         return self.patches[idx].float().div_(255.0)
 
 
-def geometric_jitter(images: torch.Tensor, scale: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
-    """Re-crop images (B, C, S, S): crop side × ``scale`` (B,), centre moved by ``shift`` (B, 2) (fractions
-    of the crop side, +x right, +y down). Outside the image is 0. Bilinear, pixel-centre consistent."""
-    b = images.shape[0]
-    theta = torch.zeros(b, 2, 3, dtype=images.dtype)
-    theta[:, 0, 0] = scale
-    theta[:, 1, 1] = scale
-    theta[:, :, 2] = 2.0 * shift
+def crop_affine(scale: torch.Tensor, shift: torch.Tensor, gamma_deg: torch.Tensor | None = None) -> torch.Tensor:
+    """``affine_grid`` matrices (B, 2, 3) re-cropping views (B,): object rotated in-plane by ``gamma_deg``
+    (the view of ``Rz(γ) @ R``: positive γ turns image x towards image y), crop side × ``scale``, crop centre
+    moved by ``shift`` (B, 2) fractions of the crop side (+x right, +y down).
+
+    Normalised coordinates have y down like pixels, so the image rotation is ``Rz`` itself; output point p
+    samples the source at ``Rot(−γ) (scale · p + 2 · shift)``.
+    """
+    b = scale.shape[0]
+    g = torch.zeros(b, dtype=torch.float64) if gamma_deg is None else torch.deg2rad(gamma_deg.to(torch.float64))
+    c, s = torch.cos(g), torch.sin(g)
+    inv = torch.stack([torch.stack([c, s], -1), torch.stack([-s, c], -1)], -2)  # (B, 2, 2) = Rot(−γ)
+    lin = inv * scale.to(torch.float64).view(-1, 1, 1)
+    off = torch.einsum("bij,bj->bi", inv, 2.0 * shift.to(torch.float64))
+    return torch.cat([lin, off.unsqueeze(-1)], -1).float()
+
+
+def geometric_jitter(images: torch.Tensor, scale: torch.Tensor, shift: torch.Tensor,
+                     gamma_deg: torch.Tensor | None = None) -> torch.Tensor:
+    """Re-crop images (B, C, S, S): in-plane rotation ``gamma_deg`` (B,) about the centre, crop side ×
+    ``scale`` (B,), centre moved by ``shift`` (B, 2) (fractions of the crop side, +x right, +y down), see
+    :func:`crop_affine`. Outside the image is 0. Bilinear, pixel-centre consistent (align_corners=False)."""
+    theta = crop_affine(scale, shift, gamma_deg).to(images.dtype)
     grid = F.affine_grid(theta, list(images.shape), align_corners=False)
     return F.grid_sample(images, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
 
@@ -254,11 +272,13 @@ def photometric(x: torch.Tensor, cfg: AugmentConfig, g: torch.Generator) -> torc
 
 
 def augment_batch(views: torch.Tensor, backgrounds: BackgroundPool, cfg: AugmentConfig,
-                  g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+                  g: torch.Generator, random_inplane: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
     """(input, target) pair (B, 3, S, S) float in [0, 1] from clean views (B, 4, S, S) uint8 RGBA.
 
-    Target: the view after the geometric RoI jitter (black background). Input: the same jittered view on a
-    real background, occluded, dropped out and photometrically jittered.
+    Target: the view after a uniformly random in-plane rotation (``random_inplane``: the cached views have
+    in-plane angle 0, so this completes uniform SO(3) sampling) and the RoI scale / shift jitter (black
+    background). Input: the same warped view on a real background, occluded, dropped out and
+    photometrically jittered.
     """
     if views.ndim != 4 or views.shape[1] != 4:
         raise ValueError(f"views must be (B, 4, S, S) RGBA, got {tuple(views.shape)}")
@@ -268,15 +288,16 @@ def augment_batch(views: torch.Tensor, backgrounds: BackgroundPool, cfg: Augment
     v = views.float().div_(255.0)
     log_s = _uniform(b, math.log(cfg.scale_min), math.log(cfg.scale_max), g)
     shift = (torch.rand(b, 2, generator=g) * 2 - 1) * cfg.shift_frac
-    if cfg.scale_min != 1.0 or cfg.scale_max != 1.0 or cfg.shift_frac > 0:
-        v = geometric_jitter(v, torch.exp(log_s), shift)
+    gamma = torch.rand(b, generator=g) * 360.0 if random_inplane else None
+    if random_inplane or cfg.scale_min != 1.0 or cfg.scale_max != 1.0 or cfg.shift_frac > 0:
+        v = geometric_jitter(v, torch.exp(log_s), shift, gamma)
     rgb, alpha = v[:, :3], v[:, 3:4].clamp(0, 1)
     target = rgb.clamp(0, 1)
     x = rgb + (1 - alpha) * backgrounds.sample(b, g)
     # Occluders (input only): image patches or flat colours.
     occ_on = (torch.rand(b, generator=g) < cfg.p_occlusion).float()
-    budget = _uniform(b, 0.05, cfg.max_occlusion, g) * occ_on
-    occ = random_occlusion_masks(alpha, budget, g)
+    budget = _uniform(b, cfg.min_occlusion, cfg.max_occlusion, g) * occ_on
+    occ = random_occlusion_masks(alpha, budget, g, n_shapes=cfg.n_occluders)
     flat = torch.rand(b, 3, 1, 1, generator=g).expand(b, 3, s, s)
     patch = backgrounds.sample(b, g)
     use_flat = (torch.rand(b, 1, 1, 1, generator=g) < 0.3)

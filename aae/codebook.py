@@ -13,8 +13,16 @@ A codebook lives in a model folder as two files:
   ``encoder_sha256``, ``training`` (config dict), ``git_revision``, ``format``.
 
 The rendering geometry of entry j (ALGORITHM.md §2, docs/CONTRACTS.md): the object with rotation
-``quaternions[j]`` at t = (0, 0, d_render_m), a camera of focal ``f_ref_px``, a square crop of side
-``crop_side_px`` centred on the principal point, resized to ``input_size``.
+``quaternions[j]`` and its reference point ``center_m`` at t = (0, 0, d_render_m), a camera of focal
+``f_ref_px``, a square crop of side ``crop_side_px`` centred on the principal point, resized to
+``input_size``.
+
+**Reference point.** ``center_m`` (3,) is an object-frame point (metres), the bounding-box centre of the mesh;
+the YCB meshes keep their google_16k frame whose origin lies near the bottom of the object, up to 12 cm
+from its centre. Crops are centred on the projection of this point, so the translation that the filter's
+particles carry is that of ``center_m``: ``t_center = t_origin + R_ego @ center_m`` (see
+:meth:`RotationCodebook.center_translation` / :meth:`RotationCodebook.origin_translation`). Centring makes
+the object fill the crop (about 1.1× its projected diameter instead of 2×) and matches a detector box centre.
 """
 
 from __future__ import annotations
@@ -81,6 +89,7 @@ class RotationCodebook:
     encoder_sha256: str
     training: dict = field(default_factory=dict)
     git_revision: str = "unknown"
+    center_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     # ------------------------------------------------------------------------------------------------
     @property
@@ -102,6 +111,16 @@ class RotationCodebook:
     def crop_side_at(self, z_m: np.ndarray | float, f_cam_px: float) -> np.ndarray:
         """Crop side (px) for objects at depth ``z_m`` (m) in a camera of focal ``f_cam_px`` (ALGORITHM §3)."""
         return self.crop_side_px * (self.d_render_m / np.asarray(z_m, dtype=np.float64)) * (f_cam_px / self.f_ref_px)
+
+    def center_translation(self, R_ego: np.ndarray, t_origin: np.ndarray) -> np.ndarray:
+        """Camera-frame position (..., 3) of ``center_m`` for poses (R_ego (..., 3, 3), t_origin (..., 3)) m."""
+        return np.asarray(t_origin, dtype=np.float64) + np.asarray(R_ego, dtype=np.float64) @ np.asarray(
+            self.center_m, dtype=np.float64)
+
+    def origin_translation(self, R_ego: np.ndarray, t_center: np.ndarray) -> np.ndarray:
+        """``T_cam_obj`` translation (..., 3) m of the mesh origin from the tracked ``center_m`` position."""
+        return np.asarray(t_center, dtype=np.float64) - np.asarray(R_ego, dtype=np.float64) @ np.asarray(
+            self.center_m, dtype=np.float64)
 
     # ------------------------------------------------------------------------------------------------
     def validate(self, where: str = "codebook") -> None:
@@ -135,6 +154,10 @@ class RotationCodebook:
         if not isinstance(self.input_size, int) or self.input_size <= 0:
             raise ModelFolderError(f"{where}: input_size must be a positive integer, got {self.input_size!r}")
         self.symmetry = _check_symmetry(self.symmetry, where)
+        cm = np.asarray(self.center_m, dtype=np.float64)
+        if cm.shape != (3,) or not np.isfinite(cm).all():
+            raise ModelFolderError(f"{where}: center_m must be a finite 3-vector (m), got {self.center_m!r}")
+        self.center_m = tuple(float(x) for x in cm)
 
     # ------------------------------------------------------------------------------------------------
     def save(self, folder: str | os.PathLike) -> None:
@@ -163,6 +186,7 @@ class RotationCodebook:
             "encoder_sha256": self.encoder_sha256,
             "training": self.training,
             "git_revision": self.git_revision,
+            "center_m": list(self.center_m),
         }
         tmpj = folder / (CODEBOOK_JSON + ".part")
         tmpj.write_text(json.dumps(meta, indent=1, sort_keys=True))
@@ -177,7 +201,8 @@ class RotationCodebook:
         npz_path, json_path = folder / CODEBOOK_NPZ, folder / CODEBOOK_JSON
         for p in (npz_path, json_path):
             if not p.is_file():
-                raise ModelFolderError(f"model folder {folder} has no {p.name} (run `rbpose codebook --model {folder}`)")
+                raise ModelFolderError(
+                    f"model folder {folder} has no {p.name} (run `rbpose codebook --model {folder}`)")
         try:
             meta = json.loads(json_path.read_text())
         except (OSError, json.JSONDecodeError) as e:
@@ -209,6 +234,7 @@ class RotationCodebook:
                 encoder_sha256=str(meta["encoder_sha256"]),
                 training=dict(meta.get("training", {})),
                 git_revision=str(meta.get("git_revision", "unknown")),
+                center_m=tuple(meta.get("center_m", (0.0, 0.0, 0.0))),
             )
         except (TypeError, ValueError) as e:
             raise ModelFolderError(f"{json_path} has a field of the wrong type: {e}") from e

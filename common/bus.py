@@ -34,6 +34,7 @@ __all__ = [
     "frame_publisher",
     "data_publisher",
     "payload_bytes",
+    "FifoSubscriber",
 ]
 
 
@@ -106,7 +107,8 @@ class LatestByKey:
     latest frame of each camera and never builds a backlog. ``dropped`` counts overwritten samples.
     """
 
-    def __init__(self, s: zenoh.Session, key_expr: str) -> None:
+    def __init__(self, s: zenoh.Session, key_expr: str, wake: threading.Event | None = None) -> None:
+        self._wake = wake
         self._cond = threading.Condition()
         self._latest: dict[str, Any] = {}
         self.received = 0
@@ -121,6 +123,8 @@ class LatestByKey:
             self._latest[k] = sample.payload
             self.received += 1
             self._cond.notify_all()
+        if self._wake is not None:
+            self._wake.set()
 
     def take(self, timeout: float | None = None) -> dict[str, bytes]:
         """Wait up to ``timeout`` s for new samples; return and clear them (possibly empty)."""
@@ -140,7 +144,10 @@ class LatestByKey:
 class FifoSubscriber:
     """Subscriber whose samples are queued (bounded) for a worker thread; overflow drops the oldest."""
 
-    def __init__(self, s: zenoh.Session, key_expr: str, maxsize: int = 1024) -> None:
+    def __init__(
+        self, s: zenoh.Session, key_expr: str, maxsize: int = 1024, wake: threading.Event | None = None
+    ) -> None:
+        self._wake = wake
         self.queue: queue.Queue[tuple[str, bytes]] = queue.Queue(maxsize)
         self.dropped = 0
         self._sub = s.declare_subscriber(key_expr, self._on_sample)
@@ -150,6 +157,8 @@ class FifoSubscriber:
         while True:
             try:
                 self.queue.put_nowait(item)
+                if self._wake is not None:
+                    self._wake.set()
                 return
             except queue.Full:
                 try:
@@ -179,7 +188,10 @@ class DeferredQueryable:
     When the queue is full the query is answered at once with an error (back-pressure, never silent loss).
     """
 
-    def __init__(self, s: zenoh.Session, key_expr: str, maxsize: int = 4096) -> None:
+    def __init__(
+        self, s: zenoh.Session, key_expr: str, maxsize: int = 4096, wake: threading.Event | None = None
+    ) -> None:
+        self._wake = wake
         self.queue: queue.Queue[tuple[zenoh.Query, bytes, float]] = queue.Queue(maxsize)
         self.refused = 0
         self._q = s.declare_queryable(key_expr, self._on_query)
@@ -188,6 +200,8 @@ class DeferredQueryable:
         item = (query, payload_bytes(query), time.monotonic())
         try:
             self.queue.put_nowait(item)
+            if self._wake is not None:
+                self._wake.set()
         except queue.Full:
             self.refused += 1
             try:

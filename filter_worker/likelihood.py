@@ -10,7 +10,8 @@ so only *relative* similarities matter and the best hypothesis of the frame has 
 Similarities arrive as float16 (the wire format). A float16 has only 65,536 bit patterns, so L is computed
 once per frame for all of them (:func:`likelihood_table`) and the (N, S) matrix is a table look-up; the
 table also maps NaN, ±inf and values outside [-1, 1] to NaN, so a corrupt reply shows up as a NaN sum and is
-rejected without a separate scan. Other float dtypes take the direct formula.
+rejected without a separate scan. Small matrices (and other float dtypes) take the direct formula, which is
+cheaper than filling a table below ~32k similarities.
 """
 
 from __future__ import annotations
@@ -23,7 +24,9 @@ SIMILARITY_LIMIT = 1.001  # cosine similarities beyond ±this are invalid (float
 
 # Every float16 bit pattern as float64, computed once.
 _F16_VALUES = np.arange(1 << 16, dtype=np.uint32).astype(np.uint16).view(np.float16).astype(np.float64)
-_F16_INVALID = ~np.isfinite(_F16_VALUES) | (np.abs(_F16_VALUES) > SIMILARITY_LIMIT)
+_F16_VALID_CODES = np.flatnonzero(np.isfinite(_F16_VALUES) & (np.abs(_F16_VALUES) <= SIMILARITY_LIMIT))
+_F16_VALID_VALUES = _F16_VALUES[_F16_VALID_CODES]
+_TABLE_MIN_SIZE = 1 << 15  # below this many similarities the direct formula is cheaper than a table
 
 
 def _check(s_max: float, sigma: float) -> None:
@@ -36,22 +39,25 @@ def _check(s_max: float, sigma: float) -> None:
 def likelihood_table(s_max: float, sigma: float) -> np.ndarray:
     """L for every float16 bit pattern (65536,) float64; NaN where the pattern is not a valid similarity."""
     _check(s_max, sigma)
-    x = _F16_VALUES / s_max - 1.0
-    table = np.exp(x * x * (-0.5 / (sigma * sigma)))
-    table[_F16_INVALID] = np.nan
+    x = _F16_VALID_VALUES / s_max - 1.0
+    table = np.full(1 << 16, np.nan)
+    table[_F16_VALID_CODES] = np.exp(x * x * (-0.5 / (sigma * sigma)))
     return table
 
 
 def similarity_likelihood(sims: np.ndarray, s_max: float, sigma: float) -> np.ndarray:
     """Likelihoods (same shape) float64 of similarities ``sims``; NaN marks invalid similarities."""
     sims = np.asarray(sims)
-    if sims.dtype == np.float16:
+    if sims.dtype == np.float16 and sims.size >= _TABLE_MIN_SIZE:
         return likelihood_table(s_max, sigma).take(sims.view(np.uint16))
     _check(s_max, sigma)
     s = sims.astype(np.float64)
-    x = s / s_max - 1.0
-    out = np.exp(x * x * (-0.5 / (sigma * sigma)))
-    out[~np.isfinite(s) | (np.abs(s) > SIMILARITY_LIMIT)] = np.nan
+    with np.errstate(invalid="ignore", over="ignore"):
+        x = s / s_max - 1.0
+        out = np.exp(x * x * (-0.5 / (sigma * sigma)))
+    bad = ~(np.abs(s) <= SIMILARITY_LIMIT)  # NaN compares False: caught too
+    if bad.any():
+        out[bad] = np.nan
     return out
 
 

@@ -8,15 +8,21 @@ The codebook was built from views of the object at ``t = (0, 0, d_render)`` seen
 - side ``s_i = crop_side_px · (d_render / z_i) · (f_cam / f_ref)`` pixels, with ``f_cam = (fx + fy) / 2``
   (cameras here have square pixels up to calibration noise; the mean keeps the crop square),
 
-resampled to ``(input_size, input_size)``. A particle at the wrong depth sees a wrongly scaled object, which is
-how depth is estimated.
+resampled to ``(input_size, input_size)``. A particle at the wrong depth sees a wrongly scaled object, which
+is how depth is estimated.
 
 Pixel-centre convention (shared by both implementations): the image spans ``[-0.5, W - 0.5]`` and the crop
-covers the continuous square ``[u - s/2, u + s/2] × [v - s/2, v + s/2]``; output pixel ``(i, j)`` (centre at
-integer ``i, j``) samples the source at ``x = u - s/2 + (i + 0.5) · s / S``, ``y = v - s/2 + (j + 0.5) · s / S``
-with bilinear interpolation. Parts of the crop outside the image are black (0, 0, 0); pixels within half a
-pixel of the image border blend with that black. The auto-encoder is trained with random backgrounds, so black
-is just one more background.
+covers the continuous square ``[u - s/2, u + s/2] × [v - s/2, v + s/2]``; output pixel ``(i, j)`` (centre
+at integer ``i, j``) samples the source at ``x = u - s/2 + (i + 0.5) · s / S``,
+``y = v - s/2 + (j + 0.5) · s / S`` with bilinear interpolation. Parts of the crop outside the image are
+black (0, 0, 0); pixels within half a pixel of the image border blend with that black. The auto-encoder is
+trained with random backgrounds, so black is just one more background.
+
+Anti-aliasing (default): the codebook views are area-downsampled renders, while a RoI of side s > S
+resampled bilinearly would alias (a 330 px RoI into 64 px skips 4 of 5 pixels). Each RoI is therefore
+sampled from the level ``l = floor(log2(s / S))`` of a 2×2 box-filter pyramid of the frame (a mipmap;
+outside the image counts as black there too), leaving a bilinear residual scale in [1, 2). With
+``antialias=False`` every RoI samples the full-resolution frame.
 
 Two implementations give the same crops within ~1 grey level (cv2 quantises sample positions to 1/32 px):
 
@@ -36,6 +42,7 @@ from typing import Literal, Protocol
 import cv2
 import numpy as np
 import torch
+
 from rbpose.common.geometry import project_points
 
 __all__ = [
@@ -45,6 +52,7 @@ __all__ = [
     "crop_rois_cv2",
     "crop_rois_grid_sample",
     "roi_centres_and_sides",
+    "pyramid_levels",
     "expected_box",
     "expected_boxes",
 ]
@@ -155,7 +163,9 @@ def expected_boxes(translations: np.ndarray, K: np.ndarray, geometry: HasCropGeo
     )
 
 
-def expected_box(t: np.ndarray, K: np.ndarray, geometry: HasCropGeometry) -> tuple[float, float, float, float]:
+def expected_box(
+    t: np.ndarray, K: np.ndarray, geometry: HasCropGeometry
+) -> tuple[float, float, float, float]:
     """The box ``(x, y, w, h)`` px of the RoI for one translation ``t`` (3,) m (see :func:`expected_boxes`).
 
     Inverse use: a detector box of side ``w`` centred on ``(x + w/2, y + h/2)`` corresponds to the depth
@@ -191,59 +201,149 @@ def _check_image_tensor(image: torch.Tensor) -> torch.Tensor:
     return image
 
 
+def pyramid_levels(sides: np.ndarray, input_size: int, antialias: bool = True) -> np.ndarray:
+    """Pyramid level (N,) int each RoI is sampled from: ``floor(log2(side / S))`` (0 without antialias).
+
+    Level ``l`` is the frame box-filtered and subsampled by ``2**l``; sampling level ``l`` leaves a residual
+    scale ``side / (S · 2**l)`` in [1, 2), which bilinear interpolation handles with little aliasing.
+    """
+    a = np.asarray(sides, dtype=np.float64) / input_size
+    if not antialias:
+        return np.zeros(len(a), dtype=np.int64)
+    return np.clip(np.floor(np.log2(np.maximum(a, 1.0)) + 1e-9), 0, _MAX_LEVEL).astype(np.int64)
+
+
+_MAX_LEVEL = 6
+
+
+def _level_affine(a: np.ndarray, b: np.ndarray, level: int) -> tuple[np.ndarray, np.ndarray]:
+    """The affine of :func:`_affine_params` in the coordinates of pyramid level ``level``.
+
+    Level-l pixel k has its centre at level-0 coordinate ``2**l (k + 0.5) - 0.5``.
+    """
+    f = float(2**level)
+    return a / f, (b + 0.5) / f - 0.5
+
+
+def _box_down_numpy(img: np.ndarray) -> np.ndarray:
+    """2× box-filtered subsampling (H, W, 3) float32 → (ceil(H/2), ceil(W/2), 3); outside counts as black."""
+    h, w = img.shape[:2]
+    if h % 2 or w % 2:
+        img = np.pad(img, ((0, h % 2), (0, w % 2), (0, 0)))
+    return cv2.resize(img, (img.shape[1] // 2, img.shape[0] // 2), interpolation=cv2.INTER_AREA)
+
+
+def _box_down_torch(img: torch.Tensor) -> torch.Tensor:
+    """Same as :func:`_box_down_numpy` for (1, 3, H, W) float tensors."""
+    h, w = img.shape[-2:]
+    if h % 2 or w % 2:
+        img = torch.nn.functional.pad(img, (0, w % 2, 0, h % 2))
+    return torch.nn.functional.avg_pool2d(img, 2)
+
+
 def crop_rois_cv2(
-    image: np.ndarray, K: np.ndarray, translations: np.ndarray, geometry: HasCropGeometry
+    image: np.ndarray,
+    K: np.ndarray,
+    translations: np.ndarray,
+    geometry: HasCropGeometry,
+    antialias: bool = True,
 ) -> np.ndarray:
-    """Crops (N, S, S, 3) uint8 by one bilinear ``cv2.warpAffine`` per RoI (image (H, W, 3) uint8 numpy)."""
+    """Crops (N, S, S, 3) uint8 by one bilinear ``cv2.warpAffine`` per RoI (image (H, W, 3) uint8 numpy).
+
+    antialias: sample each RoI from the box-filter pyramid level of :func:`pyramid_levels` (levels >= 1 are
+    kept in float32 so that this path and :func:`crop_rois_grid_sample` agree).
+    """
     image = _check_image_numpy(image)
     g = CropGeometry.of(geometry)
     centres, sides = roi_centres_and_sides(K, translations, g)
     S = g.input_size
     a, b = _affine_params(centres, sides, S)
+    levels = pyramid_levels(sides, S, antialias)
     out = np.empty((len(sides), S, S, 3), dtype=np.uint8)
-    src = np.ascontiguousarray(image)
+    pyramid: list[np.ndarray] = [np.ascontiguousarray(image)]
+    for _ in range(int(levels.max(initial=0))):
+        prev = pyramid[-1] if len(pyramid) > 1 else image.astype(np.float32)
+        pyramid.append(_box_down_numpy(prev))
     flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+    tmp = np.empty((S, S, 3), dtype=np.float32)
     for i in range(len(sides)):
-        M = np.array([[a[i], 0.0, b[i, 0]], [0.0, a[i], b[i, 1]]])
+        lev = int(levels[i])
+        ai, bi = _level_affine(a[i], b[i], lev)
+        M = np.array([[ai, 0.0, bi[0]], [0.0, ai, bi[1]]])
+        dst = out[i] if lev == 0 else tmp
         cv2.warpAffine(
-            src, M, (S, S), dst=out[i], flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0)
+            pyramid[lev], M, (S, S), dst=dst, flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0)
         )
+        if lev:
+            np.clip(np.rint(tmp, out=tmp), 0, 255, out=tmp)
+            out[i] = tmp
     return out
 
 
-def crop_rois_grid_sample(
-    image: torch.Tensor, K: np.ndarray, translations: np.ndarray, geometry: HasCropGeometry
+def _grid_sample_level(
+    src: torch.Tensor, a: np.ndarray, b: np.ndarray, S: int
 ) -> torch.Tensor:
-    """Crops (N, S, S, 3) uint8 on the image's device by one batched bilinear ``grid_sample``.
-
-    image: (H, W, 3) uint8 tensor (any device). All RoIs are sampled in one call over the frame broadcast
-    (``expand``, no copy) to N; on CPU this is ~2.5× faster than one tall grid over a batch of one.
-    """
-    image = _check_image_tensor(image)
-    g = CropGeometry.of(geometry)
-    centres, sides = roi_centres_and_sides(K, translations, g)
-    H, W = int(image.shape[0]), int(image.shape[1])
-    S = g.input_size
-    N = len(sides)
-    device = image.device
-    if N == 0:
-        return torch.empty((0, S, S, 3), dtype=torch.uint8, device=device)
-    # Normalised coordinates with align_corners=False: x_norm = (2 x_px + 1) / W - 1, and output pixel i sits
-    # at (2 i + 1) / S - 1; source x_px = u + (s / 2) · out_norm  ⇒  x_norm = (s / W) out_norm + (2u + 1)/W - 1.
+    """Bilinear samples (N, 3, S, S) float of ``src`` (1, 3, H, W) at source = a · out_pixel + b."""
+    H, W = int(src.shape[-2]), int(src.shape[-1])
+    N = len(a)
+    device = src.device
+    # Normalised coordinates with align_corners=False: x_norm = (2 x_px + 1) / W - 1, and output pixel i
+    # sits at out_norm = (2 i + 1) / S - 1; x_px = a i + b = (a S / 2) out_norm + b + a (S - 1) / 2, so
+    # x_norm = (a S / W) out_norm + (2 b + a (S - 1) + 1) / W - 1.
     base = (2.0 * torch.arange(S, device=device, dtype=torch.float32) + 1.0) / S - 1.0  # (S,)
     params = torch.as_tensor(
         np.stack(
-            [sides / W, (2 * centres[:, 0] + 1) / W - 1, sides / H, (2 * centres[:, 1] + 1) / H - 1], axis=1
+            [a * S / W, (2 * b[:, 0] + a * (S - 1) + 1) / W - 1, a * S / H, (2 * b[:, 1] + a * (S - 1) + 1) / H - 1],
+            axis=1,
         ),
         dtype=torch.float32,
     ).to(device)
     gx = params[:, 0:1] * base[None] + params[:, 1:2]  # (N, S) along output x
     gy = params[:, 2:3] * base[None] + params[:, 3:4]  # (N, S) along output y
     grid = torch.stack([gx[:, None, :].expand(N, S, S), gy[:, :, None].expand(N, S, S)], dim=-1)
-    src = image.permute(2, 0, 1)[None].to(torch.float32).expand(N, 3, H, W)
-    out = torch.nn.functional.grid_sample(src, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-    out = out.permute(0, 2, 3, 1)  # (N, S, S, 3)
-    return out.round_().clamp_(0, 255).to(torch.uint8)
+    return torch.nn.functional.grid_sample(
+        src.expand(N, 3, H, W), grid, mode="bilinear", padding_mode="zeros", align_corners=False
+    )
+
+
+def crop_rois_grid_sample(
+    image: torch.Tensor,
+    K: np.ndarray,
+    translations: np.ndarray,
+    geometry: HasCropGeometry,
+    antialias: bool = True,
+) -> torch.Tensor:
+    """Crops (N, S, S, 3) uint8 on the image's device by batched bilinear ``grid_sample``.
+
+    image: (H, W, 3) uint8 tensor (any device). The RoIs of each pyramid level (see :func:`pyramid_levels`;
+    one level without antialias) are sampled in one call over that level broadcast (``expand``, no copy) to
+    the RoI count; on CPU this is ~2.5× faster than one tall grid over a batch of one.
+    """
+    image = _check_image_tensor(image)
+    g = CropGeometry.of(geometry)
+    centres, sides = roi_centres_and_sides(K, translations, g)
+    S = g.input_size
+    device = image.device
+    N = len(sides)
+    if N == 0:
+        return torch.empty((0, S, S, 3), dtype=torch.uint8, device=device)
+    a, b = _affine_params(centres, sides, S)
+    levels = pyramid_levels(sides, S, antialias)
+    src = image.permute(2, 0, 1)[None].to(torch.float32)  # (1, 3, H, W)
+    out = torch.empty((N, 3, S, S), dtype=torch.float32, device=device)
+    for lev in range(int(levels.max()) + 1):
+        if lev:
+            src = _box_down_torch(src)
+        rows = np.flatnonzero(levels == lev)
+        if len(rows) == 0:
+            continue
+        al, bl = _level_affine(a[rows], b[rows], lev)
+        samples = _grid_sample_level(src, al, bl, S)
+        if len(rows) == N:
+            out = samples
+        else:
+            out[torch.as_tensor(rows, device=device)] = samples
+    return out.permute(0, 2, 3, 1).round_().clamp_(0, 255).to(torch.uint8)
 
 
 def crop_rois(
@@ -252,11 +352,13 @@ def crop_rois(
     translations: np.ndarray,
     geometry: HasCropGeometry,
     method: CropMethod = "auto",
+    antialias: bool = True,
 ) -> np.ndarray | torch.Tensor:
-    """RoI crops (N, S, S, 3) uint8 RGB of the particles ``translations`` (N, 3) m in ``image`` (H, W, 3) uint8.
+    """RoI crops (N, S, S, 3) uint8 RGB of particles ``translations`` (N, 3) m in ``image`` (H, W, 3) uint8.
 
     K: (3, 3) camera matrix of ``image``. geometry: a ``RotationCodebook`` or :class:`CropGeometry`.
     method: ``"cv2"``, ``"grid_sample"`` or ``"auto"`` (grid_sample for CUDA tensors, cv2 otherwise).
+    antialias: sample RoIs larger than 2 S from a box-filter pyramid level (see module docstring).
     Returns numpy for a numpy image and a tensor on the image's device for a tensor image.
     Raises ValueError on wrong shapes/dtypes, non-finite values or particles with z <= 0.
     """
@@ -270,10 +372,10 @@ def crop_rois(
     if method == "cv2":
         if is_tensor:
             _check_image_tensor(image)
-            crops = crop_rois_cv2(image.cpu().numpy(), K, translations, geometry)
+            crops = crop_rois_cv2(image.cpu().numpy(), K, translations, geometry, antialias)
             return torch.from_numpy(crops).to(image.device)
-        return crop_rois_cv2(image, K, translations, geometry)
+        return crop_rois_cv2(image, K, translations, geometry, antialias)
     if is_tensor:
-        return crop_rois_grid_sample(image, K, translations, geometry)
+        return crop_rois_grid_sample(image, K, translations, geometry, antialias)
     _check_image_numpy(image)
-    return crop_rois_grid_sample(torch.from_numpy(image), K, translations, geometry).numpy()
+    return crop_rois_grid_sample(torch.from_numpy(image), K, translations, geometry, antialias).numpy()

@@ -20,7 +20,7 @@ makes one call per object (results then agree to ~1e-6 in float32 and ~1e-2 in b
 
 Precision: codes are held on the encoder's device, float32 on CPU (bf16 matmul output would quantise cosines
 to ~0.004, 8× coarser than the float16 results) and float16 on CUDA (tensor cores; codebooks are stored as
-float16 anyway). Crops: ``cv2`` on CPU, ``grid_sample`` on CUDA (the frame is uploaded once per frame and call).
+float16 anyway). Crops: ``cv2`` on CPU, ``grid_sample`` on CUDA (each frame is uploaded once per call).
 """
 
 from __future__ import annotations
@@ -33,6 +33,7 @@ from typing import Protocol
 
 import numpy as np
 import torch
+
 from rbpose.gpu_worker.crops import CropGeometry, CropMethod, crop_rois, roi_centres_and_sides
 
 __all__ = [
@@ -55,7 +56,7 @@ class UnknownObjectError(KeyError):
 
 
 class EncoderLike(Protocol):
-    """The encoder contract (``rbpose.aae.model.Encoder``): uint8 crops (B, S, S, 3) → (B, D) float32 unit rows."""
+    """The encoder contract (``rbpose.aae.model.Encoder``): uint8 (B, S, S, 3) → (B, D) float32 unit rows."""
 
     input_size: int
     device: torch.device
@@ -135,7 +136,7 @@ class ObjectScorer:
     """The encoder and the codebook codes (on the encoder's device) of one object.
 
     encoder: an ``rbpose.aae.model.Encoder`` (or anything with ``encode``, ``input_size``, ``device``).
-    codebook: a ``RotationCodebook`` (or anything with ``object_name``, ``codes`` (M, D) and the crop geometry).
+    codebook: a ``RotationCodebook`` (or anything with ``object_name``, ``codes`` (M, D), crop geometry).
     code_dtype: precision of the codes / similarity matmul; None: float32 on CPU, float16 on CUDA.
     crop_method: ``"auto"`` (cv2 on CPU, grid_sample on CUDA), ``"cv2"`` or ``"grid_sample"``.
     batch_invariant / chunk_rois: see the module docstring; ``chunk_rois`` None picks
@@ -207,7 +208,9 @@ class ObjectScorer:
         elif isinstance(image, torch.Tensor):
             shape, ok_dtype = tuple(image.shape), image.dtype == torch.uint8
         else:
-            raise ValueError(f"{where}: image must be a numpy array or torch tensor, got {type(image).__name__}")
+            raise ValueError(
+                f"{where}: image must be a numpy array or torch tensor, got {type(image).__name__}"
+            )
         if len(shape) != 3 or shape[2] != 3 or not ok_dtype:
             raise ValueError(f"{where}: image must be (H, W, 3) uint8 RGB, got shape {tuple(shape)}")
         try:
@@ -310,7 +313,7 @@ class ObjectScorer:
 
         t0 = time.perf_counter()
         sims = self.similarities(codes)  # (total, M)
-        best_all = sims.max(dim=1).values.float().cpu().numpy() if total else np.zeros(0, np.float32)
+        best_all = sims.amax(dim=1).float().cpu().numpy() if total else np.zeros(0, np.float32)
         results = []
         offsets = np.concatenate([[0], np.cumsum(counts)])
         # Rows of jobs with the same k share one top-k call (per-row ops: batch-invariant).
@@ -319,12 +322,17 @@ class ObjectScorer:
             by_k.setdefault(int(job.top_k), []).append(j)
         tops: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         for k, members in by_k.items():
-            rows = torch.cat([torch.arange(offsets[j], offsets[j + 1]) for j in members]).to(self.device)
-            if k == 0 or rows.numel() == 0:
-                vals = np.zeros((rows.numel(), k), np.float16)
-                idx = np.zeros((rows.numel(), k), np.int32)
+            n_rows = sum(counts[j] for j in members)
+            if k == 0 or n_rows == 0:
+                vals = np.zeros((n_rows, k), np.float16)
+                idx = np.zeros((n_rows, k), np.int32)
             else:
-                v, i = torch.topk(sims.index_select(0, rows), k, dim=1, largest=True, sorted=True)
+                if members == list(range(members[0], members[-1] + 1)):  # contiguous rows: a view
+                    group = sims[int(offsets[members[0]]) : int(offsets[members[-1] + 1])]
+                else:
+                    rows = np.concatenate([np.arange(offsets[j], offsets[j + 1]) for j in members])
+                    group = sims.index_select(0, torch.as_tensor(rows, device=self.device))
+                v, i = torch.topk(group, k, dim=1, largest=True, sorted=True)
                 vals = v.to(torch.float16).cpu().numpy()
                 idx = i.to(torch.int32).cpu().numpy()
             start = 0

@@ -15,6 +15,7 @@ from rbpose.gpu_worker.crops import (
     crop_rois_grid_sample,
     expected_box,
     expected_boxes,
+    pyramid_levels,
     roi_centres_and_sides,
 )
 
@@ -46,11 +47,14 @@ def depth_for_side(side_px: float) -> float:
     return GEOM.d_render_m * GEOM.crop_side_px * F_CAM / (GEOM.f_ref_px * side_px)
 
 
-def test_methods_agree_within_one_grey_level() -> None:
+@pytest.mark.parametrize("antialias", [True, False])
+def test_methods_agree_within_one_grey_level(antialias: bool) -> None:
     img = textured_image()
     t = random_translations(150)
-    a = crop_rois(img, K, t, GEOM, method="cv2")
-    b = crop_rois(img, K, t, GEOM, method="grid_sample")
+    _, sides = roi_centres_and_sides(K, t, GEOM)
+    assert set(pyramid_levels(sides, GEOM.input_size).tolist()) == {0, 1, 2}  # all code paths exercised
+    a = crop_rois(img, K, t, GEOM, method="cv2", antialias=antialias)
+    b = crop_rois(img, K, t, GEOM, method="grid_sample", antialias=antialias)
     assert a.shape == b.shape == (150, 64, 64, 3) and a.dtype == b.dtype == np.uint8
     diff = np.abs(a.astype(np.int16) - b.astype(np.int16))
     assert diff.max() <= 1, f"max difference {diff.max()} grey levels"
@@ -102,6 +106,23 @@ def test_disc_lands_centred_with_the_metric_size(method: str, z_factor: float) -
     want = r_m * GEOM.f_ref_px / GEOM.d_render_m * S / GEOM.crop_side_px * z_factor
     assert cx == pytest.approx((S - 1) / 2, abs=0.1) and cy == pytest.approx((S - 1) / 2, abs=0.1)
     assert radius == pytest.approx(want, rel=0.02)
+
+
+@pytest.mark.parametrize("method", ["cv2", "grid_sample"])
+def test_antialiasing_removes_aliasing_of_fine_stripes(method: str) -> None:
+    """Columns alternating black/white, cropped at 4 source px per output px: the box pyramid gives the mean
+    grey (128 ± a few); plain bilinear picks near-whole columns and keeps a strong, wrong pattern."""
+    img = np.zeros((480, 640, 3), np.uint8)
+    img[:, ::2] = 255
+    S = GEOM.input_size
+    t = uvz_to_translation(np.array([[320.2, 240.1, depth_for_side(4.1 * S)]]), K)
+    assert pyramid_levels(roi_centres_and_sides(K, t, GEOM)[1], S).tolist() == [2]
+    smooth = crop_rois(img, K, t, GEOM, method=method, antialias=True)[0].astype(float)
+    aliased = crop_rois(img, K, t, GEOM, method=method, antialias=False)[0].astype(float)
+    assert abs(smooth.mean() - 127.5) < 2 and smooth.std() < 3
+    assert aliased.std() > 40
+    assert pyramid_levels(np.array([63.0, 64.0, 127.9, 128.0, 300.0]), 64).tolist() == [0, 0, 0, 1, 2]
+    assert pyramid_levels(np.array([300.0]), 64, antialias=False).tolist() == [0]
 
 
 def test_expected_box_of_the_codebook_view_is_the_reference_crop() -> None:

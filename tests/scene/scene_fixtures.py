@@ -56,6 +56,11 @@ def make_textured_box(extents=(0.08, 0.06, 0.1), origin=(0.0, 0.0, 0.0)) -> trim
     return trimesh.Trimesh(np.asarray(verts), np.asarray(faces), visual=visual, process=False)
 
 
+def _edge(p: np.ndarray, p0: np.ndarray, p1: np.ndarray) -> np.ndarray:
+    """Signed area telling on which side of the edge p0 -> p1 each point (..., 2) lies."""
+    return (p1[0] - p0[0]) * (p[..., 1] - p0[1]) - (p1[1] - p0[1]) * (p[..., 0] - p0[0])
+
+
 def rasterize_triangles(tris: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     """Boolean (H, W) image: pixel centres (integer coordinates) inside any of the 2D triangles (T, 3, 2).
 
@@ -71,10 +76,7 @@ def rasterize_triangles(tris: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
         xs, ys = np.meshgrid(np.arange(x0, x1 + 1), np.arange(y0, y1 + 1))
         p = np.stack([xs, ys], axis=-1).astype(np.float64)
 
-        def edge(p0, p1):
-            return (p1[0] - p0[0]) * (p[..., 1] - p0[1]) - (p1[1] - p0[1]) * (p[..., 0] - p0[0])
-
-        e0, e1, e2 = edge(a, b), edge(b, c), edge(c, a)
+        e0, e1, e2 = _edge(p, a, b), _edge(p, b, c), _edge(p, c, a)
         inside = ((e0 >= 0) & (e1 >= 0) & (e2 >= 0)) | ((e0 <= 0) & (e1 <= 0) & (e2 <= 0))
         out[y0 : y1 + 1, x0 : x1 + 1] |= inside
     return out

@@ -129,7 +129,8 @@ def test_import_obj_with_texture_in_mm_keeps_the_mesh_frame(tmp_path, renderer):
 
 def test_import_ply_vertex_colours_and_glb(tmp_path, renderer):
     sphere = trimesh.creation.icosphere(subdivisions=2, radius=0.05)
-    sphere.visual = trimesh.visual.ColorVisuals(sphere, vertex_colors=np.tile([200, 30, 30, 255], (len(sphere.vertices), 1)))
+    red = np.tile([200, 30, 30, 255], (len(sphere.vertices), 1))
+    sphere.visual = trimesh.visual.ColorVisuals(sphere, vertex_colors=red)
     sphere.export(tmp_path / "ball.ply")
     box = make_textured_box()
     box.export(tmp_path / "box.glb")

@@ -1,0 +1,218 @@
+"""Quality report of a model folder (``rbpose model report DIR``): retrieval, depth cue, throughput.
+
+- **Retrieval**: held-out renders at uniformly random rotations (rendered directly, not warped), clean and
+  augmented (random real background, occluders covering up to 30 % of the object, lighting / colour
+  jitter). Error = geodesic angle between the query rotation and the best codebook entry (for continuous
+  symmetric objects the angle between the symmetry axes, i.e. the rotation about the axis is ignored).
+  The grid floor (error of the nearest codebook rotation, a perfect encoder) is reported beside it.
+- **Depth cue**: mean best similarity against crop-scale error 0.70 … 1.40 (the crop side scaled, the
+  object rendered exactly): must peak at 1.0 for depth to be observable through crop scale.
+- **Throughput**: RoIs/s of ``Encoder.encode`` at batch 1 and 100 on the selected device.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from rbpose.aae.augment import AugmentConfig, augment_batch
+from rbpose.aae.model_folder import geometry_from_meta, load_model
+from rbpose.aae.target_object import object_from_meta
+from rbpose.aae.views import ViewRenderer
+from rbpose.common.geometry import quaternion_to_matrix, random_rotations, rotation_angle_deg
+
+__all__ = ["rotation_errors_deg", "model_report", "encoder_throughput", "BOX_AND_DRILL"]
+
+# Objects for which the augmented-retrieval bar (< 20°) applies.
+BOX_AND_DRILL = ("003_cracker_box", "004_sugar_box", "008_pudding_box", "009_gelatin_box", "010_potted_meat_can",
+                 "035_power_drill")
+DEPTH_SCALES = tuple(float(x) for x in np.round(np.arange(0.70, 1.4001, 0.05), 2))
+
+
+def rotation_errors_deg(R_est: np.ndarray, R_gt: np.ndarray, symmetry: dict | None = None) -> np.ndarray:
+    """Rotation errors (N,) degrees between (N, 3, 3) estimates and truths.
+
+    ``symmetry`` {"type": "continuous", "axis": a}: the angle between ``R_est a`` and ``R_gt a`` (the
+    smallest error over all rotations about the axis); otherwise the geodesic angle.
+    """
+    R_est, R_gt = np.asarray(R_est, np.float64), np.asarray(R_gt, np.float64)
+    if symmetry and symmetry.get("type") == "continuous":
+        a = np.asarray(symmetry["axis"], np.float64)
+        a = a / np.linalg.norm(a)
+        cos = np.einsum("ni,ni->n", R_est @ a, R_gt @ a)
+        return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+    return rotation_angle_deg(R_est, R_gt)
+
+
+def _nearest_grid_error(R_q: np.ndarray, R_cb: np.ndarray, symmetry: dict) -> np.ndarray:
+    """Error (N,) of the nearest codebook rotation to each query (the floor set by the grid)."""
+    if symmetry.get("type") == "continuous":
+        a = np.asarray(symmetry["axis"], np.float64)
+        a = a / np.linalg.norm(a)
+        cos = (R_q @ a) @ (R_cb @ a).T  # (N, M)
+        return np.degrees(np.arccos(np.clip(cos.max(1), -1.0, 1.0)))
+    tr = np.einsum("nij,mij->nm", R_q, R_cb)  # trace(R_q^T R_cb)
+    return np.degrees(np.arccos(np.clip((tr.max(1) - 1.0) / 2.0, -1.0, 1.0)))
+
+
+def encoder_throughput(encoder, batch_sizes: tuple[int, ...] = (1, 100), seconds: float = 1.0) -> dict:
+    """RoIs/s of ``encoder.encode`` on random uint8 crops for each batch size (median of repeated calls)."""
+    out = {}
+    s = encoder.input_size
+    rng = np.random.default_rng(0)
+    for b in batch_sizes:
+        crops = torch.from_numpy(rng.integers(0, 256, (b, s, s, 3), dtype=np.uint8))
+        for _ in range(3):
+            encoder.encode(crops)
+        times = []
+        t_end = time.perf_counter() + seconds
+        while time.perf_counter() < t_end or len(times) < 5:
+            t0 = time.perf_counter()
+            z = encoder.encode(crops)
+            if z.is_cuda:
+                torch.cuda.synchronize()
+            times.append(time.perf_counter() - t0)
+        med = float(np.median(times))
+        out[f"batch{b}_ms"] = round(med * 1000, 3)
+        out[f"batch{b}_rois_per_s"] = round(b / med, 1)
+    return out
+
+
+def _encode_views(encoder, views_rgba: np.ndarray) -> torch.Tensor:
+    return encoder.encode(np.ascontiguousarray(views_rgba[..., :3]))
+
+
+def model_report(folder: str | os.PathLike, n_queries: int = 300, n_depth: int = 40, seed: int = 1234,
+                 png_path: str | os.PathLike | None = None, device: str | None = None,
+                 progress: bool = True) -> dict:
+    """Measure a model folder; return the figures (JSON-able) and write a PNG (default ``<folder>/report.png``)."""
+    folder = Path(folder)
+    lm = load_model(folder, device=device)
+    enc, cb, meta = lm.encoder, lm.codebook, lm.meta
+    geometry = geometry_from_meta(meta)
+    target = object_from_meta(meta["object"])
+    sym = cb.symmetry
+    rng = np.random.default_rng(seed)
+    R_q = random_rotations(n_queries, rng)
+    R_cb = quaternion_to_matrix(cb.quaternions.astype(np.float64))
+    codes = torch.from_numpy(cb.codes.astype(np.float32)).to(enc.device)
+
+    vr = ViewRenderer(target.render_mesh, geometry)
+    try:
+        clean = vr.render_many(R_q, progress=progress, desc="report: queries")
+        depth_R = R_q[:n_depth]
+        depth_views = {k: vr.render_many(depth_R, crop_scale=k) for k in DEPTH_SCALES}
+    finally:
+        vr.close()
+
+    def retrieve(rgb_u8: np.ndarray | torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+        z = enc.encode(rgb_u8)
+        sims = z @ codes.T
+        best, idx = sims.max(1)
+        return idx.cpu().numpy(), best.float().cpu().numpy()
+
+    idx_c, sim_c = retrieve(np.ascontiguousarray(clean[..., :3]))
+    err_c = rotation_errors_deg(R_cb[idx_c], R_q, sym)
+
+    # Augmented queries: background, occluders (budget 30 % of the object), lighting / colour / blur / noise.
+    from rbpose.aae.train import _background_pool
+
+    pool = _background_pool(geometry.input_size, seed + 1)
+    acfg = AugmentConfig(scale_min=1.0, scale_max=1.0, shift_frac=0.0, p_occlusion=1.0, min_occlusion=0.3,
+                         max_occlusion=0.3, n_occluders=6, p_dropout=0.0)
+    g = torch.Generator().manual_seed(seed + 2)
+    v = torch.from_numpy(clean).permute(0, 3, 1, 2).contiguous()
+    x, _ = augment_batch(v, pool, acfg, g, random_inplane=False)
+    aug_u8 = (x.clamp(0, 1) * 255).round().to(torch.uint8).permute(0, 2, 3, 1).contiguous()
+    idx_a, sim_a = retrieve(aug_u8)
+    err_a = rotation_errors_deg(R_cb[idx_a], R_q, sym)
+    # Measured occlusion: the fraction of object pixels whose input differs from the clean composite strongly.
+    floor = _nearest_grid_error(R_q, R_cb, sym)
+
+    depth_curve = []
+    for k in DEPTH_SCALES:
+        _, best = retrieve(np.ascontiguousarray(depth_views[k][..., :3]))
+        depth_curve.append(float(best.mean()))
+    i_pk = int(np.argmax(depth_curve))
+    peak = DEPTH_SCALES[i_pk]
+    if 0 < i_pk < len(DEPTH_SCALES) - 1:  # parabola through the peak and its neighbours
+        y0, y1, y2 = depth_curve[i_pk - 1:i_pk + 2]
+        den = y0 - 2 * y1 + y2
+        if den < 0:
+            peak = float(peak + 0.05 * 0.5 * (y0 - y2) / den)
+
+    thr = encoder_throughput(enc)
+    spacing = cb.spacing_deg
+    res = {
+        "model": str(folder),
+        "object": cb.object_name,
+        "profile": meta.get("profile"),
+        "codebook_size": cb.size,
+        "spacing_deg": spacing,
+        "symmetry": sym,
+        "geometry": geometry.to_json(),
+        "n_queries": n_queries,
+        "retrieval": {
+            "clean": {"median_deg": float(np.median(err_c)), "p90_deg": float(np.percentile(err_c, 90)),
+                      "mean_best_similarity": float(sim_c.mean())},
+            "augmented": {"median_deg": float(np.median(err_a)), "p90_deg": float(np.percentile(err_a, 90)),
+                          "mean_best_similarity": float(sim_a.mean()), "occlusion_budget": 0.3},
+            "grid_floor": {"median_deg": float(np.median(floor)), "p90_deg": float(np.percentile(floor, 90))},
+        },
+        "depth_cue": {"crop_scales": list(DEPTH_SCALES), "mean_best_similarity": [round(s, 5) for s in depth_curve],
+                      "peak_scale": round(float(peak), 4), "n_rotations": n_depth},
+        "throughput": {"device": str(enc.device), "dtype": str(enc.dtype).replace("torch.", ""),
+                       "reason": enc.reason, "threads": torch.get_num_threads(), **thr},
+        "training": meta.get("train_stats", {}),
+    }
+    res["bars"] = {
+        "clean_median_below_1.5x_spacing": bool(res["retrieval"]["clean"]["median_deg"] < 1.5 * spacing),
+        "augmented_median_below_20deg": bool(res["retrieval"]["augmented"]["median_deg"] < 20.0),
+        "augmented_bar_applies": cb.object_name in BOX_AND_DRILL,
+        "depth_peak_within_5pct": bool(abs(peak - 1.0) <= 0.05),
+    }
+    png = folder / "report.png" if png_path is None else Path(png_path)
+    _plot(png, res, err_c, err_a, floor, clean, aug_u8.numpy(), R_cb, idx_a)
+    res["png"] = str(png)
+    return res
+
+
+def _plot(path: Path, res: dict, err_c, err_a, floor, clean, aug, R_cb, idx_a) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig = plt.figure(figsize=(12, 7.5))
+    ax = fig.add_subplot(2, 2, 1)
+    bins = np.linspace(0, 180, 61)
+    ax.hist(floor, bins=bins, alpha=0.5, label=f"grid floor (median {np.median(floor):.1f}°)")
+    ax.hist(err_c, bins=bins, alpha=0.6, label=f"clean (median {np.median(err_c):.1f}°)")
+    ax.hist(err_a, bins=bins, alpha=0.6, label=f"augmented (median {np.median(err_a):.1f}°)")
+    ax.set_xlabel("rotation error of best codebook entry (deg)")
+    ax.set_ylabel("queries")
+    ax.set_yscale("log")
+    ax.legend(fontsize=8)
+    ax.set_title(f"{res['object']}: retrieval, {res['codebook_size']} rotations @ {res['spacing_deg']}°")
+    ax = fig.add_subplot(2, 2, 2)
+    d = res["depth_cue"]
+    ax.plot(d["crop_scales"], d["mean_best_similarity"], "o-")
+    ax.axvline(1.0, color="k", lw=0.8, ls="--")
+    ax.set_xlabel("crop scale (1 = correct depth)")
+    ax.set_ylabel("mean best cosine similarity")
+    ax.set_title(f"depth cue: peak at {d['peak_scale']:.3f}")
+    ax = fig.add_subplot(2, 1, 2)
+    n = min(10, len(clean))
+    strip = np.concatenate([np.concatenate(list(clean[:n, ..., :3]), 1), np.concatenate(list(aug[:n]), 1)], 0)
+    ax.imshow(strip)
+    ax.set_axis_off()
+    ax.set_title("held-out queries: clean (top), augmented (bottom); errors " +
+                 " ".join(f"{e:.0f}/{a:.0f}" for e, a in zip(err_c[:n], err_a[:n], strict=True)), fontsize=9)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=80)
+    plt.close(fig)

@@ -1,0 +1,249 @@
+"""Training an Augmented Auto-Encoder for one object, then building its codebook (``rbpose train``).
+
+Steps (ALGORITHM.md §8):
+
+1. Pick the view geometry from the mesh (:func:`rbpose.aae.views.choose_geometry`) and render (or reuse) the
+   cache of clean views at uniformly random viewing directions, ``<out>/cache/views.npz``.
+2. Each iteration draws a batch of cached views, gives each a uniformly random in-plane rotation and a RoI
+   scale / shift jitter (input and target alike), and augments the input only (backgrounds, occluders,
+   dropout, lighting, colour, blur, noise): :func:`rbpose.aae.augment.augment_batch`.
+3. Bootstrapped L2 loss (worst 1/4 of the pixels), Adam (lr 2e-4), batch 64; bf16 autocast on AMX CPUs and
+   on CUDA.
+4. Checkpoints (``<out>/checkpoint.pt``: model, optimiser, iteration, RNG states, loss history) every
+   ``checkpoint_every`` iterations, on Ctrl-C and at a time limit; ``resume=True`` continues from one. A
+   preview (``<out>/preview.png``: input / target / output rows) is written with each checkpoint.
+5. At the end: ``encoder.pt`` / ``decoder.pt`` (fp16) + ``model.json``, then the codebook.
+
+The same seed, thread count and machine give the same weights.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from rbpose.aae.augment import AugmentConfig, BackgroundPool, augment_batch
+from rbpose.aae.loss import bootstrapped_l2
+from rbpose.aae.model import AutoEncoder, get_profile, select_device
+from rbpose.aae.model_folder import git_revision, save_model_folder
+from rbpose.aae.target_object import TargetObject, resolve_object
+from rbpose.aae.views import ViewRenderer, choose_geometry, load_or_render_training_views
+
+__all__ = ["TrainConfig", "TrainResult", "train", "CHECKPOINT_FILE", "PREVIEW_FILE"]
+
+CHECKPOINT_FILE = "checkpoint.pt"
+PREVIEW_FILE = "preview.png"
+
+
+@dataclass
+class TrainConfig:
+    """What to train. ``iters`` total iterations (a resumed run continues up to it)."""
+
+    object_name: str | None = None
+    mesh_path: str | None = None
+    units: str = "m"
+    profile: str = "fast"
+    iters: int = 3000
+    batch_size: int = 64
+    lr: float = 2e-4
+    seed: int = 0
+    n_views: int = 4000
+    bootstrap_fraction: float = 0.25
+    f_ref_px: float = 500.0
+    checkpoint_every: int = 250
+    spacing_deg: float = 10.0
+    threads: int = 2
+    save_decoder: bool = True
+    build_codebook: bool = True
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+
+    def to_json(self) -> dict:
+        d = asdict(self)
+        d["augment"] = self.augment.to_json()
+        return d
+
+
+@dataclass
+class TrainResult:
+    """Outcome: ``status`` "done" | "interrupted" | "time_limit"; ``iteration`` reached; ``losses``."""
+
+    status: str
+    iteration: int
+    out_dir: Path
+    losses: list[float]
+    train_seconds: float
+
+
+def _preview_png(path: Path, x: torch.Tensor, y: torch.Tensor, out: torch.Tensor, n: int = 8) -> None:
+    """Rows input / target / output of the first ``n`` samples, as a PNG."""
+    import cv2
+
+    rows = []
+    for t in (x, y, out):
+        imgs = (t[:n].float().clamp(0, 1) * 255).round().to(torch.uint8).permute(0, 2, 3, 1).cpu().numpy()
+        rows.append(np.concatenate(list(imgs), axis=1))
+    grid = np.concatenate(rows, axis=0)
+    tmp = path.with_name(path.stem + ".part.png")
+    cv2.imwrite(str(tmp), cv2.cvtColor(grid, cv2.COLOR_RGB2BGR))
+    os.replace(tmp, path)
+
+
+def _background_pool(size: int, seed: int) -> BackgroundPool:
+    from rbpose.scene.assets import background_images
+
+    paths = background_images()
+    return BackgroundPool.from_images(paths, size, seed=seed) if paths else BackgroundPool.noise(size, seed=seed)
+
+
+def _checkpoint_compatible(ck: dict, cfg: TrainConfig) -> None:
+    old = ck.get("config", {})
+    for key in ("object_name", "mesh_path", "profile", "seed", "n_views", "batch_size"):
+        if old.get(key) != getattr(cfg, key):
+            raise ValueError(f"checkpoint was trained with {key}={old.get(key)!r}, this run asks for "
+                             f"{getattr(cfg, key)!r}; use another --out or the same settings")
+
+
+def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = False, progress: bool = True,
+          time_limit_s: float | None = None, target: TargetObject | None = None) -> TrainResult:
+    """Train (or resume) and, when the last iteration is reached, write the model folder and its codebook.
+
+    ``time_limit_s``: stop cleanly (checkpoint saved, status "time_limit") after that many seconds.
+    Ctrl-C saves a checkpoint and returns status "interrupted".
+    """
+    from tqdm import tqdm
+
+    t_start = time.monotonic()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    ck_path = out / CHECKPOINT_FILE
+    if ck_path.exists() and not resume:
+        raise FileExistsError(f"{ck_path} exists: pass --resume to continue it, or choose another --out")
+    torch.set_num_threads(max(1, cfg.threads))
+    profile = get_profile(cfg.profile)
+    choice = select_device()
+    device = choice.device
+    use_bf16 = choice.dtype == torch.bfloat16
+    amp_dtype = choice.dtype if choice.dtype != torch.float32 else torch.bfloat16
+
+    target = resolve_object(cfg.object_name, cfg.mesh_path, cfg.units) if target is None else target
+    geometry = choose_geometry(target.vertices, target.diameter_m, profile.input_size, cfg.f_ref_px)
+    view_renderer = ViewRenderer(target.render_mesh, geometry)
+    try:
+        cache = load_or_render_training_views(out, view_renderer, cfg.n_views, cfg.seed, progress=progress)
+        views = torch.from_numpy(cache.views).permute(0, 3, 1, 2).contiguous()  # (N, 4, S, S) uint8
+        pool = _background_pool(profile.input_size, cfg.seed)
+
+        torch.manual_seed(cfg.seed)
+        model = AutoEncoder(profile).to(device).to(memory_format=torch.channels_last)
+        opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+        gen = torch.Generator().manual_seed(cfg.seed + 1)
+        losses: list[float] = []
+        start_it, train_seconds = 0, 0.0
+        if ck_path.exists():
+            ck = torch.load(ck_path, map_location="cpu", weights_only=False)
+            _checkpoint_compatible(ck, cfg)
+            model.load_state_dict(ck["model"])
+            opt.load_state_dict(ck["optimizer"])
+            gen.set_state(ck["generator"])
+            torch.set_rng_state(ck["torch_rng"])
+            start_it, losses, train_seconds = int(ck["iteration"]), list(ck["losses"]), float(ck["train_seconds"])
+        # A fixed preview batch (own generator) so that previews of successive checkpoints are comparable.
+        pg = torch.Generator().manual_seed(cfg.seed + 7)
+        pidx = torch.randint(0, views.shape[0], (8,), generator=pg)
+        px, py = augment_batch(views[pidx], pool, cfg.augment, pg)
+
+        def save_checkpoint(it: int) -> None:
+            nonlocal train_seconds
+            state = {
+                "model": model.state_dict(), "optimizer": opt.state_dict(), "generator": gen.get_state(),
+                "torch_rng": torch.get_rng_state(), "iteration": it, "losses": losses,
+                "train_seconds": train_seconds + (time.monotonic() - t_loop), "config": cfg.to_json(),
+            }
+            tmp = ck_path.with_name(ck_path.name + ".part")
+            torch.save(state, tmp)
+            os.replace(tmp, ck_path)
+            model.eval()
+            with torch.no_grad(), torch.autocast(device.type, dtype=amp_dtype, enabled=use_bf16):
+                pout, _ = model(px.to(device).contiguous(memory_format=torch.channels_last))
+            model.train()
+            _preview_png(out / PREVIEW_FILE, px, py, pout.float().cpu())
+
+        t_loop = time.monotonic()
+        status = "done"
+        it = start_it
+        bar = tqdm(total=cfg.iters, initial=start_it, desc=f"train {target.name}", unit="it", disable=not progress)
+        model.train()
+        try:
+            while it < cfg.iters:
+                idx = torch.randint(0, views.shape[0], (cfg.batch_size,), generator=gen)
+                x, y = augment_batch(views[idx], pool, cfg.augment, gen)
+                x = x.to(device).contiguous(memory_format=torch.channels_last)
+                y = y.to(device)
+                with torch.autocast(device.type, dtype=amp_dtype, enabled=use_bf16):
+                    recon, _ = model(x)
+                loss = bootstrapped_l2(recon, y, cfg.bootstrap_fraction)
+                if not torch.isfinite(loss):
+                    raise FloatingPointError(f"loss became {loss.item()} at iteration {it}")
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                it += 1
+                losses.append(float(loss.item()))
+                bar.update(1)
+                if it % 10 == 0:
+                    bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}")
+                if it % cfg.checkpoint_every == 0 and it < cfg.iters:
+                    save_checkpoint(it)
+                if time_limit_s is not None and time.monotonic() - t_start > time_limit_s and it < cfg.iters:
+                    status = "time_limit"
+                    break
+        except KeyboardInterrupt:
+            status = "interrupted"
+        finally:
+            bar.close()
+        save_checkpoint(it)
+        train_seconds += time.monotonic() - t_loop
+        if status != "done":
+            return TrainResult(status, it, out, losses, train_seconds)
+
+        meta = {
+            "object": target.to_json(),
+            "geometry": geometry.to_json(),
+            "training": cfg.to_json(),
+            "train_stats": {
+                "iterations": it,
+                "train_seconds": round(train_seconds, 1),
+                "final_loss_mean50": float(np.mean(losses[-50:])) if losses else None,
+                "first_loss_mean50": float(np.mean(losses[:50])) if losses else None,
+                "device": choice.reason,
+                "threads": cfg.threads,
+                "background_pool": pool.source,
+            },
+            "git_revision": git_revision(),
+        }
+        model_cpu = AutoEncoder(profile)
+        model_cpu.load_state_dict({k: v.cpu() for k, v in model.state_dict().items()})
+        save_model_folder(out, model_cpu, meta, save_decoder=cfg.save_decoder)
+        (out / "train_log.json").write_text(json.dumps(
+            {"losses_every_10": [round(float(np.mean(losses[i:i + 10])), 5) for i in range(0, len(losses), 10)],
+             "train_seconds": round(train_seconds, 1)}))
+        if cfg.build_codebook:
+            from rbpose.aae.codebook_build import build_codebook
+
+            build_codebook(out, spacing_deg=cfg.spacing_deg, progress=progress, target=target,
+                           renderer=view_renderer.renderer)
+        return TrainResult(status, it, out, losses, train_seconds)
+    finally:
+        view_renderer.close()
+
+
+def iterations_for_minutes(minutes: float, seconds_per_iter: float) -> int:
+    """Iterations fitting in ``minutes`` at ``seconds_per_iter`` (rounded down to a multiple of 50)."""
+    return max(50, int(math.floor(minutes * 60.0 / seconds_per_iter / 50.0)) * 50)

@@ -1,0 +1,642 @@
+"""The Rao-Blackwellised particle filter of one tracked object (PoseRBPF, ALGORITHM.md §1–7).
+
+One :class:`RBPFTracker` is one track: N translation particles (:mod:`.particles`), each with a rotation
+distribution over the codebook on a shared sparse support (:mod:`.rotation`). The scorer (GPU worker) is
+outside: the tracker says what to score and consumes the similarities. A frame is
+
+    plan = tracker.plan(dt, frame_id)          # resample if ESS is low, predict (motion + diffusion)
+    result = <score plan.translations on plan.support, with plan.top_k global top-k>
+    tracker.update(result, frame_id)           # likelihood, marginal weights, rotation posterior
+    estimate = tracker.estimate()              # pose, 6×6 covariance, confidence, status, modes
+
+``plan.support`` None means "score every codebook rotation" (initialisation from a box or a global search).
+Without a reply for a frame, the predicted state stands (status "stale"); ``predict_only(dt)`` advances a
+frame that is not scored at all. Start a track with :meth:`RBPFTracker.init_from_pose`,
+:meth:`~RBPFTracker.init_from_box` (the next plan scores ``n_init`` candidates against the full codebook) or
+a detector-free :meth:`~RBPFTracker.global_search_plan` + :meth:`~RBPFTracker.accept_global_search`.
+
+Loss: a frame whose best similarity is below ``confidence_threshold`` is bad; after ``lost_after_frames``
+bad frames in a row the track is "lost": prediction continues with inflated translation noise and
+:attr:`~RBPFTracker.global_search_due` asks for a global search every ``search_interval_frames`` frames
+until one finds the object again. No ground truth is used anywhere.
+
+Replies are checked before anything changes: NaN/inf, wrong shapes, empty or out-of-range scores raise
+:class:`ScoreError` and leave the track as it was. Frames whose id is not newer than the last one, replies
+for a frame other than the pending one, and replies with nothing pending are ignored and counted in
+:attr:`~RBPFTracker.counters`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from rbpose.common.geometry import (
+    allocentric_to_egocentric,
+    egocentric_to_allocentric,
+    matrix_to_quaternion,
+    pose_matrix,
+    quaternion_to_matrix,
+    ray_rotation,
+    translation_to_uvz,
+)
+from rbpose.filter_worker.likelihood import SIMILARITY_LIMIT, log_similarity_likelihood, similarity_likelihood
+from rbpose.filter_worker.motion import interval_ratio, motion_noise_std, predict_uvz, velocity_from_means
+from rbpose.filter_worker.params import FilterParams
+from rbpose.filter_worker.particles import TranslationParticles
+from rbpose.filter_worker.resampling import normalise_log_weights, systematic_resample
+from rbpose.filter_worker.rotation import (
+    CodebookView,
+    RotationGraph,
+    RotationPosterior,
+    rotation_statistics,
+)
+
+__all__ = ["RBPFTracker", "ScoringPlan", "TrackEstimate", "ScoreError", "TrackStateError", "COUNTERS"]
+
+# Per-axis variance (rad²) of the rotation vector of a uniformly random rotation: E[θ²] / 3 = (π²/3 + 2) / 3.
+_UNIFORM_ROTATION_VAR = (math.pi**2 / 3.0 + 2.0) / 3.0
+_INIT_CHUNK_ROWS = 128  # rows of a full-codebook reply turned into likelihoods at a time (memory bound)
+
+COUNTERS = (
+    "updates", "predictions", "resamples", "duplicate_frames", "older_frames", "late_replies",
+    "unexpected_replies", "missed_replies", "rejected_replies", "degenerate_updates", "losses", "recoveries",
+    "global_searches", "search_misses",
+)
+
+
+class ScoreError(ValueError):
+    """A scoring result that cannot be used (NaN/inf, wrong shape, empty, out of range)."""
+
+
+class TrackStateError(RuntimeError):
+    """A tracker method called in a state where it makes no sense (e.g. plan before initialisation)."""
+
+
+@dataclass(frozen=True)
+class ScoringPlan:
+    """What to score for one frame.
+
+    ``translations`` (N, 3) float32 metres (camera frame, z > 0), ``support`` (S,) int32 codebook indices or
+    None for all M rotations, ``top_k`` global top-k entries wanted per particle, ``kind`` "track" | "init" |
+    "search", ``frame_id`` the frame it belongs to (None if the caller gave none).
+    """
+
+    translations: np.ndarray
+    support: np.ndarray | None
+    top_k: int
+    kind: str
+    frame_id: int | None = None
+
+
+@dataclass
+class TrackEstimate:
+    """The filter's estimate of one frame.
+
+    ``T_cam_obj`` (4, 4), ``quaternion`` (4,) wxyz egocentric (camera frame), ``translation`` (3,) m,
+    ``covariance`` (6, 6) over (x, y, z, rx, ry, rz) (m², rad²; rotation as a left perturbation about the
+    camera axes, ROS PoseWithCovariance order), ``confidence`` the frame's best similarity, ``status``
+    "initialising" | "ok" | "stale" | "lost", ``modes`` (K, 4) wxyz egocentric rotation modes (dominant
+    first; several for symmetric objects), ``mode_masses`` (K,), ``ess`` effective sample size,
+    ``support_size`` rotations in the track's support.
+    """
+
+    T_cam_obj: np.ndarray
+    quaternion: np.ndarray
+    translation: np.ndarray
+    covariance: np.ndarray
+    confidence: float
+    status: str
+    modes: np.ndarray
+    mode_masses: np.ndarray
+    frame_id: int | None = None
+    ess: float = 0.0
+    support_size: int = 0
+
+
+@dataclass
+class _Pending:
+    plan: ScoringPlan
+    uvz: np.ndarray | None = None  # candidates of an init / search plan
+    jitter: np.ndarray | None = None  # (C, 3) half-widths to spread particles drawn from the candidates
+
+
+@dataclass
+class _Scores:
+    support_sims: np.ndarray
+    top_idx: np.ndarray
+    top_sims: np.ndarray
+    best: np.ndarray
+    s_max: float = field(default=0.0)
+
+
+class RBPFTracker:
+    """PoseRBPF track of one object in one camera.
+
+    ``codebook``: the object's rotation codebook (:class:`~rbpose.filter_worker.rotation.CodebookView`);
+    ``K`` (3, 3) camera intrinsics; ``params`` (defaults if None); ``rng`` (a fresh generator if None);
+    ``graph``: a prebuilt :class:`RotationGraph` of the codebook to share between tracks (built if None).
+    """
+
+    def __init__(
+        self,
+        codebook: CodebookView,
+        K: np.ndarray,
+        params: FilterParams | None = None,
+        rng: np.random.Generator | None = None,
+        graph: RotationGraph | None = None,
+    ):
+        K = np.asarray(K, dtype=np.float64)
+        if K.shape != (3, 3) or not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
+            raise ValueError(f"K must be a finite (3, 3) intrinsics matrix with fx, fy > 0, got {K.tolist()}")
+        for name in ("d_render_m", "f_ref_px", "crop_side_px"):
+            v = getattr(codebook, name, None)
+            if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+                raise ValueError(f"codebook.{name} must be a positive number, got {v!r}")
+        self.codebook = codebook
+        self.K = K
+        self.params = FilterParams() if params is None else params
+        self.rng = np.random.default_rng() if rng is None else rng
+        self.graph = RotationGraph.from_codebook(codebook, self.params.rotation_diffusion_deg) if graph is None else graph
+        if self.graph.size != np.asarray(codebook.quaternions).shape[0]:
+            raise ValueError(f"graph has {self.graph.size} rotations, codebook {np.asarray(codebook.quaternions).shape[0]}")
+        spacing = getattr(codebook, "spacing_deg", None)
+        self._spacing_rad = math.radians(spacing) if isinstance(spacing, (int, float)) and spacing > 0 else (
+            self.graph.spacing_rad
+        )
+        self.particles: TranslationParticles | None = None
+        self.rotations: RotationPosterior | None = None
+        self.counters: dict[str, int] = dict.fromkeys(COUNTERS, 0)
+        self._state = "empty"  # empty | initialising | tracking | lost
+        self._pending: _Pending | None = None
+        self._pending_search: _Pending | None = None
+        self._box_candidates: np.ndarray | None = None
+        self._measured_last = False
+        self._confidence = 0.0
+        self._bad_frames = 0
+        self._frames_since_search = 0
+        self._velocity = np.zeros(3)
+        self._last_mean_uvz: np.ndarray | None = None
+        self._elapsed_s = 0.0
+        self._last_ids: dict[str, int] = {}
+        self._frame_id: int | None = None
+
+    # ------------------------------------------------------------------------------------------------ state
+    @property
+    def n_rotations(self) -> int:
+        return self.graph.size
+
+    @property
+    def status(self) -> str:
+        """"initialising" | "ok" | "stale" | "lost" (see module docstring)."""
+        if self._state in ("empty", "initialising"):
+            return "initialising"
+        if self._state == "lost":
+            return "lost"
+        return "ok" if self._measured_last else "stale"
+
+    @property
+    def confidence(self) -> float:
+        """The last scored frame's best similarity."""
+        return self._confidence
+
+    @property
+    def global_search_due(self) -> bool:
+        """True when the caller should run :meth:`global_search_plan`: no track yet (and no box or pose), or
+        lost for ``search_interval_frames`` frames since the last search, and no search pending."""
+        if self._pending_search is not None:
+            return False
+        if self._state == "empty":
+            return True
+        return self._state == "lost" and self._frames_since_search >= self.params.search_interval_frames
+
+    # ------------------------------------------------------------------------------------------------ init
+    def init_from_pose(self, T_cam_obj: np.ndarray) -> None:
+        """Start from a known pose ``T_cam_obj`` (4, 4): every particle at its translation, every rotation
+        distribution on the nearest codebook rotation (the first plan spreads them)."""
+        T = np.asarray(T_cam_obj, dtype=np.float64)
+        if T.shape != (4, 4) or not np.isfinite(T).all():
+            raise ValueError(f"T_cam_obj must be a finite (4, 4) matrix, got shape {T.shape}")
+        R, t = T[:3, :3], T[:3, 3]
+        if np.abs(R @ R.T - np.eye(3)).max() > 1e-3 or np.linalg.det(R) < 0:
+            raise ValueError("T_cam_obj rotation block is not a rotation matrix")
+        if t[2] <= 0:
+            raise ValueError(f"T_cam_obj translation must be in front of the camera (z > 0), got z={t[2]}")
+        q_allo = matrix_to_quaternion(egocentric_to_allocentric(R, t))
+        n = self.params.n_particles
+        uvz = np.repeat(translation_to_uvz(t, self.K)[None, :], n, axis=0)
+        self._reset(TranslationParticles.uniform(uvz), RotationPosterior.concentrated(n, int(self.graph.nearest(q_allo))))
+        self._state = "initialising"
+
+    def init_from_box(self, x: float, y: float, w: float, h: float) -> None:
+        """Start from a 2D box (pixels, top-left x, y, size w × h) (ALGORITHM §7).
+
+        ``n_init`` candidates: centre ± U(box_uv_spread_px), depth from the box size
+        ``z0 = d_render · crop_side · f / (f_ref · ratio · max(w, h))`` times U(1 ± box_depth_spread). The
+        next :meth:`plan` scores them against the full codebook; its update keeps the best and spreads the
+        N particles around them.
+        """
+        vals = (x, y, w, h)
+        if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in vals) or w <= 0 or h <= 0:
+            raise ValueError(f"box must be finite (x, y, w, h) pixels with w, h > 0, got {vals}")
+        p = self.params
+        cb = self.codebook
+        side = max(w, h) * p.box_to_crop_ratio
+        z0 = cb.d_render_m * cb.crop_side_px * self.K[0, 0] / (cb.f_ref_px * side)
+        n = p.n_init
+        uvz = np.empty((n, 3))
+        uvz[:, 0] = x + 0.5 * w + self.rng.uniform(-p.box_uv_spread_px, p.box_uv_spread_px, n)
+        uvz[:, 1] = y + 0.5 * h + self.rng.uniform(-p.box_uv_spread_px, p.box_uv_spread_px, n)
+        uvz[:, 2] = np.clip(z0 * self.rng.uniform(1 - p.box_depth_spread, 1 + p.box_depth_spread, n),
+                            p.min_depth_m, p.max_depth_m)
+        self._reset(TranslationParticles.uniform(uvz), None)
+        self._box_candidates = uvz
+        self._state = "initialising"
+
+    def global_search_plan(self, width: int, height: int, frame_id: int | None = None) -> ScoringPlan | None:
+        """A detector-free search: a grid of image centres × ``search_depths_m`` scored against the full
+        codebook in one request; pass the reply to :meth:`accept_global_search`.
+
+        The grid step at depth z is ``search_stride`` × the crop side there, widened until the grid has at
+        most ``search_max_rois`` RoIs. Returns None (counted) for a frame id not newer than the last search.
+        """
+        if not (isinstance(width, int) and isinstance(height, int) and width > 0 and height > 0):
+            raise ValueError(f"image size must be positive integers, got {width} × {height}")
+        if not self._newer(frame_id, "search"):
+            return None
+        p, cb = self.params, self.codebook
+        depths = np.sort(np.asarray(p.search_depths_m, dtype=np.float64))
+        sides = cb.crop_side_px * (cb.d_render_m / depths) * (self.K[0, 0] / cb.f_ref_px)
+        scale = 1.0
+        for _ in range(50):
+            steps = np.maximum(p.search_stride * sides * scale, 1.0)
+            nu = np.maximum(1, np.ceil(width / steps)).astype(int)
+            nv = np.maximum(1, np.ceil(height / steps)).astype(int)
+            if int((nu * nv).sum()) <= p.search_max_rois:
+                break
+            scale *= 1.1
+        rel = np.diff(np.log(depths))
+        half_z = np.full(depths.size, 0.1)
+        if depths.size > 1:
+            gaps = np.minimum(np.concatenate([rel, rel[-1:]]), np.concatenate([rel[:1], rel]))
+            half_z = np.expm1(0.5 * gaps)
+        uvz, jitter = [], []
+        for d, z in enumerate(depths):
+            u = (np.arange(nu[d]) + 0.5) * (width / nu[d])
+            v = (np.arange(nv[d]) + 0.5) * (height / nv[d])
+            uu, vv = np.meshgrid(u, v, indexing="xy")
+            c = uu.size
+            uvz.append(np.stack([uu.ravel(), vv.ravel(), np.full(c, z)], axis=1))
+            jitter.append(np.tile([0.5 * width / nu[d], 0.5 * height / nv[d], half_z[d] * z], (c, 1)))
+        cand, jit = np.concatenate(uvz), np.concatenate(jitter)
+        plan = ScoringPlan(self._translations(cand), None, p.global_top_k, "search", frame_id)
+        self._pending_search = _Pending(plan, cand, jit)
+        self._frames_since_search = 0
+        self.counters["global_searches"] += 1
+        return plan
+
+    def accept_global_search(self, result: object, frame_id: int | None = None) -> bool:
+        """Consume the reply to :meth:`global_search_plan`; re-initialise the track if the frame's best
+        similarity reaches ``confidence_threshold``. Returns whether the object was found."""
+        pending = self._pending_search
+        if pending is None:
+            self.counters["unexpected_replies"] += 1
+            return False
+        if frame_id is not None and pending.plan.frame_id is not None and frame_id != pending.plan.frame_id:
+            self.counters["late_replies"] += 1
+            return False
+        scores = self._validated(result, pending.plan)
+        if scores.s_max < self.params.confidence_threshold:
+            self._pending_search = None
+            self.counters["search_misses"] += 1
+            return False
+        was_lost = self._state == "lost"
+        self._initialise_from_scores(pending.uvz, pending.jitter, scores, pending.plan.frame_id)
+        self._pending_search = None
+        if was_lost and self._state == "tracking":
+            self.counters["recoveries"] += 1
+        return True
+
+    # ------------------------------------------------------------------------------------------------ frames
+    def plan(self, dt: float, frame_id: int | None = None) -> ScoringPlan | None:
+        """Predict the state by ``dt`` seconds and say what to score for frame ``frame_id``.
+
+        Resamples first when ESS < ess_threshold · N. Returns None (and counts it) for a frame id not newer
+        than the last one. A plan still pending (its reply never came) is dropped and counted.
+        """
+        self._require_started("plan")
+        interval_ratio(dt, self.params)
+        if not self._newer(frame_id, "track"):
+            return None
+        self._frame_id = frame_id
+        if self._pending is not None:
+            self.counters["missed_replies"] += 1
+            self._pending = None
+        if self._box_candidates is not None:
+            cand = self._box_candidates
+            jitter = np.tile(motion_noise_std(self.params.frame_interval_s, self.params), (cand.shape[0], 1))
+            plan = ScoringPlan(self._translations(cand), None, self.params.global_top_k, "init", frame_id)
+            self._pending = _Pending(plan, cand, jitter)
+            return plan
+        self._predict(dt)
+        plan = ScoringPlan(
+            self._translations(self.particles.uvz), self.rotations.support.copy(), self.params.global_top_k,
+            "track", frame_id,
+        )
+        self._pending = _Pending(plan)
+        return plan
+
+    def predict_only(self, dt: float, frame_id: int | None = None) -> bool:
+        """Advance a frame that will not be scored (status "stale"). Returns False for an old frame id."""
+        self._require_started("predict_only")
+        interval_ratio(dt, self.params)
+        if not self._newer(frame_id, "track"):
+            return False
+        self._frame_id = frame_id
+        if self._pending is not None:
+            self.counters["missed_replies"] += 1
+            self._pending = None
+        if self._box_candidates is None:
+            self._predict(dt)
+        return True
+
+    def update(self, result: object, frame_id: int | None = None) -> bool:
+        """Correct the predicted state with the reply ``result`` to the pending plan.
+
+        ``result`` has ``support_sims`` (N, S), ``top_idx`` (N, k), ``top_sims`` (N, k), ``best`` (N,)
+        (docs/CONTRACTS.md). Raises :class:`ScoreError` (state unchanged) for unusable scores; returns False
+        (counted) when there is no pending plan or ``frame_id`` is not the pending plan's frame.
+        """
+        pending = self._pending
+        if pending is None:
+            self.counters["unexpected_replies"] += 1
+            return False
+        if frame_id is not None and pending.plan.frame_id is not None and frame_id != pending.plan.frame_id:
+            self.counters["late_replies"] += 1
+            return False
+        scores = self._validated(result, pending.plan)
+        if pending.plan.kind == "init":
+            if scores.s_max <= 1e-6:
+                self._pending = None
+                self.counters["degenerate_updates"] += 1
+                return True  # nothing resembles the object: keep the box candidates for the next frame
+            self._initialise_from_scores(pending.uvz, pending.jitter, scores, pending.plan.frame_id)
+            self._pending = None
+            return True
+        p = self.params
+        prior = self.rotations
+        log_marginal = None
+        posterior = prior
+        if scores.s_max > 1e-6:
+            L = similarity_likelihood(scores.support_sims, scores.s_max, p.likelihood_sigma)
+            posterior, marginal = prior.updated(L)
+            if not np.isfinite(marginal).all():
+                self._reject("support_sims contain NaN/inf or similarities outside [-1, 1]")
+            with np.errstate(divide="ignore"):
+                log_marginal = np.log(marginal)
+            dead = marginal == 0
+            if dead.any():
+                log_marginal[dead], post_rows = _log_domain_rows(
+                    scores.support_sims[dead], prior.prob[dead], scores.s_max, p.likelihood_sigma
+                )
+                posterior.prob[dead] = post_rows
+            if not np.isfinite(log_marginal).any():
+                log_marginal, posterior = None, prior
+        particles = self.particles
+        if log_marginal is None:
+            self.counters["degenerate_updates"] += 1
+        else:
+            particles = particles.reweighted(log_marginal)
+        rotations = posterior.with_floor(scores.top_idx, p.topk_floor).pruned(
+            particles.weights, p.support_max_size, p.support_min_mass
+        )
+        # commit
+        self.particles, self.rotations = particles, rotations
+        self._pending = None
+        self.counters["updates"] += 1
+        self._after_measurement(scores.s_max)
+        self._update_velocity()
+        return True
+
+    def estimate(self) -> TrackEstimate:
+        """The current pose estimate (see :class:`TrackEstimate`)."""
+        self._require_started("estimate")
+        p = self.params
+        w = self.particles.weights
+        t_all = self.particles.translations(self.K)
+        t = w @ t_all
+        d = t_all - t
+        cov = np.zeros((6, 6))
+        cov[:3, :3] = (d * w[:, None]).T @ d
+        ess = float(1.0 / np.dot(w, w))
+        if self.rotations is None:  # initialising from a box: rotation unknown
+            cov[3:, 3:] = np.eye(3) * _UNIFORM_ROTATION_VAR
+            T = pose_matrix(np.eye(3), t)
+            return TrackEstimate(T, np.array([1.0, 0.0, 0.0, 0.0]), t, cov, self._confidence, self.status,
+                                 np.zeros((0, 4)), np.zeros(0), self._frame_id, ess, 0)
+        mass = self.rotations.weighted(w)
+        stats = rotation_statistics(
+            self.graph.quaternions[self.rotations.support], mass, p.estimate_top_k, p.mode_separation_deg,
+            p.mode_min_mass, p.max_modes, self._spacing_rad,
+        )
+        R_ego = allocentric_to_egocentric(quaternion_to_matrix(stats.mean), t)
+        q_ego = matrix_to_quaternion(R_ego)
+        R_ray = ray_rotation(t)
+        cov[3:, 3:] = R_ray @ stats.covariance @ R_ray.T
+        cov = 0.5 * (cov + cov.T)
+        modes = matrix_to_quaternion(allocentric_to_egocentric(quaternion_to_matrix(stats.modes), t))
+        return TrackEstimate(
+            pose_matrix(R_ego, t), q_ego, t, cov, self._confidence, self.status, modes.reshape(-1, 4),
+            stats.mode_masses, self._frame_id, ess, self.rotations.size,
+        )
+
+    # ------------------------------------------------------------------------------------------------ internals
+    def _require_started(self, what: str) -> None:
+        if self._state == "empty":
+            raise TrackStateError(
+                f"{what}: track not initialised; call init_from_pose, init_from_box or accept_global_search first"
+            )
+
+    def _newer(self, frame_id: int | None, stream: str) -> bool:
+        """Whether ``frame_id`` is newer than the last id of ``stream`` ("track" or "search"); counts and
+        rejects duplicates and older ids. Calls without ids are always accepted."""
+        if frame_id is None:
+            return True
+        last = self._last_ids.get(stream)
+        if last is not None and frame_id == last:
+            self.counters["duplicate_frames"] += 1
+            return False
+        if last is not None and frame_id < last:
+            self.counters["older_frames"] += 1
+            return False
+        self._last_ids[stream] = int(frame_id)
+        return True
+
+    def _translations(self, uvz: np.ndarray) -> np.ndarray:
+        return TranslationParticles.uniform(uvz).translations(self.K).astype(np.float32)
+
+    def _reset(self, particles: TranslationParticles, rotations: RotationPosterior | None) -> None:
+        self.particles, self.rotations = particles, rotations
+        self._pending = None
+        self._box_candidates = None
+        self._measured_last = False
+        self._bad_frames = 0
+        self._velocity = np.zeros(3)
+        self._last_mean_uvz = None
+        self._elapsed_s = 0.0
+
+    def _predict(self, dt: float) -> None:
+        p = self.params
+        ratio = interval_ratio(dt, p)
+        particles, rotations = self.particles, self.rotations
+        if particles.ess < p.ess_threshold * particles.n:
+            idx = systematic_resample(particles.weights, self.rng)
+            particles, rotations = particles.resampled(idx), rotations.resampled(idx)
+            self.counters["resamples"] += 1
+        lost = self._state == "lost"
+        uvz = predict_uvz(particles.uvz, dt, p, self.rng, None if lost else self._velocity,
+                          p.lost_noise_factor if lost else 1.0)
+        steps, sigma = self._diffusion_schedule(ratio)
+        rotations = self.graph.diffuse(rotations, sigma, steps)
+        self.particles, self.rotations = particles.moved(uvz), rotations
+        self._elapsed_s += dt
+        self._measured_last = False
+        if lost:
+            self._frames_since_search += 1
+        self.counters["predictions"] += 1
+
+    def _diffusion_schedule(self, ratio: float) -> tuple[int, float]:
+        """(steps, σ per step in rad) for an interval of ``ratio`` reference intervals: total variance
+        σ_ref² · ratio, split into ceil(ratio) steps of at most σ_ref (capped at max_diffusion_steps)."""
+        sigma_ref = math.radians(self.params.rotation_diffusion_deg)
+        if sigma_ref <= 0:
+            return 0, 0.0
+        steps = int(min(self.params.max_diffusion_steps, max(1, math.ceil(ratio - 1e-9))))
+        return steps, min(sigma_ref, sigma_ref * math.sqrt(ratio / steps))
+
+    def _after_measurement(self, confidence: float) -> None:
+        p = self.params
+        self._confidence = float(confidence)
+        self._measured_last = True
+        if confidence >= p.confidence_threshold:
+            self._bad_frames = 0
+            if self._state == "lost":
+                self.counters["recoveries"] += 1
+            self._state = "tracking"
+            return
+        self._bad_frames += 1
+        if self._state == "initialising":
+            self._state = "tracking"
+        if self._state == "tracking" and self._bad_frames >= p.lost_after_frames:
+            self._state = "lost"
+            self.counters["losses"] += 1
+            self._velocity = np.zeros(3)
+            self._frames_since_search = p.search_interval_frames  # search at once
+
+    def _update_velocity(self) -> None:
+        mean = self.particles.weights @ self.particles.uvz
+        if self._state == "lost":
+            self._last_mean_uvz = None
+        elif self._last_mean_uvz is not None and self._elapsed_s > 0:
+            self._velocity = velocity_from_means(self._last_mean_uvz, mean, self._elapsed_s, self.params)
+        if self._state != "lost":
+            self._last_mean_uvz = mean
+        self._elapsed_s = 0.0
+
+    def _reject(self, message: str) -> None:
+        self.counters["rejected_replies"] += 1
+        raise ScoreError(message)
+
+    def _validated(self, result: object, plan: ScoringPlan) -> _Scores:
+        """The reply's arrays after shape / dtype / range checks against ``plan`` (NaNs in the support
+        similarities are caught through the likelihood sums, which cost nothing extra)."""
+        arrays = {}
+        for name in ("support_sims", "top_idx", "top_sims", "best"):
+            a = getattr(result, name, None)
+            if a is None:
+                self._reject(f"score result has no {name!r}")
+            arrays[name] = np.asarray(a)
+        sims, top_idx, top_sims, best = arrays["support_sims"], arrays["top_idx"], arrays["top_sims"], arrays["best"]
+        n = plan.translations.shape[0]
+        s = self.n_rotations if plan.support is None else plan.support.shape[0]
+        if sims.size == 0 or best.size == 0:
+            self._reject(f"empty scores: support_sims {sims.shape}, best {best.shape}; expected ({n}, {s})")
+        if sims.shape != (n, s):
+            self._reject(f"support_sims has shape {sims.shape}, the {plan.kind} plan expects (N={n}, S={s})")
+        if not np.issubdtype(sims.dtype, np.floating):
+            self._reject(f"support_sims must be floating point, got {sims.dtype}")
+        if best.shape != (n,):
+            self._reject(f"best has shape {best.shape}, expected ({n},)")
+        if top_idx.ndim != 2 or top_idx.shape[0] != n or top_sims.shape != top_idx.shape:
+            self._reject(f"top_idx {top_idx.shape} / top_sims {top_sims.shape} must both be (N={n}, k)")
+        if top_idx.size and not np.issubdtype(top_idx.dtype, np.integer):
+            self._reject(f"top_idx must be integer codebook indices, got {top_idx.dtype}")
+        if top_idx.size and (top_idx.min() < 0 or top_idx.max() >= self.n_rotations):
+            self._reject(f"top_idx outside the codebook [0, {self.n_rotations})")
+        for name, a in (("best", best), ("top_sims", top_sims)):
+            a64 = a.astype(np.float64)
+            if not np.isfinite(a64).all():
+                self._reject(f"{name} contains NaN/inf")
+            if (np.abs(a64) > SIMILARITY_LIMIT).any():
+                self._reject(f"{name} has similarities outside [-1, 1]")
+        s_max = float(best.max())
+        if top_sims.size:
+            s_max = max(s_max, float(top_sims.max()))
+        return _Scores(sims, top_idx.astype(np.int64, copy=False), top_sims, best, s_max)
+
+    def _initialise_from_scores(self, uvz: np.ndarray, jitter: np.ndarray, scores: _Scores,
+                                frame_id: int | None) -> None:
+        """Initialise from candidates ``uvz`` (C, 3) scored against the full codebook: marginal weights under
+        a uniform rotation prior, N particles drawn systematically, spread by U(±jitter), rotation rows the
+        drawn candidates' posteriors on the support that holds their mass."""
+        p = self.params
+        sims, s_max = scores.support_sims, scores.s_max
+        c, m = sims.shape
+        log_marg = np.empty(c)
+        for lo in range(0, c, _INIT_CHUNK_ROWS):
+            rows = slice(lo, min(c, lo + _INIT_CHUNK_ROWS))
+            r = similarity_likelihood(sims[rows], s_max, p.likelihood_sigma).sum(axis=1)
+            if not np.isfinite(r).all():
+                self._reject("support_sims contain NaN/inf or similarities outside [-1, 1]")
+            with np.errstate(divide="ignore"):
+                log_marg[rows] = np.log(r) - math.log(m)
+            dead = np.flatnonzero(r == 0)
+            if dead.size:
+                log_marg[lo + dead] = _log_domain_rows(sims[lo + dead], None, s_max, p.likelihood_sigma)[0]
+        idx = systematic_resample(normalise_log_weights(log_marg), self.rng, p.n_particles)
+        drawn, inverse = np.unique(idx, return_inverse=True)
+        _, post = _log_domain_rows(sims[drawn], None, s_max, p.likelihood_sigma)
+        counts = np.bincount(inverse, minlength=drawn.size) / idx.size
+        full = RotationPosterior(np.arange(m, dtype=np.int32), post)
+        rotations = full.pruned(counts, p.support_max_size, p.support_min_mass).resampled(inverse)
+        spread = self.rng.uniform(-1.0, 1.0, (idx.size, 3)) * jitter[idx]
+        new_uvz = uvz[idx] + spread
+        np.clip(new_uvz[:, 2], p.min_depth_m, p.max_depth_m, out=new_uvz[:, 2])
+        self._reset(TranslationParticles.uniform(new_uvz), rotations)
+        self._state = "initialising"
+        self._frame_id = frame_id if frame_id is not None else self._frame_id
+        self.counters["updates"] += 1
+        self._after_measurement(s_max)
+        self._last_mean_uvz = new_uvz.mean(axis=0)
+
+
+def _log_domain_rows(sims: np.ndarray, prior: np.ndarray | None, s_max: float, sigma: float
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """(log marginal (n,), posterior (n, S)) of rows ``sims`` (n, S) under ``prior`` (n, S) (None = uniform
+    1/S), computed in the log domain (for rows whose likelihoods all underflow)."""
+    log_l = log_similarity_likelihood(sims, s_max, sigma)
+    if prior is None:
+        log_joint = log_l - math.log(sims.shape[1])
+    else:
+        with np.errstate(divide="ignore"):
+            log_joint = log_l + np.log(prior)
+    top = log_joint.max(axis=1, keepdims=True)
+    top = np.where(np.isfinite(top), top, 0.0)
+    e = np.exp(log_joint - top)
+    total = e.sum(axis=1, keepdims=True)
+    with np.errstate(divide="ignore"):
+        log_marg = (top + np.log(total))[:, 0]
+    post = e / np.where(total > 0, total, 1.0)
+    return log_marg, post

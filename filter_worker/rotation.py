@@ -1,0 +1,355 @@
+"""Rotation posteriors on a codebook: the Rao-Blackwellised half of the filter (ALGORITHM.md §1, §4, §6).
+
+Every translation particle i carries a discrete distribution p_i(R_j) over the codebook rotations. Almost
+all of the M codebook entries have negligible probability, so a track keeps a **sparse support**: one shared
+set of codebook indices ``support`` (S,) and a dense probability matrix ``prob`` (N, S) whose rows sum to 1
+(:class:`RotationPosterior`). Everything below is exact on the support:
+
+- **diffusion** (the rotation motion model, :class:`RotationGraph`): each rotation keeps part of its mass and
+  sends the rest to its neighbours on the codebook's neighbour graph with Gaussian weights in the geodesic
+  angle. The graph is symmetrised and the kernel normalised by one global constant, so the operator is
+  symmetric and doubly stochastic: mass is conserved exactly, the uniform distribution is stationary (no
+  drift towards densely connected rotations) and there is no seam — neighbours are found in quaternion space
+  with ``q ≡ -q``, so azimuth and in-plane angles wrap by construction. Diffusion grows the support by the
+  neighbours of its members, so no mass ever leaves it.
+- **update**: ``p_i ∝ L_ij p̄_i(R_j)`` and the particle's marginal likelihood ``Σ_j L_ij p̄_i(R_j)``.
+- **new modes**: the scorer's global top-k entries of particle i enter the support with at least a floor
+  probability, so a mode the prior had missed (after an occlusion, a symmetric twin) can grow.
+- **pruning**: the support is cut to the rotations holding the weight-summed mass.
+
+The estimate side (:func:`rotation_statistics`) splits the K most probable rotations into modes (several for
+a symmetric object), averages the dominant one with the Markley quaternion mean and measures its spread in
+the tangent space.
+
+The codebook is anything with the attributes of :class:`CodebookView` (``rbpose.aae.codebook
+.RotationCodebook`` is one).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+import scipy.sparse as sp
+
+from rbpose.common.geometry import markley_mean, normalize_quaternion, quaternion_conjugate, quaternion_multiply
+
+__all__ = [
+    "CodebookView",
+    "RotationGraph",
+    "RotationPosterior",
+    "RotationStatistics",
+    "rotation_statistics",
+    "quaternion_log",
+]
+
+
+class CodebookView(Protocol):
+    """What the filter needs of a rotation codebook (docs/CONTRACTS.md).
+
+    ``quaternions`` (M, 4) wxyz allocentric; ``neighbours`` (M, k) int indices of each rotation's nearest
+    rotations; the reference view geometry ``d_render_m`` (m), ``f_ref_px`` (px), ``crop_side_px`` (px);
+    ``spacing_deg`` the grid spacing.
+    """
+
+    quaternions: np.ndarray
+    neighbours: np.ndarray
+    d_render_m: float
+    f_ref_px: float
+    crop_side_px: float
+    spacing_deg: float
+
+
+class RotationGraph:
+    """The symmetric neighbour graph of a codebook and its diffusion operator.
+
+    Built once per codebook (a few ms for M = 15,000). ``neighbours`` (M, 1 + d) int64 lists each rotation
+    itself first, then its graph neighbours, padded with itself; ``theta2`` (M, 1 + d) the squared geodesic
+    angles (rad²), ``inf`` on padding. ``spacing_rad`` is the median nearest-neighbour angle.
+    """
+
+    def __init__(self, quaternions: np.ndarray, neighbours: np.ndarray, reference_sigma_deg: float = 10.0):
+        q = np.asarray(quaternions, dtype=np.float64)
+        if q.ndim != 2 or q.shape[1] != 4 or q.shape[0] < 1 or not np.isfinite(q).all():
+            raise ValueError(f"codebook quaternions must be a finite (M, 4) array, got shape {q.shape}")
+        self.quaternions = normalize_quaternion(q)
+        m = q.shape[0]
+        nb = np.asarray(neighbours)
+        if nb.ndim != 2 or nb.shape[0] != m or not np.issubdtype(nb.dtype, np.integer):
+            raise ValueError(f"codebook neighbours must be an integer (M={m}, k) array, got {nb.dtype} {nb.shape}")
+        if nb.size and (nb.min() < 0 or nb.max() >= m):
+            raise ValueError(f"codebook neighbour indices must lie in [0, {m})")
+        rows = np.repeat(np.arange(m), nb.shape[1])
+        cols = nb.ravel().astype(np.int64)
+        keep = rows != cols
+        rows, cols = rows[keep], cols[keep]
+        # Symmetrise: j ~ n if either lists the other (kNN lists are not symmetric).
+        adj = sp.csr_matrix(
+            (np.ones(2 * rows.size), (np.concatenate([rows, cols]), np.concatenate([cols, rows]))), shape=(m, m)
+        )
+        adj.sum_duplicates()
+        degree = np.diff(adj.indptr)
+        width = 1 + (int(degree.max()) if degree.size else 0)
+        padded = np.repeat(np.arange(m)[:, None], width, axis=1)
+        slot = np.arange(adj.indices.size) - np.repeat(adj.indptr[:-1], degree)
+        padded[np.repeat(np.arange(m), degree), 1 + slot] = adj.indices
+        dots = np.abs(np.einsum("md,mkd->mk", self.quaternions, self.quaternions[padded]))
+        theta = 2.0 * np.arccos(np.clip(dots, 0.0, 1.0))
+        theta2 = theta * theta
+        theta2[:, 1:][np.arange(1, width)[None, :] > degree[:, None]] = np.inf
+        theta2[:, 0] = 0.0
+        self.neighbours = padded
+        self.theta2 = theta2
+        self.size = m
+        nearest = np.sqrt(theta2[:, 1:].min(axis=1)) if width > 1 else np.array([np.nan])
+        finite = nearest[np.isfinite(nearest)]
+        self.spacing_rad = float(np.median(finite)) if finite.size else math.radians(10.0)
+        self._norm_cache: dict[float, float] = {}
+        self.reference_sigma_rad = math.radians(reference_sigma_deg)
+
+    @classmethod
+    def from_codebook(cls, codebook: CodebookView, reference_sigma_deg: float = 10.0) -> RotationGraph:
+        return cls(codebook.quaternions, codebook.neighbours, reference_sigma_deg)
+
+    def kernel_norm(self, sigma_rad: float) -> float:
+        """One global normaliser c ≥ max_j (1 + Σ_n W_jn) for kernels of width ≤ ``sigma_rad`` (cached).
+
+        The kernel weight grows with σ, so the constant of the reference σ bounds every narrower kernel.
+        """
+        key = max(float(sigma_rad), self.reference_sigma_rad)
+        c = self._norm_cache.get(key)
+        if c is None:
+            w = np.exp(self.theta2[:, 1:] * (-0.5 / (key * key)))
+            c = 1.0 + float(w.sum(axis=1).max()) if w.size else 1.0
+            self._norm_cache[key] = c
+        return c
+
+    def diffusion_operator(self, support: np.ndarray, sigma_rad: float) -> tuple[np.ndarray, sp.csr_matrix]:
+        """The diffusion restricted to ``support`` (S,): (new support (S',) int32 sorted, D (S, S') CSR).
+
+        ``D`` is row-stochastic: ``p̄ = p @ D`` maps rows over the support to rows over the dilated support
+        (the support and all its neighbours), conserving every row's mass exactly.
+        """
+        support = np.asarray(support, dtype=np.int64)
+        nbr = self.neighbours[support]
+        w = np.exp(self.theta2[support] * (-0.5 / (sigma_rad * sigma_rad))) / self.kernel_norm(sigma_rad)
+        w[:, 0] = 1.0 - w[:, 1:].sum(axis=1)
+        valid = np.isfinite(self.theta2[support])
+        mask = np.zeros(self.size, dtype=bool)
+        mask[nbr[valid]] = True
+        new_support = np.flatnonzero(mask).astype(np.int32)
+        lut = np.empty(self.size, dtype=np.int64)
+        lut[new_support] = np.arange(new_support.size)
+        indptr = np.zeros(support.size + 1, dtype=np.int64)
+        np.cumsum(valid.sum(axis=1), out=indptr[1:])
+        D = sp.csr_matrix((w[valid], lut[nbr[valid]], indptr), shape=(support.size, new_support.size))
+        return new_support, D
+
+    def diffuse(self, posterior: RotationPosterior, sigma_rad: float, steps: int = 1) -> RotationPosterior:
+        """``posterior`` after ``steps`` diffusion steps of width ``sigma_rad`` each (σ = 0: unchanged)."""
+        if sigma_rad <= 0 or steps < 1:
+            return posterior
+        support, prob = posterior.support, posterior.prob
+        for _ in range(steps):
+            support_new, D = self.diffusion_operator(support, sigma_rad)
+            prob = np.asarray(prob @ D)
+            support = support_new
+        return RotationPosterior(support, prob)
+
+    def nearest(self, quaternions: np.ndarray) -> np.ndarray:
+        """Index (...,) of the codebook rotation nearest to each quaternion (..., 4) wxyz (``q ≡ -q``)."""
+        q = np.asarray(quaternions, dtype=np.float64)
+        return np.argmax(np.abs(q.reshape(-1, 4) @ self.quaternions.T), axis=1).reshape(q.shape[:-1])
+
+
+@dataclass
+class RotationPosterior:
+    """Per-particle rotation distributions on a shared sparse support.
+
+    ``support`` (S,) int32 codebook indices (distinct), ``prob`` (N, S) float64, rows summing to 1.
+    """
+
+    support: np.ndarray
+    prob: np.ndarray
+
+    def __post_init__(self) -> None:
+        self.support = np.asarray(self.support, dtype=np.int32)
+        self.prob = np.asarray(self.prob, dtype=np.float64)
+        if self.support.ndim != 1 or self.prob.ndim != 2 or self.prob.shape[1] != self.support.shape[0]:
+            raise ValueError(
+                f"rotation posterior: support (S,) and prob (N, S) disagree: {self.support.shape} vs {self.prob.shape}"
+            )
+
+    @classmethod
+    def concentrated(cls, n_particles: int, index: int) -> RotationPosterior:
+        """Every particle certain of codebook rotation ``index``."""
+        return cls(np.array([index], dtype=np.int32), np.ones((n_particles, 1)))
+
+    @property
+    def n_particles(self) -> int:
+        return int(self.prob.shape[0])
+
+    @property
+    def size(self) -> int:
+        return int(self.support.shape[0])
+
+    def copy(self) -> RotationPosterior:
+        return RotationPosterior(self.support.copy(), self.prob.copy())
+
+    def resampled(self, indices: np.ndarray) -> RotationPosterior:
+        """Rows copied with the resampled particles ``indices`` (N',)."""
+        return RotationPosterior(self.support, self.prob[indices])
+
+    def weighted(self, weights: np.ndarray) -> np.ndarray:
+        """The weight-summed distribution Σ_i w_i p_i (S,) for normalised particle weights (N,)."""
+        return np.asarray(weights, dtype=np.float64) @ self.prob
+
+    def updated(self, likelihood: np.ndarray) -> tuple[RotationPosterior, np.ndarray]:
+        """Posterior ``p_i ∝ L_ij p̄_i`` and marginal likelihoods ``Σ_j L_ij p̄_i(R_j)`` (N,).
+
+        ``likelihood`` (N, S) non-negative. A particle whose marginal is 0 keeps its prior row (its weight
+        becomes 0 through the marginal). NaNs propagate into the marginal (the caller rejects them).
+        """
+        joint = likelihood * self.prob
+        marginal = joint.sum(axis=1)
+        dead = ~(marginal > 0)
+        safe = np.where(dead, 1.0, marginal)
+        post = joint / safe[:, None]
+        if dead.any():
+            post[dead] = self.prob[dead]
+        return RotationPosterior(self.support, post), marginal
+
+    def with_floor(self, top_idx: np.ndarray, floor: float) -> RotationPosterior:
+        """Give every particle's global top-k entries ``top_idx`` (N, k) at least probability ``floor``.
+
+        Entries not yet in the support are appended; rows are renormalised.
+        """
+        top_idx = np.asarray(top_idx, dtype=np.int64)
+        if top_idx.size == 0 or floor <= 0:
+            return self
+        m = int(max(top_idx.max(), self.support.max(initial=0))) + 1
+        in_support = np.zeros(m, dtype=bool)
+        in_support[self.support] = True
+        candidates = np.unique(top_idx)
+        new = candidates[~in_support[candidates]].astype(np.int32)
+        support = np.concatenate([self.support, new]) if new.size else self.support
+        prob = np.zeros((self.n_particles, support.size))
+        prob[:, : self.size] = self.prob
+        lut = np.empty(m, dtype=np.int64)
+        lut[support] = np.arange(support.size)
+        rows = np.arange(self.n_particles)[:, None]
+        cols = lut[top_idx]
+        prob[rows, cols] = np.maximum(prob[rows, cols], floor)
+        prob /= prob.sum(axis=1, keepdims=True)
+        return RotationPosterior(support, prob)
+
+    def pruned(self, weights: np.ndarray, max_size: int, min_mass: float) -> RotationPosterior:
+        """Support cut to the ≤ ``max_size`` rotations of largest weight-summed mass, each ≥ ``min_mass``.
+
+        Rows are renormalised; a row left without mass gets the weight-summed distribution on the kept
+        support (such a particle had a negligible weight).
+        """
+        mass = self.weighted(weights)
+        keep = mass >= min_mass
+        if keep.sum() > max_size:
+            keep = np.zeros(self.size, dtype=bool)
+            keep[np.argpartition(-mass, max_size - 1)[:max_size]] = True
+        if not keep.any():
+            keep[np.argmax(mass)] = True
+        if keep.all():
+            return self
+        prob = self.prob[:, keep]
+        rows = prob.sum(axis=1)
+        empty = ~(rows > 0)
+        if empty.any():
+            fallback = mass[keep] / mass[keep].sum() if mass[keep].sum() > 0 else np.full(keep.sum(), 1.0 / keep.sum())
+            prob[empty] = fallback
+            rows[empty] = 1.0
+        return RotationPosterior(self.support[keep], prob / rows[:, None])
+
+
+def quaternion_log(q: np.ndarray) -> np.ndarray:
+    """Rotation vectors (..., 3) in radians of unit quaternions (..., 4) wxyz (shortest, ``q ≡ -q``)."""
+    q = normalize_quaternion(q)
+    v = q[..., 1:]
+    s = np.linalg.norm(v, axis=-1, keepdims=True)
+    angle = 2.0 * np.arctan2(s, q[..., :1])
+    return v * np.where(s > 1e-12, angle / np.maximum(s, 1e-12), 2.0)
+
+
+@dataclass
+class RotationStatistics:
+    """Summary of a weight-summed rotation distribution (allocentric).
+
+    ``mean`` (4,) wxyz Markley mean of the dominant mode; ``covariance`` (3, 3) rad² of its rotation vectors
+    ``log(q_j ⊗ mean⁻¹)`` (left perturbation, axes of the frame the quaternions map into); ``modes`` (K, 4)
+    and ``mode_masses`` (K,) all modes holding ≥ the minimum mass, dominant first (masses as fractions of
+    the top-K mass).
+    """
+
+    mean: np.ndarray
+    covariance: np.ndarray
+    modes: np.ndarray
+    mode_masses: np.ndarray
+
+
+def rotation_statistics(
+    quaternions: np.ndarray,
+    masses: np.ndarray,
+    top_k: int,
+    separation_deg: float,
+    min_mode_mass: float,
+    max_modes: int,
+    quantisation_rad: float = 0.0,
+) -> RotationStatistics:
+    """Modes, mean and spread of the ``top_k`` most probable rotations.
+
+    ``quaternions`` (S, 4) wxyz of the support, ``masses`` (S,) their weight-summed probabilities. Seeds are
+    picked greedily (most probable rotation not within ``separation_deg`` of an earlier seed); every top-K
+    rotation joins its nearest seed. The estimate is the Markley mean of the dominant mode, so the two
+    halves of a symmetric object's posterior are never averaged into a pose that is neither.
+    ``quantisation_rad``: grid spacing; (spacing²/12) is added per axis so a single-entry posterior does not
+    report zero uncertainty.
+    """
+    q = np.asarray(quaternions, dtype=np.float64)
+    mass = np.asarray(masses, dtype=np.float64)
+    k = int(min(top_k, mass.size))
+    top = np.argpartition(-mass, k - 1)[:k] if k < mass.size else np.arange(mass.size)
+    top = top[np.argsort(-mass[top], kind="stable")]
+    qt, wt = q[top], mass[top]
+    total = wt.sum()
+    if not total > 0:
+        wt = np.full(k, 1.0 / k)
+        total = 1.0
+    cos_sep = math.cos(math.radians(separation_deg) / 2.0)
+    seeds: list[int] = [0]
+    best_dot = np.abs(qt @ qt[0])
+    while len(seeds) < max_modes:
+        far = best_dot < cos_sep
+        if not far.any():
+            break
+        nxt = int(np.flatnonzero(far)[0])  # top is sorted by mass: the first far entry is the heaviest
+        seeds.append(nxt)
+        best_dot = np.maximum(best_dot, np.abs(qt @ qt[nxt]))
+    dots = np.abs(qt @ qt[seeds].T)  # (K, n_seeds)
+    label = np.argmax(dots, axis=1)
+    cluster_mass = np.bincount(label, weights=wt, minlength=len(seeds)) / total
+    order = np.argsort(-cluster_mass, kind="stable")
+    means = []
+    for c in order:
+        members = label == c
+        means.append(markley_mean(qt[members], wt[members]))
+    dominant = means[0]
+    members = label == order[0]
+    delta = quaternion_log(quaternion_multiply(qt[members], quaternion_conjugate(dominant)[None, :]))
+    wm = wt[members] / wt[members].sum()
+    cov = (delta * wm[:, None]).T @ delta + np.eye(3) * (quantisation_rad**2 / 12.0)
+    reported = [i for i, c in enumerate(order) if cluster_mass[c] >= min_mode_mass] or [0]
+    return RotationStatistics(
+        mean=dominant,
+        covariance=cov,
+        modes=np.stack([means[i] for i in reported]),
+        mode_masses=cluster_mass[order][reported],
+    )

@@ -1,0 +1,263 @@
+"""The GPU worker service: frames in, RoI scores out.
+
+A thin loop around :class:`rbpose.gpu_worker.scorer.Scorer`: it keeps the latest frames of every camera
+(latest-wins subscriber, a short history by frame id, uploaded to the device once), takes scoring queries
+from a queryable that only enqueues, forms one batch from all pending requests (any objects, any cameras,
+:class:`rbpose.gpu_worker.batcher.Batcher`), scores it and replies to each query from this same thread.
+It declares a liveliness token and publishes a ``WorkerStatus`` once a second. Bad input is answered with an
+error reply and counted; nothing a client sends can stop the loop.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+import zenoh
+
+from rbpose.common.bus import BadInputLog, DeferredQueryable, LatestByKey, StopFlag, data_publisher
+from rbpose.proto import Frame, ProtocolError, ScoreReply, ScoreRequest, WorkerStatus, keys
+
+from .batcher import Batcher, BatchPolicy, Pending
+from .frames import FrameStore, StoredFrame
+from .scorer import ScoreJob, Scorer
+
+log = logging.getLogger("rbpose.gpu_worker")
+
+
+@dataclass
+class WorkerOptions:
+    """Settings of one GPU worker process."""
+
+    worker_id: str = "gpu0"
+    keep_frames: int = 8
+    policy: BatchPolicy = None  # type: ignore[assignment]
+    status_period_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        keys.check_id(self.worker_id, "worker id")
+        if self.policy is None:
+            self.policy = BatchPolicy()
+
+
+class GpuWorker:
+    """Serves ``rbpose/@v1/gpu/<worker>/score`` on an open session until ``stop`` is set."""
+
+    def __init__(self, session: zenoh.Session, scorer: Scorer, options: WorkerOptions | None = None) -> None:
+        self.session = session
+        self.scorer = scorer
+        self.options = options or WorkerOptions()
+        self.frames = FrameStore(self.options.keep_frames)
+        self.batcher = Batcher(self.frames, self.options.policy)
+        self.bad = BadInputLog(log)
+        self.counters: dict[str, float] = {"requests": 0, "replies_ok": 0, "replies_error": 0, "frames": 0}
+        self._batch_sizes: deque[tuple[float, int, int]] = deque(maxlen=4096)  # (time, rois, requests)
+        self._started = time.monotonic()
+        self._wake = threading.Event()
+        first = next(iter(scorer.objects.values()), None)
+        self.device = str(first.device) if first is not None else "cpu"
+        self.dtype = str(getattr(first, "dtype", "float32")).replace("torch.", "") if first is not None else "-"
+        self._on_device = first is not None and first.device.type == "cuda"
+
+    # -- inputs ---------------------------------------------------------------------------------------------
+    def _ingest_frames(self, latest: LatestByKey) -> None:
+        items = latest.take(timeout=0)
+        for key, payload in items.items():
+            try:
+                f = Frame.decode(payload)
+                image = f.rgb()
+            except ProtocolError as exc:
+                self.bad.refuse("frame", str(exc))
+                continue
+            if keys.frame(f.camera) != key:
+                self.bad.refuse("frame", f"camera {f.camera!r} published on {key}")
+                continue
+            if self._on_device:
+                import torch
+
+                image = torch.from_numpy(np.ascontiguousarray(image)).to(
+                    self.scorer.objects[next(iter(self.scorer.objects))].device, non_blocking=True
+                )
+            if self.frames.put(StoredFrame(f.camera, f.frame_id, f.stamp_ns, f.K, image, time.monotonic())):
+                self.counters["frames"] += 1
+        if items:
+            self.batcher.on_frame()
+
+    def _make_reply_fn(self, query: zenoh.Query):
+        def reply(payload: bytes) -> None:
+            try:
+                query.reply(query.key_expr, payload)
+            except Exception as exc:  # the client may be gone: nothing to do
+                log.debug("reply failed: %s", exc)
+
+        return reply
+
+    def _ingest_queries(self, dq: DeferredQueryable) -> None:
+        while True:
+            item = dq.get_nowait()
+            if item is None:
+                return
+            query, payload, arrival = item
+            self.counters["requests"] += 1
+            reply = self._make_reply_fn(query)
+            try:
+                req = ScoreRequest.decode(payload)
+            except ProtocolError as exc:
+                self.bad.refuse("score_request", str(exc))
+                self._fail(reply, 0, "?", 0, f"malformed request: {exc}")
+                continue
+            if req.object not in self.scorer:
+                self._fail(
+                    reply,
+                    req.request_id,
+                    req.track,
+                    req.frame_id,
+                    f"unknown object {req.object!r}; this worker serves {', '.join(self.scorer.object_names)}",
+                )
+                continue
+            obj = self.scorer[req.object]
+            if req.support is not None and req.support.size and int(req.support.max()) >= obj.num_codes:
+                self._fail(
+                    reply,
+                    req.request_id,
+                    req.track,
+                    req.frame_id,
+                    f"support index {int(req.support.max())} >= codebook size {obj.num_codes}",
+                )
+                continue
+            err = self.batcher.add(Pending(req, arrival, reply))
+            if err is not None:
+                self._fail(reply, req.request_id, req.track, req.frame_id, err)
+
+    # -- outputs --------------------------------------------------------------------------------------------
+    def _fail(self, reply, request_id: int, track: str, frame_id: int, error: str) -> None:
+        self.counters["replies_error"] += 1
+        track = track if track != "?" else "unknown"
+        reply(ScoreReply.failure(request_id, track, frame_id, error, self.options.worker_id).encode())
+
+    def _score(self, batch: list[Pending]) -> None:
+        t0 = time.monotonic()
+        jobs = []
+        for p in batch:
+            r = p.request
+            obj = self.scorer[r.object]
+            if r.all_rotations:
+                support = np.arange(obj.num_codes, dtype=np.int32)
+            else:
+                support = r.support
+            top_k = 0 if r.reduction == "best" else r.top_k
+            jobs.append(ScoreJob(r.object, p.frame.image, p.frame.K, r.translations, support, top_k))
+        try:
+            results = self.scorer.score(jobs)
+        except Exception as exc:  # a bad job must not take the others down: score them one by one
+            log.warning("batch of %d failed (%s); retrying one by one", len(batch), exc)
+            for p, job in zip(batch, jobs, strict=True):
+                try:
+                    self._send(p, self.scorer.score([job])[0], t0, len(batch))
+                except Exception as exc2:
+                    self._fail(
+                        p.reply, p.request.request_id, p.request.track, p.request.frame_id, f"scoring failed: {exc2}"
+                    )
+            return
+        rois = sum(p.rois for p in batch)
+        self._batch_sizes.append((time.monotonic(), rois, len(batch)))
+        for p, res in zip(batch, results, strict=True):
+            self._send(p, res, t0, rois)
+
+    def _send(self, p: Pending, res, t0: float, batch_rois: int) -> None:
+        r = p.request
+        timings = {k: float(v) for k, v in res.timings.items()}
+        timings["queue"] = (t0 - p.arrival_s) * 1e3
+        timings["worker_total"] = (time.monotonic() - p.arrival_s) * 1e3
+        reply = ScoreReply(
+            r.request_id,
+            r.track,
+            r.frame_id,
+            ok=True,
+            support_sims=res.support_sims
+            if r.reduction != "best"
+            else np.zeros((r.translations.shape[0], 0), np.float16),
+            top_idx=res.top_idx,
+            top_sims=res.top_sims,
+            best=res.best,
+            timings_ms=timings,
+            batch_rois=batch_rois,
+            worker=self.options.worker_id,
+        )
+        try:
+            payload = reply.encode()
+        except ProtocolError as exc:
+            self._fail(p.reply, r.request_id, r.track, r.frame_id, f"reply too large: {exc}")
+            return
+        self.counters["replies_ok"] += 1
+        p.reply(payload)
+
+    def status(self) -> WorkerStatus:
+        now = time.monotonic()
+        recent = [(t, n, k) for t, n, k in self._batch_sizes if now - t <= 5.0]
+        span = max(min(5.0, now - self._started), 1e-3)
+        rois = sum(n for _, n, _ in recent)
+        return WorkerStatus(
+            worker=self.options.worker_id,
+            device=self.device,
+            dtype=self.dtype,
+            objects=self.scorer.object_names,
+            cameras=self.frames.cameras,
+            queue_depth=len(self.batcher),
+            rois_per_s=rois / span,
+            mean_batch_rois=(rois / len(recent)) if recent else 0.0,
+            max_batch_rois=max((n for _, n, _ in recent), default=0),
+            requests_per_s=sum(k for _, _, k in recent) / span,
+            uptime_s=now - self._started,
+            stamp_ns=time.time_ns(),
+            counters={
+                **self.counters,
+                **{f"bad_{k}": float(v) for k, v in self.bad.counts.items()},
+                "duplicate_frames": float(self.frames.duplicates),
+                "out_of_order_frames": float(self.frames.out_of_order),
+            },
+        )
+
+    # -- loop -----------------------------------------------------------------------------------------------
+    def run(self, stop: StopFlag | threading.Event) -> None:
+        """Serve until ``stop`` is set. Everything (decode, batch, score, reply, status) runs in this thread."""
+        wid = self.options.worker_id
+        latest = LatestByKey(self.session, keys.ALL_FRAMES, wake=self._wake)
+        dq = DeferredQueryable(self.session, keys.score(wid), wake=self._wake)
+        status_pub = data_publisher(self.session, keys.worker_status(wid))
+        token = self.session.liveliness().declare_token(keys.alive("gpu", wid))
+        log.info("gpu worker %s serving %s on %s (%s)", wid, self.scorer.object_names, self.device, self.dtype)
+        next_status = time.monotonic()
+        try:
+            while not stop.is_set():
+                deadline = self.batcher.next_deadline()
+                now = time.monotonic()
+                timeout = 0.05 if deadline is None else max(0.0, min(0.05, deadline - now))
+                self._wake.wait(timeout)
+                self._wake.clear()
+                self._ingest_frames(latest)
+                self._ingest_queries(dq)
+                now = time.monotonic()
+                for p, reason in self.batcher.expired(now):
+                    self._fail(p.reply, p.request.request_id, p.request.track, p.request.frame_id, reason)
+                while True:
+                    batch = self.batcher.take_batch(time.monotonic())
+                    if not batch:
+                        break
+                    self._score(batch)
+                    # Frames and queries that arrived while scoring join the next batch.
+                    self._ingest_frames(latest)
+                    self._ingest_queries(dq)
+                if now >= next_status:
+                    next_status = now + self.options.status_period_s
+                    status_pub.put(self.status().encode())
+        finally:
+            for p in self.batcher.ready + self.batcher.waiting:
+                self._fail(p.reply, p.request.request_id, p.request.track, p.request.frame_id, "worker stopping")
+            token.undeclare()
+            dq.close()
+            latest.close()

@@ -1,0 +1,114 @@
+"""``rbpose bench filter``: CPU time of one filter step (plan + update + estimate), JSON to stdout.
+
+The scores come from the synthetic measurement model (:mod:`rbpose.filter_worker.synthetic`) for a moving
+object and are computed outside the timed region: the figure is everything the filter process does per frame
+except waiting for the scorer. Scenarios: the default parameters (the support settles where the posterior
+has mass) and supports forced to a fixed size (``support_min_mass`` 0, ``support_max_size`` S) to bound the
+cost of a wide posterior; particle counts 50 / 100 / 200 / 400 on a ~15,000-rotation codebook (10° grid).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+
+import numpy as np
+
+__all__ = ["add_arguments", "run", "bench_step"]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--spacing-deg", type=float, default=10.0, help="codebook grid spacing (10° ≈ 14,868)")
+    parser.add_argument("--neighbours", type=int, default=12, help="k of the codebook neighbour lists")
+    parser.add_argument("--frames", type=int, default=60, help="timed frames per scenario")
+    parser.add_argument("--warmup", type=int, default=15, help="untimed frames before timing")
+    parser.add_argument("--particles", type=int, nargs="+", default=[50, 100, 200, 400])
+    parser.add_argument("--supports", type=int, nargs="+", default=[300, 1000, 2000],
+                        help="forced support sizes (support_max_size with support_min_mass 0)")
+    parser.add_argument("--seed", type=int, default=0)
+
+
+def _true_pose(k: int, R0: np.ndarray) -> np.ndarray:
+    from rbpose.common.geometry import axis_angle_to_matrix, pose_matrix
+
+    R = axis_angle_to_matrix(np.array([0.0, 0.03 * k, 0.015 * k])) @ R0
+    t = np.array([0.05 + 0.002 * k, -0.03 + 0.001 * k, 0.8 + 0.002 * k])
+    return pose_matrix(R, t)
+
+
+def bench_step(codebook, graph, K, params, frames: int, warmup: int, seed: int) -> dict:
+    """Median / p90 ms of plan + update + estimate over ``frames`` frames, with support sizes."""
+    from rbpose.common.geometry import random_rotations
+    from rbpose.filter_worker.rbpf import RBPFTracker
+    from rbpose.filter_worker.synthetic import SyntheticSimilarity
+
+    rng = np.random.default_rng(seed)
+    model = SyntheticSimilarity(codebook, K)
+    R0 = random_rotations(1, rng)[0]
+    tracker = RBPFTracker(codebook, K, params, np.random.default_rng(seed + 1), graph=graph)
+    tracker.init_from_pose(_true_pose(0, R0))
+    times, supports = [], []
+    for k in range(warmup + frames):
+        T = _true_pose(k, R0)
+        t0 = time.perf_counter()
+        plan = tracker.plan(1.0 / 30.0, k)
+        t1 = time.perf_counter()
+        result = model.score(plan.translations, plan.support, T, rng, plan.top_k)  # not timed
+        t2 = time.perf_counter()
+        tracker.update(result, k)
+        t3 = time.perf_counter()
+        tracker.estimate()
+        t4 = time.perf_counter()
+        if k >= warmup:
+            times.append([t1 - t0, t3 - t2, t4 - t3])
+            supports.append(plan.support.size)
+    parts = np.asarray(times) * 1e3
+    t = parts.sum(axis=1)
+    return {
+        "median_ms": round(float(np.median(t)), 3),
+        "p90_ms": round(float(np.percentile(t, 90)), 3),
+        "median_plan_update_estimate_ms": [round(float(x), 3) for x in np.median(parts, axis=0)],
+        "plan_support_mean": round(float(np.mean(supports)), 1),
+        "plan_support_max": int(np.max(supports)),
+        "status": tracker.status,
+    }
+
+
+def run(args: argparse.Namespace) -> int:
+    from rbpose.filter_worker.params import FilterParams
+    from rbpose.filter_worker.rotation import RotationGraph
+    from rbpose.filter_worker.synthetic import synthetic_codebook
+
+    codebook = synthetic_codebook(args.spacing_deg, args.neighbours)
+    graph = RotationGraph.from_codebook(codebook)
+    K = np.array([[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]])
+    results = []
+    for n in args.particles:
+        scenarios = [("default", {})] + [
+            (f"support_{s}", {"support_min_mass": 0.0, "support_max_size": s}) for s in args.supports
+        ]
+        for name, extra in scenarios:
+            params = FilterParams().override(n_particles=n, **extra)
+            r = bench_step(codebook, graph, K, params, args.frames, args.warmup, args.seed)
+            results.append({"particles": n, "scenario": name, **r})
+    out = {
+        "bench": "filter",
+        "what": "CPU ms per frame of RBPFTracker.plan + update + estimate (scores precomputed)",
+        "codebook_size": int(codebook.quaternions.shape[0]),
+        "neighbours_k": int(codebook.neighbours.shape[1]),
+        "frames": args.frames,
+        "machine": {"cpu_count": os.cpu_count(), "processor": platform.processor() or platform.machine()},
+        "numpy": np.__version__,
+        "results": results,
+    }
+    print(json.dumps(out, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    p = argparse.ArgumentParser(description=__doc__)
+    add_arguments(p)
+    raise SystemExit(run(p.parse_args()))

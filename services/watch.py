@@ -1,0 +1,162 @@
+"""``rbpose watch``: the consumer — poses as a live table or JSON lines, optionally recorded to a folder.
+
+``--record DIR`` writes ``poses.jsonl``, ``gt.jsonl`` (ground truth of synthetic cameras) and ``frames.jsonl``
+(frame notices), which ``rbpose demo`` and ``rbpose eval`` score afterwards. Malformed messages are counted
+and skipped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from rbpose.common.bus import BadInputLog, FifoSubscriber, StopFlag, session
+from rbpose.common.config import add_bus_arguments, bus_config_from_args
+from rbpose.proto import FrameInfo, GroundTruth, PoseEstimate, ProtocolError, keys
+
+log = logging.getLogger("rbpose.watch")
+
+
+def pose_to_json(p: PoseEstimate) -> dict:
+    """A JSON-able dict of an estimate (quaternion wxyz ``q``, translation ``t`` m, covariance row-major)."""
+    return {
+        "track": p.track,
+        "object": p.object,
+        "camera": p.camera,
+        "frame_id": p.frame_id,
+        "stamp_ns": p.stamp_ns,
+        "publish_ns": p.publish_ns,
+        "q": [round(float(v), 7) for v in p.quaternion_wxyz],
+        "t": [round(float(v), 6) for v in p.translation_m],
+        "cov": [float(v) for v in p.covariance.ravel()],
+        "confidence": round(float(p.confidence), 5),
+        "status": p.status,
+        "latency_ms": {k: round(v, 3) for k, v in p.latency_ms.items()},
+        "filter": p.filter_id,
+    }
+
+
+def gt_to_json(g: GroundTruth) -> dict:
+    return {
+        "camera": g.camera,
+        "frame_id": g.frame_id,
+        "stamp_ns": g.stamp_ns,
+        "objects": [
+            {
+                "object": o.object,
+                "q": [float(v) for v in o.quaternion_wxyz],
+                "t": [float(v) for v in o.translation_m],
+                "visib": float(o.visib_fract),
+            }
+            for o in g.objects
+        ],
+    }
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_bus_arguments(parser)
+    parser.add_argument("--track", help="only this track")
+    parser.add_argument("--object", help="only this object")
+    parser.add_argument("--camera", help="only this camera")
+    parser.add_argument("--json", action="store_true", help="JSON lines on stdout instead of a table")
+    parser.add_argument("--record", metavar="DIR", help="record poses, ground truth and frame notices to DIR")
+    parser.add_argument("--duration", type=float, help="stop after this many seconds")
+    parser.add_argument("--quiet", action="store_true", help="no table / progress output")
+
+
+class _Stats:
+    def __init__(self) -> None:
+        self.poses: dict[str, list[tuple[float, float, str, float]]] = {}
+        self.frames = 0
+
+    def add(self, p: PoseEstimate) -> None:
+        self.poses.setdefault(p.track, []).append(
+            (time.monotonic(), p.latency_ms.get("total", float("nan")), p.status, p.confidence)
+        )
+
+    def table(self) -> str:
+        now = time.monotonic()
+        rows = [f"{'track':<16}{'rate Hz':>8}{'p50 ms':>9}{'p99 ms':>9}{'status':>14}{'conf':>7}"]
+        for track, items in sorted(self.poses.items()):
+            recent = [x for x in items if now - x[0] <= 2.0]
+            lat = np.array([x[1] for x in recent if np.isfinite(x[1])])
+            rate = len(recent) / 2.0
+            last = items[-1]
+            p50 = f"{np.percentile(lat, 50):9.1f}" if lat.size else f"{'-':>9}"
+            p99 = f"{np.percentile(lat, 99):9.1f}" if lat.size else f"{'-':>9}"
+            rows.append(f"{track:<16}{rate:8.1f}{p50}{p99}{last[2]:>14}{last[3]:7.3f}")
+        return "\n".join(rows)
+
+
+def run(args: argparse.Namespace) -> int:
+    stop = StopFlag()
+    bad = BadInputLog(log)
+    out_dir = Path(args.record) if args.record else None
+    files = {}
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        files = {name: open(out_dir / f"{name}.jsonl", "w") for name in ("poses", "gt", "frames")}
+    stats = _Stats()
+    end = time.monotonic() + args.duration if args.duration else None
+    try:
+        with session(bus_config_from_args(args)) as s:
+            poses = FifoSubscriber(s, keys.pose(args.track) if args.track else keys.ALL_POSES, maxsize=100_000)
+            gts = FifoSubscriber(s, keys.ALL_GROUND_TRUTH, maxsize=100_000) if out_dir else None
+            infos = FifoSubscriber(s, keys.ALL_FRAME_INFOS, maxsize=100_000) if out_dir else None
+            token = s.liveliness().declare_token(keys.alive("consumer", f"watch-{__import__('os').getpid()}"))
+            print("rbpose watch: listening", file=sys.stderr, flush=True)
+            next_table = time.monotonic() + 1.0
+            while not stop.is_set() and (end is None or time.monotonic() < end):
+                item = poses.get(timeout=0.05)
+                while item is not None:
+                    try:
+                        p = PoseEstimate.decode(item[1])
+                    except ProtocolError as exc:
+                        bad.refuse("pose_estimate", str(exc))
+                        p = None
+                    if p is not None and not (
+                        (args.object and p.object != args.object) or (args.camera and p.camera != args.camera)
+                    ):
+                        stats.add(p)
+                        if args.json:
+                            print(json.dumps(pose_to_json(p)), flush=True)
+                        if files:
+                            files["poses"].write(json.dumps(pose_to_json(p)) + "\n")
+                    item = poses.get(timeout=0)
+                for sub, name, cls, conv in ((gts, "gt", GroundTruth, gt_to_json), (infos, "frames", FrameInfo, None)):
+                    while sub is not None and (it := sub.get(timeout=0)) is not None:
+                        try:
+                            m = cls.decode(it[1])
+                        except ProtocolError as exc:
+                            bad.refuse(cls.KIND, str(exc))
+                            continue
+                        if conv is not None:
+                            files[name].write(json.dumps(conv(m)) + "\n")
+                        else:
+                            stats.frames += 1
+                            files[name].write(
+                                json.dumps(
+                                    {
+                                        "camera": m.camera,
+                                        "frame_id": m.frame_id,
+                                        "stamp_ns": m.stamp_ns,
+                                        "publish_ns": m.publish_ns,
+                                    }
+                                )
+                                + "\n"
+                            )
+                if not args.json and not args.quiet and time.monotonic() >= next_table:
+                    next_table += 1.0
+                    head = f"frames seen: {stats.frames}  " if out_dir else ""
+                    print(f"{head}bad messages: {bad.total}\n{stats.table()}", file=sys.stderr, flush=True)
+            token.undeclare()
+    finally:
+        for f in files.values():
+            f.close()
+    return 0
