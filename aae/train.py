@@ -20,7 +20,6 @@ The same seed, thread count and machine give the same weights.
 from __future__ import annotations
 
 import json
-import math
 import os
 import time
 from dataclasses import asdict, dataclass, field
@@ -59,7 +58,8 @@ class TrainConfig:
     f_ref_px: float = 500.0
     checkpoint_every: int = 250
     spacing_deg: float = 10.0
-    threads: int = 2
+    # 1 thread: on a shared 2-core machine two OpenMP threads stall on each other (measured 3 s/it vs 0.13)
+    threads: int = 1
     save_decoder: bool = True
     build_codebook: bool = True
     augment: AugmentConfig = field(default_factory=AugmentConfig)
@@ -242,8 +242,3 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = False, pr
         return TrainResult(status, it, out, losses, train_seconds)
     finally:
         view_renderer.close()
-
-
-def iterations_for_minutes(minutes: float, seconds_per_iter: float) -> int:
-    """Iterations fitting in ``minutes`` at ``seconds_per_iter`` (rounded down to a multiple of 50)."""
-    return max(50, int(math.floor(minutes * 60.0 / seconds_per_iter / 50.0)) * 50)

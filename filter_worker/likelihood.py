@@ -46,12 +46,15 @@ def likelihood_table(s_max: float, sigma: float) -> np.ndarray:
 
 
 def similarity_likelihood(sims: np.ndarray, s_max: float, sigma: float) -> np.ndarray:
-    """Likelihoods (same shape) float64 of similarities ``sims``; NaN marks invalid similarities."""
+    """Likelihoods (same shape, C-contiguous) float64 of similarities ``sims`` (any layout, e.g. a transposed
+    view); NaN marks invalid similarities."""
     sims = np.asarray(sims)
     if sims.dtype == np.float16 and sims.size >= _TABLE_MIN_SIZE:
-        return likelihood_table(s_max, sigma).take(sims.view(np.uint16))
+        # take() with uint16 indices is ~8x slower than converting them to intp first.
+        codes = np.ascontiguousarray(sims).view(np.uint16).astype(np.intp)
+        return likelihood_table(s_max, sigma).take(codes)
     _check(s_max, sigma)
-    s = sims.astype(np.float64)
+    s = np.asarray(sims, dtype=np.float64, order="C")
     with np.errstate(invalid="ignore", over="ignore"):
         x = s / s_max - 1.0
         out = np.exp(x * x * (-0.5 / (sigma * sigma)))

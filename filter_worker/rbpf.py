@@ -51,6 +51,8 @@ from rbpose.filter_worker.rotation import (
     CodebookView,
     RotationGraph,
     RotationPosterior,
+    correct_rotations,
+    joint_and_marginal,
     rotation_statistics,
 )
 
@@ -58,6 +60,7 @@ __all__ = ["RBPFTracker", "ScoringPlan", "TrackEstimate", "ScoreError", "TrackSt
 
 # Per-axis variance (rad²) of the rotation vector of a uniformly random rotation: E[θ²] / 3 = (π²/3 + 2) / 3.
 _UNIFORM_ROTATION_VAR = (math.pi**2 / 3.0 + 2.0) / 3.0
+_TINY = 1e-280  # marginals below this are recomputed in the log domain (float64 precision is gone)
 _INIT_CHUNK_ROWS = 128  # rows of a full-codebook reply turned into likelihoods at a time (memory bound)
 
 COUNTERS = (
@@ -387,30 +390,31 @@ class RBPFTracker:
             return True
         p = self.params
         prior = self.rotations
-        log_marginal = None
-        posterior = prior
+        particles = self.particles
         if scores.s_max > 1e-6:
-            L = similarity_likelihood(scores.support_sims, scores.s_max, p.likelihood_sigma)
-            posterior, marginal = prior.updated(L)
+            # (S, N) likelihoods from the (N, S) reply: the posterior is rotation-major.
+            L = similarity_likelihood(scores.support_sims.T, scores.s_max, p.likelihood_sigma)
+            joint, marginal = joint_and_marginal(prior, L)
             if not np.isfinite(marginal).all():
                 self._reject("support_sims contain NaN/inf or similarities outside [-1, 1]")
             with np.errstate(divide="ignore"):
                 log_marginal = np.log(marginal)
-            dead = marginal == 0
-            if dead.any():
-                log_marginal[dead], post_rows = _log_domain_rows(
-                    scores.support_sims[dead], prior.prob[dead], scores.s_max, p.likelihood_sigma
+            dead = np.flatnonzero(~(marginal > _TINY))
+            if dead.size:  # every likelihood of these particles (nearly) underflowed: redo them in logs
+                log_marginal[dead], post = _log_domain_rows(
+                    scores.support_sims[dead], prior.prob[:, dead].T, scores.s_max, p.likelihood_sigma
                 )
-                posterior.prob[dead] = post_rows
-            if not np.isfinite(log_marginal).any():
-                log_marginal, posterior = None, prior
-        particles = self.particles
-        if log_marginal is None:
+                joint[:, dead] = post.T
+                marginal[dead] = 1.0
+        if scores.s_max <= 1e-6 or not np.isfinite(log_marginal).any():
+            # Nothing resembles the object: no information, keep the prior (weights and rotations).
             self.counters["degenerate_updates"] += 1
+            joint, marginal = prior.prob.copy(), np.ones(prior.n_particles)
         else:
             particles = particles.reweighted(log_marginal)
-        rotations = posterior.with_floor(scores.top_idx, p.topk_floor).pruned(
-            particles.weights, p.support_max_size, p.support_min_mass
+        rotations = correct_rotations(
+            prior.support, joint, marginal, particles.weights, scores.top_idx, p.topk_floor,
+            p.support_max_size, p.support_min_mass, self.n_rotations,
         )
         # commit
         self.particles, self.rotations = particles, rotations
@@ -609,7 +613,7 @@ class RBPFTracker:
         drawn, inverse = np.unique(idx, return_inverse=True)
         _, post = _log_domain_rows(sims[drawn], None, s_max, p.likelihood_sigma)
         counts = np.bincount(inverse, minlength=drawn.size) / idx.size
-        full = RotationPosterior(np.arange(m, dtype=np.int32), post)
+        full = RotationPosterior(np.arange(m, dtype=np.int32), post.T)
         rotations = full.pruned(counts, p.support_max_size, p.support_min_mass).resampled(inverse)
         spread = self.rng.uniform(-1.0, 1.0, (idx.size, 3)) * jitter[idx]
         new_uvz = uvz[idx] + spread

@@ -2,8 +2,8 @@
 
 Every translation particle i carries a discrete distribution p_i(R_j) over the codebook rotations. Almost
 all of the M codebook entries have negligible probability, so a track keeps a **sparse support**: one shared
-set of codebook indices ``support`` (S,) and a dense probability matrix ``prob`` (N, S) whose rows sum to 1
-(:class:`RotationPosterior`). Everything below is exact on the support:
+set of codebook indices ``support`` (S,) and a dense probability matrix ``prob`` (S, N) (rotation-major)
+whose columns sum to 1 (:class:`RotationPosterior`). Everything below is exact on the support:
 
 - **diffusion** (the rotation motion model, :class:`RotationGraph`): each rotation keeps part of its mass and
   sends the rest to its neighbours on the codebook's neighbour graph with Gaussian weights in the geodesic
@@ -40,6 +40,8 @@ __all__ = [
     "CodebookView",
     "RotationGraph",
     "RotationPosterior",
+    "joint_and_marginal",
+    "correct_rotations",
     "RotationStatistics",
     "rotation_statistics",
     "quaternion_log",
@@ -126,11 +128,12 @@ class RotationGraph:
             self._norm_cache[key] = c
         return c
 
-    def diffusion_operator(self, support: np.ndarray, sigma_rad: float) -> tuple[np.ndarray, sp.csr_matrix]:
-        """The diffusion restricted to ``support`` (S,): (new support (S',) int32 sorted, D (S, S') CSR).
+    def diffusion_operator(self, support: np.ndarray, sigma_rad: float) -> tuple[np.ndarray, sp.csc_matrix]:
+        """The diffusion restricted to ``support`` (S,): (new support (S',) int32 sorted, Dᵀ (S', S) CSC).
 
-        ``D`` is row-stochastic: ``p̄ = p @ D`` maps rows over the support to rows over the dilated support
-        (the support and all its neighbours), conserving every row's mass exactly.
+        Column j of ``Dᵀ`` says where rotation ``support[j]`` sends its mass; each column sums to 1, so
+        ``p̄ = Dᵀ @ p`` maps distributions (S, N) on the support to distributions (S', N) on the dilated
+        support (the support and all its neighbours), conserving every particle's mass exactly.
         """
         support = np.asarray(support, dtype=np.int64)
         nbr = self.neighbours[support]
@@ -144,8 +147,8 @@ class RotationGraph:
         lut[new_support] = np.arange(new_support.size)
         indptr = np.zeros(support.size + 1, dtype=np.int64)
         np.cumsum(valid.sum(axis=1), out=indptr[1:])
-        D = sp.csr_matrix((w[valid], lut[nbr[valid]], indptr), shape=(support.size, new_support.size))
-        return new_support, D
+        Dt = sp.csc_matrix((w[valid], lut[nbr[valid]], indptr), shape=(new_support.size, support.size))
+        return new_support, Dt
 
     def diffuse(self, posterior: RotationPosterior, sigma_rad: float, steps: int = 1) -> RotationPosterior:
         """``posterior`` after ``steps`` diffusion steps of width ``sigma_rad`` each (σ = 0: unchanged)."""
@@ -153,8 +156,8 @@ class RotationGraph:
             return posterior
         support, prob = posterior.support, posterior.prob
         for _ in range(steps):
-            support_new, D = self.diffusion_operator(support, sigma_rad)
-            prob = np.asarray(prob @ D)
+            support_new, Dt = self.diffusion_operator(support, sigma_rad)
+            prob = Dt @ prob
             support = support_new
         return RotationPosterior(support, prob)
 
@@ -168,7 +171,10 @@ class RotationGraph:
 class RotationPosterior:
     """Per-particle rotation distributions on a shared sparse support.
 
-    ``support`` (S,) int32 codebook indices (distinct), ``prob`` (N, S) float64, rows summing to 1.
+    ``support`` (S,) int32 distinct codebook indices; ``prob`` (S, N) float64 C-contiguous with
+    ``prob[j, i] = p_i(R_support[j])``, every column summing to 1. The layout is rotation-major so that the
+    sparse diffusion, the pruning and the weighted sums read each rotation's N particle probabilities as
+    one contiguous vector; :attr:`rows` gives the (N, S) per-particle view.
     """
 
     support: np.ndarray
@@ -176,98 +182,120 @@ class RotationPosterior:
 
     def __post_init__(self) -> None:
         self.support = np.asarray(self.support, dtype=np.int32)
-        self.prob = np.asarray(self.prob, dtype=np.float64)
-        if self.support.ndim != 1 or self.prob.ndim != 2 or self.prob.shape[1] != self.support.shape[0]:
+        self.prob = np.ascontiguousarray(self.prob, dtype=np.float64)
+        if self.support.ndim != 1 or self.prob.ndim != 2 or self.prob.shape[0] != self.support.shape[0]:
             raise ValueError(
-                f"rotation posterior: support (S,) and prob (N, S) disagree: {self.support.shape} vs {self.prob.shape}"
+                f"rotation posterior: support (S,) and prob (S, N) disagree: {self.support.shape} vs {self.prob.shape}"
             )
 
     @classmethod
     def concentrated(cls, n_particles: int, index: int) -> RotationPosterior:
         """Every particle certain of codebook rotation ``index``."""
-        return cls(np.array([index], dtype=np.int32), np.ones((n_particles, 1)))
+        return cls(np.array([index], dtype=np.int32), np.ones((1, n_particles)))
 
     @property
     def n_particles(self) -> int:
-        return int(self.prob.shape[0])
+        return int(self.prob.shape[1])
 
     @property
     def size(self) -> int:
         return int(self.support.shape[0])
 
+    @property
+    def rows(self) -> np.ndarray:
+        """(N, S) view: row i is particle i's distribution over the support."""
+        return self.prob.T
+
     def copy(self) -> RotationPosterior:
         return RotationPosterior(self.support.copy(), self.prob.copy())
 
     def resampled(self, indices: np.ndarray) -> RotationPosterior:
-        """Rows copied with the resampled particles ``indices`` (N',)."""
-        return RotationPosterior(self.support, self.prob[indices])
+        """Distributions copied with the resampled particles ``indices`` (N',)."""
+        return RotationPosterior(self.support, self.prob.take(indices, axis=1))
 
     def weighted(self, weights: np.ndarray) -> np.ndarray:
         """The weight-summed distribution Σ_i w_i p_i (S,) for normalised particle weights (N,)."""
-        return np.asarray(weights, dtype=np.float64) @ self.prob
-
-    def updated(self, likelihood: np.ndarray) -> tuple[RotationPosterior, np.ndarray]:
-        """Posterior ``p_i ∝ L_ij p̄_i`` and marginal likelihoods ``Σ_j L_ij p̄_i(R_j)`` (N,).
-
-        ``likelihood`` (N, S) non-negative. A particle whose marginal is 0 keeps its prior row (its weight
-        becomes 0 through the marginal). NaNs propagate into the marginal (the caller rejects them).
-        """
-        joint = likelihood * self.prob
-        marginal = joint.sum(axis=1)
-        dead = ~(marginal > 0)
-        safe = np.where(dead, 1.0, marginal)
-        post = joint / safe[:, None]
-        if dead.any():
-            post[dead] = self.prob[dead]
-        return RotationPosterior(self.support, post), marginal
-
-    def with_floor(self, top_idx: np.ndarray, floor: float) -> RotationPosterior:
-        """Give every particle's global top-k entries ``top_idx`` (N, k) at least probability ``floor``.
-
-        Entries not yet in the support are appended; rows are renormalised.
-        """
-        top_idx = np.asarray(top_idx, dtype=np.int64)
-        if top_idx.size == 0 or floor <= 0:
-            return self
-        m = int(max(top_idx.max(), self.support.max(initial=0))) + 1
-        in_support = np.zeros(m, dtype=bool)
-        in_support[self.support] = True
-        candidates = np.unique(top_idx)
-        new = candidates[~in_support[candidates]].astype(np.int32)
-        support = np.concatenate([self.support, new]) if new.size else self.support
-        prob = np.zeros((self.n_particles, support.size))
-        prob[:, : self.size] = self.prob
-        lut = np.empty(m, dtype=np.int64)
-        lut[support] = np.arange(support.size)
-        rows = np.arange(self.n_particles)[:, None]
-        cols = lut[top_idx]
-        prob[rows, cols] = np.maximum(prob[rows, cols], floor)
-        prob /= prob.sum(axis=1, keepdims=True)
-        return RotationPosterior(support, prob)
+        return self.prob @ np.asarray(weights, dtype=np.float64)
 
     def pruned(self, weights: np.ndarray, max_size: int, min_mass: float) -> RotationPosterior:
-        """Support cut to the ≤ ``max_size`` rotations of largest weight-summed mass, each ≥ ``min_mass``.
+        """Support cut to the ≤ ``max_size`` rotations of largest weight-summed mass, each ≥ ``min_mass``;
+        distributions renormalised (see :func:`correct_rotations`)."""
+        return _pruned(self.support, self.prob.copy(), self.weighted(weights), max_size, min_mass)
 
-        Rows are renormalised; a row left without mass gets the weight-summed distribution on the kept
-        support (such a particle had a negligible weight).
-        """
-        mass = self.weighted(weights)
-        keep = mass >= min_mass
-        if keep.sum() > max_size:
-            keep = np.zeros(self.size, dtype=bool)
-            keep[np.argpartition(-mass, max_size - 1)[:max_size]] = True
-        if not keep.any():
-            keep[np.argmax(mass)] = True
-        if keep.all():
-            return self
-        prob = self.prob[:, keep]
-        rows = prob.sum(axis=1)
-        empty = ~(rows > 0)
-        if empty.any():
-            fallback = mass[keep] / mass[keep].sum() if mass[keep].sum() > 0 else np.full(keep.sum(), 1.0 / keep.sum())
-            prob[empty] = fallback
-            rows[empty] = 1.0
-        return RotationPosterior(self.support[keep], prob / rows[:, None])
+
+def joint_and_marginal(prior: RotationPosterior, likelihood: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``J[j, i] = L_ij p̄_i(R_j)`` (S, N) and each particle's marginal ``Σ_j J[j, i]`` (N,).
+
+    ``likelihood`` (S, N) is overwritten with J (it is a per-frame temporary). NaNs in it propagate into
+    the marginal, which is how the caller detects a corrupt reply.
+    """
+    joint = np.multiply(likelihood, prior.prob, out=likelihood)
+    return joint, joint.sum(axis=0)
+
+
+def correct_rotations(
+    support: np.ndarray,
+    joint: np.ndarray,
+    marginal: np.ndarray,
+    weights: np.ndarray,
+    top_idx: np.ndarray,
+    floor: float,
+    max_size: int,
+    min_mass: float,
+    n_rotations: int,
+) -> RotationPosterior:
+    """The rotation posterior after a measurement: ``p_i = J[:, i] / marginal_i``, then
+
+    1. every particle's global top-k entries ``top_idx`` (N, k) get at least probability ``floor`` (entries
+       not on the support are appended), so modes the prior missed can grow;
+    2. the support is cut to the ≤ ``max_size`` rotations of largest mass under the updated particle
+       ``weights`` (N,), dropping those below ``min_mass``;
+    3. distributions are renormalised (a particle left without mass — negligible weight — gets the
+       weight-summed distribution).
+
+    Works in the joint's scale (floor · marginal) so that normalisation happens once. ``joint`` (S, N) is
+    consumed; ``marginal`` must be positive.
+    """
+    top_idx = np.asarray(top_idx, dtype=np.int64)
+    n = joint.shape[1]
+    if top_idx.size and floor > 0:
+        lut = np.full(n_rotations, -1, dtype=np.int64)
+        lut[support] = np.arange(support.size)
+        pos = lut[top_idx]
+        missing = pos < 0
+        if missing.any():
+            new = np.unique(top_idx[missing])
+            lut[new] = support.size + np.arange(new.size)
+            support = np.concatenate([support, new.astype(np.int32)])
+            joint = np.concatenate([joint, np.zeros((new.size, n))])
+            pos = lut[top_idx]
+        cols = np.broadcast_to(np.arange(n)[:, None], pos.shape)
+        joint[pos, cols] = np.maximum(joint[pos, cols], floor * marginal[:, None])
+    mass = joint @ (np.asarray(weights, dtype=np.float64) / marginal)
+    return _pruned(support, joint, mass, max_size, min_mass)
+
+
+def _pruned(support: np.ndarray, prob: np.ndarray, mass: np.ndarray, max_size: int, min_mass: float
+            ) -> RotationPosterior:
+    """Keep the ≤ max_size heaviest rotations with mass ≥ min_mass (at least one); normalise columns of
+    ``prob`` (S, N) (consumed; any positive scale per column)."""
+    total = mass.sum()
+    rel = mass / total if total > 0 else np.full(mass.size, 1.0 / mass.size)
+    keep = rel >= min_mass
+    if keep.sum() > max_size:
+        keep = np.zeros(mass.size, dtype=bool)
+        keep[np.argpartition(-rel, max_size - 1)[:max_size]] = True
+    if not keep.any():
+        keep[np.argmax(rel)] = True
+    if not keep.all():
+        prob, support, rel = prob[keep], support[keep], rel[keep]
+    col = prob.sum(axis=0)
+    empty = ~(col > 0)
+    if empty.any():
+        prob[:, empty] = (rel / rel.sum())[:, None]
+        col[empty] = 1.0
+    prob /= col
+    return RotationPosterior(support, prob)
 
 
 def quaternion_log(q: np.ndarray) -> np.ndarray:

@@ -2,7 +2,7 @@
 
 The scores come from the synthetic measurement model (:mod:`rbpose.filter_worker.synthetic`) for a moving
 object and are computed outside the timed region: the figure is everything the filter process does per frame
-except waiting for the scorer. Scenarios: the default parameters (the support settles where the posterior
+except waiting for the scorer (see :func:`bench_step` for the replay that separates the two). Scenarios: the default parameters (the support settles where the posterior
 has mass) and supports forced to a fixed size (``support_min_mass`` 0, ``support_max_size`` S) to bound the
 cost of a wide posterior; particle counts 50 / 100 / 200 / 400 on a ~15,000-rotation codebook (10° grid).
 """
@@ -40,7 +40,13 @@ def _true_pose(k: int, R0: np.ndarray) -> np.ndarray:
 
 
 def bench_step(codebook, graph, K, params, frames: int, warmup: int, seed: int) -> dict:
-    """Median / p90 ms of plan + update + estimate over ``frames`` frames, with support sizes."""
+    """Median / p90 ms of plan + update + estimate over ``frames`` frames, with support sizes.
+
+    The closed loop runs once with the synthetic scorer between filter steps (``closed_loop_*``: the
+    scorer's large arrays evict the caches, as other work in a busy process would); its replies are
+    recorded and replayed to an identically seeded tracker, whose plans are then identical, to time the
+    filter alone (``median_ms`` / ``p90_ms``).
+    """
     from rbpose.common.geometry import random_rotations
     from rbpose.filter_worker.rbpf import RBPFTracker
     from rbpose.filter_worker.synthetic import SyntheticSimilarity
@@ -48,32 +54,48 @@ def bench_step(codebook, graph, K, params, frames: int, warmup: int, seed: int) 
     rng = np.random.default_rng(seed)
     model = SyntheticSimilarity(codebook, K)
     R0 = random_rotations(1, rng)[0]
+    replies, sizes, cold = [], [], []
     tracker = RBPFTracker(codebook, K, params, np.random.default_rng(seed + 1), graph=graph)
     tracker.init_from_pose(_true_pose(0, R0))
-    times, supports = [], []
     for k in range(warmup + frames):
-        T = _true_pose(k, R0)
         t0 = time.perf_counter()
         plan = tracker.plan(1.0 / 30.0, k)
         t1 = time.perf_counter()
-        result = model.score(plan.translations, plan.support, T, rng, plan.top_k)  # not timed
+        result = model.score(plan.translations, plan.support, _true_pose(k, R0), rng, plan.top_k)
         t2 = time.perf_counter()
         tracker.update(result, k)
-        t3 = time.perf_counter()
         tracker.estimate()
-        t4 = time.perf_counter()
-        if k >= warmup:
-            times.append([t1 - t0, t3 - t2, t4 - t3])
-            supports.append(plan.support.size)
-    parts = np.asarray(times) * 1e3
-    t = parts.sum(axis=1)
+        t3 = time.perf_counter()
+        replies.append(result)
+        sizes.append(plan.support.size)
+        cold.append(t1 - t0 + t3 - t2)
+    status = tracker.status
+    tracker = RBPFTracker(codebook, K, params, np.random.default_rng(seed + 1), graph=graph)
+    tracker.init_from_pose(_true_pose(0, R0))
+    parts = []
+    for k in range(warmup + frames):
+        t0 = time.perf_counter()
+        plan = tracker.plan(1.0 / 30.0, k)
+        t1 = time.perf_counter()
+        tracker.update(replies[k], k)
+        t2 = time.perf_counter()
+        tracker.estimate()
+        t3 = time.perf_counter()
+        if plan.support.size != sizes[k]:
+            raise RuntimeError("replayed tracker diverged from the recorded run")
+        parts.append([t1 - t0, t2 - t1, t3 - t2])
+    ms = np.asarray(parts[warmup:]) * 1e3
+    total = ms.sum(axis=1)
+    cold_ms = np.asarray(cold[warmup:]) * 1e3
     return {
-        "median_ms": round(float(np.median(t)), 3),
-        "p90_ms": round(float(np.percentile(t, 90)), 3),
-        "median_plan_update_estimate_ms": [round(float(x), 3) for x in np.median(parts, axis=0)],
-        "plan_support_mean": round(float(np.mean(supports)), 1),
-        "plan_support_max": int(np.max(supports)),
-        "status": tracker.status,
+        "median_ms": round(float(np.median(total)), 3),
+        "p90_ms": round(float(np.percentile(total, 90)), 3),
+        "median_plan_update_estimate_ms": [round(float(x), 3) for x in np.median(ms, axis=0)],
+        "closed_loop_median_ms": round(float(np.median(cold_ms)), 3),
+        "closed_loop_p90_ms": round(float(np.percentile(cold_ms, 90)), 3),
+        "plan_support_mean": round(float(np.mean(sizes[warmup:])), 1),
+        "plan_support_max": int(np.max(sizes[warmup:])),
+        "status": status,
     }
 
 

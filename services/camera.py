@@ -84,74 +84,27 @@ def synthetic_frames(args: argparse.Namespace, prerender: bool) -> Iterator[Came
         scene.close()
 
 
-def _K_from_flag(value: str | None, width: int, height: int) -> np.ndarray:
-    if value:
-        try:
-            fx, fy, cx, cy = (float(v) for v in value.split(","))
-        except ValueError:
-            raise ValueError(f"--K must be fx,fy,cx,cy, got {value!r}") from None
-    else:  # a typical 60-degree horizontal field of view
-        fx = fy = 0.5 * width / np.tan(np.radians(30))
-        cx, cy = (width - 1) / 2, (height - 1) / 2
+def _K_from_flag(value: str | None) -> np.ndarray | None:
+    if not value:
+        return None  # the source guesses one (f = 600 px at 640 px width)
+    try:
+        fx, fy, cx, cy = (float(v) for v in value.split(","))
+    except ValueError:
+        raise ValueError(f"--K must be fx,fy,cx,cy, got {value!r}") from None
     return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
 
 
-def opencv_frames(args: argparse.Namespace) -> Iterator[CameraFrame]:
-    """Frames of a video file (``--source video``) or an OpenCV device index (``--source device``)."""
-    import cv2
+def recorded_frames(args: argparse.Namespace) -> Iterator[CameraFrame]:
+    """Frames of a video file, an image folder, a BOP scene or an OpenCV device (:mod:`rbpose.scene.sources`)."""
+    from rbpose.scene.sources import open_source
 
-    src = int(args.path) if args.source == "device" else args.path
-    cap = cv2.VideoCapture(src)
-    if not cap.isOpened():
-        raise FileNotFoundError(f"cannot open {args.source} {args.path!r}")
-    try:
-        K = None
-        while True:
-            ok, bgr = cap.read()
-            if not ok:
-                if args.loop and args.source == "video":
-                    cap.set(cv2.CAP_PROP_POS_FRAMES, 0)
-                    continue
-                return
-            if K is None:
-                K = _K_from_flag(args.K, bgr.shape[1], bgr.shape[0])
-            yield CameraFrame(np.ascontiguousarray(bgr[:, :, ::-1]), K)
-    finally:
-        cap.release()
-
-
-def image_folder_frames(args: argparse.Namespace) -> Iterator[CameraFrame]:
-    """Frames of an image folder (sorted by name)."""
-    from pathlib import Path
-
-    import cv2
-
-    paths = sorted(p for p in Path(args.path).iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg", ".bmp"))
-    if not paths:
-        raise FileNotFoundError(f"no images in {args.path}")
+    kind = {"video": "video", "images": "images", "bop": "bop", "device": "device"}[args.source]
+    spec = f"{kind}:{args.path}" + (f":{args.scene}" if kind == "bop" and args.scene is not None else "")
     while True:
-        for p in paths:
-            bgr = cv2.imread(str(p), cv2.IMREAD_COLOR)
-            if bgr is None:
-                log.warning("skipping unreadable image %s", p)
-                continue
-            yield CameraFrame(np.ascontiguousarray(bgr[:, :, ::-1]), _K_from_flag(args.K, bgr.shape[1], bgr.shape[0]))
-        if not args.loop:
-            return
-
-
-def bop_frames(args: argparse.Namespace) -> Iterator[CameraFrame]:
-    """Frames (and ground truth) of one scene of a BOP-format dataset."""
-    from rbpose.scene.bop import BopDataset
-
-    ds = BopDataset(args.path)
-    scene = ds.scene(args.scene, split=args.split)
-    while True:
-        for im_id in scene.image_ids:
-            img = scene.image(im_id)
-            gt = [(ds.object_name(g.obj_id), g.T_cam_obj, g.visib_fract) for g in scene.gt(im_id)]
-            yield CameraFrame(img.rgb, img.K, img.depth if args.depth else None, gt)
-        if not args.loop:
+        with open_source(spec, K=_K_from_flag(args.K)) as src:
+            for f in src:
+                yield CameraFrame(f.rgb, f.K, f.depth if args.depth else None, [(n, T, 1.0) for n, T in f.gt])
+        if not args.loop or kind == "device":
             return
 
 
@@ -169,6 +122,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--depth", action="store_true", help="send depth when the source has it")
     parser.add_argument("--loop", action="store_true", help="start again at the end")
     parser.add_argument("--max-frames", type=int, help="stop after this many frames")
+    parser.add_argument("--wait-roles", help="comma-separated service roles (gpu,filter,...) to wait for first")
     parser.add_argument(
         "--wait-subscribers",
         type=float,
@@ -187,8 +141,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--rotation-speed", type=float, default=30.0, help="deg/s")
     g.add_argument("--no-prerender", dest="prerender", action="store_false", help="render while publishing")
     g = parser.add_argument_group("BOP source")
-    g.add_argument("--scene", type=int, default=0, help="BOP scene id")
-    g.add_argument("--split", default="test")
+    g.add_argument("--scene", type=int, help="BOP scene id (default: the first)")
 
 
 def frames_for(args: argparse.Namespace) -> Iterator[CameraFrame]:
@@ -196,11 +149,7 @@ def frames_for(args: argparse.Namespace) -> Iterator[CameraFrame]:
         return synthetic_frames(args, args.prerender)
     if args.path is None:
         raise ValueError(f"--source {args.source} needs --path")
-    if args.source in ("video", "device"):
-        return opencv_frames(args)
-    if args.source == "images":
-        return image_folder_frames(args)
-    return bop_frames(args)
+    return recorded_frames(args)
 
 
 def run(args: argparse.Namespace) -> int:

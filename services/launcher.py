@@ -57,6 +57,8 @@ class ProcessGroup:
     def __init__(self, env: dict[str, str], log_dir: str | Path | None = None, echo: bool = True) -> None:
         self.env = env
         self.log_dir = Path(log_dir) if log_dir else None
+        if self.log_dir:
+            self.log_dir.mkdir(parents=True, exist_ok=True)
         self.echo = echo
         self.procs: dict[str, subprocess.Popen] = {}
         self._threads: list[threading.Thread] = []

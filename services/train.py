@@ -31,7 +31,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lr", type=float, default=2e-4, help="Adam learning rate (default 2e-4)")
     parser.add_argument("--spacing", type=float, default=10.0, help="codebook grid spacing, degrees (default 10)")
     parser.add_argument("--checkpoint-every", type=int, default=500, help="iterations between checkpoints")
-    parser.add_argument("--threads", type=int, default=2, help="CPU threads for torch (default 2)")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="CPU threads for torch (default 1: on a shared 2-core machine 2 threads stall)")
     parser.add_argument("--resume", action="store_true", help="continue from <out>/checkpoint.pt")
     parser.add_argument("--time-limit-min", type=float, default=None,
                         help="stop cleanly after this many minutes (checkpoint saved; continue with --resume)")
@@ -56,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
                "loss_last50": round(sum(result.losses[-50:]) / max(1, len(result.losses[-50:])), 5)}
     print(json.dumps(summary))
     if result.status == "interrupted":
-        print(f"interrupted: checkpoint saved; continue with the same command plus --resume", file=sys.stderr)
+        print("interrupted: checkpoint saved; continue with the same command plus --resume", file=sys.stderr)
         return 130
     if result.status == "time_limit":
         print("time limit reached: checkpoint saved; continue with --resume", file=sys.stderr)

@@ -38,8 +38,10 @@ def test_synthetic_source_yields_frames_with_ground_truth(assets):
 
 
 def test_video_and_image_folder_sources(tmp_path):
-    rng = np.random.default_rng(0)
-    imgs = [rng.integers(0, 255, (48, 64, 3), dtype=np.uint8) for _ in range(5)]
+    # smooth images (distinct flat colours plus a ramp) survive lossy video codecs
+    ramp = np.linspace(0, 60, 64, dtype=np.float64)[None, :, None]
+    imgs = [np.clip(np.full((48, 64, 3), [40 * i + 20, 200 - 30 * i, 100]) + ramp, 0, 255).astype(np.uint8)
+            for i in range(5)]
     folder = tmp_path / "imgs"
     folder.mkdir()
     for i, im in enumerate(imgs):
@@ -57,7 +59,7 @@ def test_video_and_image_folder_sources(tmp_path):
     with open_source(f"video:{video}", K=K, start_ns=0) as src:
         vframes = list(src)
     assert len(vframes) == 5 and vframes[0].rgb.shape == (48, 64, 3) and np.array_equal(vframes[0].K, K)
-    assert np.abs(vframes[1].rgb.astype(int) - imgs[1]).mean() < 25  # MJPG is lossy
+    assert np.abs(vframes[1].rgb.astype(int) - imgs[1]).mean() < 6  # MJPG is lossy
     assert vframes[4].stamp_ns > vframes[0].stamp_ns
     with pytest.raises(FileNotFoundError):
         open_source(str(tmp_path / "missing"))
