@@ -50,6 +50,7 @@ class AugmentConfig:
     brightness: float = 0.15
     contrast: tuple[float, float] = (0.6, 1.4)
     gain: tuple[float, float] = (0.6, 1.4)
+    gain_per_channel: float = 0.15  # extra per-channel gain ±, on 30 % of the images (coloured light)
     hue_deg: float = 12.0
     saturation: tuple[float, float] = (0.6, 1.4)
     p_blur: float = 0.4
@@ -252,7 +253,7 @@ def photometric(x: torch.Tensor, cfg: AugmentConfig, g: torch.Generator) -> torc
     # Lighting: gain (per image, sometimes per channel), contrast about the mean, brightness offset.
     gain = _uniform(b, *cfg.gain, g).view(b, 1, 1, 1)
     per_ch = (torch.rand(b, 1, 1, 1, generator=g) < 0.3).float()
-    gain = gain * (1 + per_ch * (torch.rand(b, 3, 1, 1, generator=g) - 0.5) * 0.3)
+    gain = gain * (1 + per_ch * (torch.rand(b, 3, 1, 1, generator=g) - 0.5) * 2 * cfg.gain_per_channel)
     x = x * gain
     mean = x.mean((1, 2, 3), keepdim=True)
     con = _uniform(b, *cfg.contrast, g).view(b, 1, 1, 1)

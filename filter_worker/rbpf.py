@@ -39,7 +39,6 @@ from rbpose.common.geometry import (
     matrix_to_quaternion,
     pose_matrix,
     quaternion_to_matrix,
-    ray_rotation,
     translation_to_uvz,
 )
 from rbpose.filter_worker.likelihood import SIMILARITY_LIMIT, log_similarity_likelihood, similarity_likelihood
@@ -445,14 +444,15 @@ class RBPFTracker:
             self.graph.quaternions[self.rotations.support], mass, p.estimate_top_k, p.mode_separation_deg,
             p.mode_min_mass, p.max_modes, self._spacing_rad,
         )
-        R_ego = allocentric_to_egocentric(quaternion_to_matrix(stats.mean), t)
-        q_ego = matrix_to_quaternion(R_ego)
-        R_ray = ray_rotation(t)
+        # modes[0] is the dominant mode's mean (the estimate): one batched conversion for all of them.
+        R_allo = quaternion_to_matrix(stats.modes)
+        R_ego = allocentric_to_egocentric(R_allo, t)
+        modes = matrix_to_quaternion(R_ego).reshape(-1, 4)
+        R_ray = R_ego[0] @ R_allo[0].T
         cov[3:, 3:] = R_ray @ stats.covariance @ R_ray.T
         cov = 0.5 * (cov + cov.T)
-        modes = matrix_to_quaternion(allocentric_to_egocentric(quaternion_to_matrix(stats.modes), t))
         return TrackEstimate(
-            pose_matrix(R_ego, t), q_ego, t, cov, self._confidence, self.status, modes.reshape(-1, 4),
+            pose_matrix(R_ego[0], t), modes[0], t, cov, self._confidence, self.status, modes,
             stats.mode_masses, self._frame_id, ess, self.rotations.size,
         )
 

@@ -365,19 +365,13 @@ def rotation_statistics(
     label = np.argmax(dots, axis=1)
     cluster_mass = np.bincount(label, weights=wt, minlength=len(seeds)) / total
     order = np.argsort(-cluster_mass, kind="stable")
-    means = []
-    for c in order:
-        members = label == c
-        means.append(markley_mean(qt[members], wt[members]))
+    reported = [c for c in order if cluster_mass[c] >= min_mode_mass] or [order[0]]
+    if reported[0] != order[0]:
+        reported.insert(0, order[0])
+    means = [markley_mean(qt[label == c], wt[label == c]) for c in reported]
     dominant = means[0]
     members = label == order[0]
     delta = quaternion_log(quaternion_multiply(qt[members], quaternion_conjugate(dominant)[None, :]))
     wm = wt[members] / wt[members].sum()
     cov = (delta * wm[:, None]).T @ delta + np.eye(3) * (quantisation_rad**2 / 12.0)
-    reported = [i for i, c in enumerate(order) if cluster_mass[c] >= min_mode_mass] or [0]
-    return RotationStatistics(
-        mean=dominant,
-        covariance=cov,
-        modes=np.stack([means[i] for i in reported]),
-        mode_masses=cluster_mass[order][reported],
-    )
+    return RotationStatistics(mean=dominant, covariance=cov, modes=np.stack(means), mode_masses=cluster_mass[reported])

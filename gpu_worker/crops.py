@@ -2,7 +2,8 @@
 
 The codebook was built from views of the object at ``t = (0, 0, d_render)`` seen by a camera of focal length
 ``f_ref``, cropped to a square of ``crop_side_px`` pixels centred on the principal point and resized to
-``input_size``. A particle at translation ``t_i`` (camera frame, metres) therefore gets the crop
+``input_size``. A particle at translation ``t_i`` (camera frame, metres: the position of the codebook's
+reference point ``RotationCodebook.center_m``, which the views put on the optical axis) gets the crop
 
 - centre ``(u_i, v_i)`` = projection of ``t_i`` through ``K`` (OpenCV camera, pixel centres at integers),
 - side ``s_i = crop_side_px · (d_render / z_i) · (f_cam / f_ref)`` pixels, with ``f_cam = (fx + fy) / 2``

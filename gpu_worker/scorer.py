@@ -88,7 +88,8 @@ class ScoreJob:
     image: (H, W, 3) uint8 RGB, numpy or a torch tensor (e.g. already on the GPU, uploaded once per frame;
         jobs sharing the same image object share the upload).
     K: (3, 3) camera matrix of ``image`` (px).
-    translations: (N, 3) particle translations, camera frame, metres, z > 0 (float32; any float accepted).
+    translations: (N, 3) particle translations, camera frame, metres, z > 0 (float32; any float accepted):
+        positions of the codebook's reference point (``RotationCodebook.center_m``), not the mesh origin.
     support: (S,) int32 codebook indices whose similarities are returned for every particle, or None (S = 0).
     top_k: number k of global best codebook entries per particle to return (0 for none).
     """

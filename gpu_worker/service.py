@@ -60,7 +60,7 @@ class GpuWorker:
         self._wake = threading.Event()
         first = next(iter(scorer.objects.values()), None)
         self.device = str(first.device) if first is not None else "cpu"
-        self.dtype = str(getattr(first, "dtype", "float32")).replace("torch.", "") if first is not None else "-"
+        self.dtype = str(getattr(first.encoder, "dtype", "float32")).replace("torch.", "") if first else "-"
         self._on_device = first is not None and first.device.type == "cuda"
 
     # -- inputs ---------------------------------------------------------------------------------------------

@@ -42,10 +42,11 @@ def _true_pose(k: int, R0: np.ndarray) -> np.ndarray:
 def bench_step(codebook, graph, K, params, frames: int, warmup: int, seed: int) -> dict:
     """Median / p90 ms of plan + update + estimate over ``frames`` frames, with support sizes.
 
-    The closed loop runs once with the synthetic scorer between filter steps (``closed_loop_*``: the
-    scorer's large arrays evict the caches, as other work in a busy process would); its replies are
-    recorded and replayed to an identically seeded tracker, whose plans are then identical, to time the
-    filter alone (``median_ms`` / ``p90_ms``).
+    The closed loop runs once with the synthetic scorer between filter steps (``closed_loop_*``, wall
+    time: the scorer's large arrays evict the caches, as other work in a busy process would); its replies
+    are recorded and replayed to an identically seeded tracker, whose plans are then identical, to time the
+    filter alone: ``median_ms`` / ``p90_ms`` are process CPU time (robust on a shared machine),
+    ``wall_median_ms`` wall time.
     """
     from rbpose.common.geometry import random_rotations
     from rbpose.filter_worker.rbpf import RBPFTracker
@@ -72,27 +73,31 @@ def bench_step(codebook, graph, K, params, frames: int, warmup: int, seed: int) 
     status = tracker.status
     tracker = RBPFTracker(codebook, K, params, np.random.default_rng(seed + 1), graph=graph)
     tracker.init_from_pose(_true_pose(0, R0))
-    parts = []
+    parts, walls = [], []
+    cpu = time.process_time
     for k in range(warmup + frames):
-        t0 = time.perf_counter()
+        w0, c0 = time.perf_counter(), cpu()
         plan = tracker.plan(1.0 / 30.0, k)
-        t1 = time.perf_counter()
+        c1 = cpu()
         tracker.update(replies[k], k)
-        t2 = time.perf_counter()
+        c2 = cpu()
         tracker.estimate()
-        t3 = time.perf_counter()
+        c3, w3 = cpu(), time.perf_counter()
         if plan.support.size != sizes[k]:
             raise RuntimeError("replayed tracker diverged from the recorded run")
-        parts.append([t1 - t0, t2 - t1, t3 - t2])
+        parts.append([c1 - c0, c2 - c1, c3 - c2])
+        walls.append(w3 - w0)
     ms = np.asarray(parts[warmup:]) * 1e3
     total = ms.sum(axis=1)
+    wall = np.asarray(walls[warmup:]) * 1e3
     cold_ms = np.asarray(cold[warmup:]) * 1e3
     return {
         "median_ms": round(float(np.median(total)), 3),
         "p90_ms": round(float(np.percentile(total, 90)), 3),
         "median_plan_update_estimate_ms": [round(float(x), 3) for x in np.median(ms, axis=0)],
-        "closed_loop_median_ms": round(float(np.median(cold_ms)), 3),
-        "closed_loop_p90_ms": round(float(np.percentile(cold_ms, 90)), 3),
+        "wall_median_ms": round(float(np.median(wall)), 3),
+        "closed_loop_wall_median_ms": round(float(np.median(cold_ms)), 3),
+        "closed_loop_wall_p90_ms": round(float(np.percentile(cold_ms, 90)), 3),
         "plan_support_mean": round(float(np.mean(sizes[warmup:])), 1),
         "plan_support_max": int(np.max(sizes[warmup:])),
         "status": status,
@@ -118,7 +123,7 @@ def run(args: argparse.Namespace) -> int:
             results.append({"particles": n, "scenario": name, **r})
     out = {
         "bench": "filter",
-        "what": "CPU ms per frame of RBPFTracker.plan + update + estimate (scores precomputed)",
+        "what": "process CPU ms per frame of RBPFTracker.plan + update + estimate (scores precomputed)",
         "codebook_size": int(codebook.quaternions.shape[0]),
         "neighbours_k": int(codebook.neighbours.shape[1]),
         "frames": args.frames,

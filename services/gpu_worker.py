@@ -64,6 +64,7 @@ def run(args: argparse.Namespace) -> int:
     stop = StopFlag()
     with session(bus_config_from_args(args)) as s:
         worker = GpuWorker(s, scorer, options)
-        print(f"rbpose gpu-worker {options.worker_id}: {', '.join(scorer.object_names)} on {worker.device}", flush=True)
+        served = ", ".join(scorer.object_names)
+        print(f"rbpose gpu-worker {options.worker_id}: {served} on {worker.device} ({worker.dtype})", flush=True)
         worker.run(stop)
     return 0

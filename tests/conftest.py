@@ -36,3 +36,24 @@ def bus_env(endpoint: str) -> dict[str, str]:
     env["RBPOSE_ZENOH_LISTEN"] = "tcp/127.0.0.1:0"
     env["RBPOSE_ZENOH_MULTICAST"] = "0"
     return env
+
+
+@pytest.fixture(scope="session")
+def mustard_model(tmp_path_factory) -> Path:
+    """The shipped 006_mustard_bottle model folder (a real trained encoder and codebook).
+
+    If the shipped model is missing (a checkout without ``models/``), a small model is trained with the project's
+    own ``rbpose train`` (fast; enough for plumbing tests, not for accuracy).
+    """
+    shipped = REPO / "models" / "006_mustard_bottle"
+    if (shipped / "codebook.npz").is_file() and (shipped / "encoder.pt").is_file():
+        return shipped
+    import subprocess
+
+    out = tmp_path_factory.mktemp("models") / "006_mustard_bottle"
+    subprocess.run(
+        [sys.executable, "-m", "rbpose.services.cli", "train", "--object", "006_mustard_bottle", "--iters", "30",
+         "--views", "200", "--spacing", "20", "--out", str(out), "--threads", "1", "--no-progress"],
+        check=True,
+    )
+    return out

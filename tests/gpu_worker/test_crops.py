@@ -201,3 +201,42 @@ def test_bad_inputs_raise_clear_errors(kwargs: dict, message: str) -> None:
         crop_rois(args["image"], args["K"], args["translations"], GEOM, method=args["method"])
     with pytest.raises(ValueError):
         expected_box(np.zeros(2), K, GEOM)
+
+
+@pytest.fixture(scope="module")
+def mustard():
+    """The YCB mustard bottle, its codebook view geometry (aae.views) and one shared renderer."""
+    from rbpose.aae.views import ViewRenderer, choose_geometry
+    from rbpose.scene.objects import get_object
+    from rbpose.scene.renderer import Renderer, RenderMesh
+
+    info = get_object("006_mustard_bottle")
+    mesh = RenderMesh.from_object(info)
+    geometry = choose_geometry(mesh.vertices, info.diameter_m, 64)
+    renderer = Renderer(640, 480, msaa=False)
+    yield mesh, geometry, renderer, ViewRenderer(mesh, geometry, renderer=renderer)
+    renderer.close()
+
+
+@pytest.mark.parametrize("uvz", [(320.0, 240.0, 0.7), (430.0, 160.0, 0.65), (210.0, 330.0, 0.5), (330, 250, 1.3)])
+def test_crop_of_a_render_matches_the_codebook_view(mustard, uvz: tuple) -> None:
+    """Render the object in a 640×480 camera at translation t (its reference point ``center_m``) with the
+    egocentric rotation of an allocentric R; the RoI crop at t must overlay the codebook view of R rendered by
+    aae.views (object silhouettes IoU ≥ 0.93, both crop methods); a wrong depth or centre must not."""
+    from rbpose.common.geometry import allocentric_to_egocentric, axis_angle_to_matrix, pose_matrix
+
+    mesh, geometry, renderer, views = mustard
+    R = axis_angle_to_matrix(np.array([0.4, -1.0, 0.3]))
+    view_alpha = views.render(R)[..., 3] > 127
+    t = uvz_to_translation(np.array(uvz, dtype=np.float64), K)
+    R_ego = allocentric_to_egocentric(R, t)
+    out = renderer.render([(mesh, pose_matrix(R_ego, t - R_ego @ np.asarray(geometry.center_m)))], K)
+    silhouette = np.repeat(((out.mask > 0) * 255).astype(np.uint8)[..., None], 3, axis=2)
+    side = roi_centres_and_sides(K, t[None], geometry)[1][0]
+    shift = 0.3 * side * t[2] / F_CAM
+    candidates = np.array([t, t * 1.3, t * 0.75, t + [shift, 0.0, 0.0], t + [0.0, -shift, 0.0]])
+    for method in ("cv2", "grid_sample"):
+        crops = crop_rois(silhouette, K, candidates, geometry, method=method)[..., 0] > 127
+        iou = [(c & view_alpha).sum() / (c | view_alpha).sum() for c in crops]
+        assert iou[0] >= 0.93, (method, iou)
+        assert max(iou[1:]) < 0.7, (method, iou)

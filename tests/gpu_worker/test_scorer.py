@@ -255,8 +255,9 @@ HAVE_MODEL = (REPO / "models" / "READY").exists() and (MODEL / "codebook.npz").e
 
 @pytest.mark.skipif(not HAVE_MODEL, reason="no trained model models/006_mustard_bottle yet")
 def test_trained_model_prefers_the_true_translation() -> None:
-    """Render the mustard bottle at a known pose; the best similarity at the true translation must beat a
-    wrong depth (z × 1.3, z × 0.75) and a centre shifted by 0.3 × the crop side."""
+    """Render the mustard bottle at a known pose (its reference point ``center_m`` at t); the best similarity
+    at the true translation must beat a wrong depth (z × 1.3, z × 0.75) and a centre shifted by 0.3 × the
+    crop side."""
     from rbpose.scene.objects import get_object
     from rbpose.scene.renderer import Renderer, RenderMesh
 
@@ -270,7 +271,7 @@ def test_trained_model_prefers_the_true_translation() -> None:
     renderer = Renderer(640, 480, msaa=True)
     try:
         mesh = RenderMesh.from_object(get_object("006_mustard_bottle"))
-        out = renderer.render([(mesh, pose_matrix(R, t_true))], Kc)
+        out = renderer.render([(mesh, pose_matrix(R, t_true - R @ np.asarray(cb.center_m)))], Kc)
     finally:
         renderer.close()
     bg = textured_image(5) // 2

@@ -1,0 +1,181 @@
+"""The GPU worker service over real Zenoh sessions with a real model and real rendered frames."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+
+import numpy as np
+import pytest
+from busutil import hub_config, peer_config, wait_until
+
+from rbpose.client import CameraClient
+from rbpose.common.bus import LivelinessWatcher, session
+from rbpose.common.geometry import axis_angle_to_matrix, pose_matrix
+from rbpose.gpu_worker.batcher import BatchPolicy
+from rbpose.gpu_worker.scorer import Scorer
+from rbpose.gpu_worker.service import GpuWorker, WorkerOptions
+from rbpose.proto import ScoreReply, ScoreRequest, keys
+
+K = np.array([[600.0, 0, 319.5], [0, 600.0, 239.5], [0, 0, 1]])
+
+
+def score(s, req: ScoreRequest, worker: str = "gpu0", timeout: float = 10.0) -> ScoreReply:
+    replies = list(s.get(keys.score(worker), payload=req.encode(), timeout=timeout))
+    assert replies and replies[0].ok is not None, "no reply from the worker"
+    return ScoreReply.decode(replies[0].ok.payload.to_bytes())
+
+
+@pytest.fixture(scope="module")
+def rendered():
+    """A 640x480 frame of the mustard bottle at a known pose over a textured background."""
+    from rbpose.scene.objects import get_object
+    from rbpose.scene.renderer import Renderer, RenderMesh
+
+    info = get_object("006_mustard_bottle")
+    T = pose_matrix(axis_angle_to_matrix(np.array([0.3, -0.5, 0.2])), np.array([0.05, -0.03, 0.7]))
+    T[:3, 3] -= T[:3, :3] @ info.center_m  # the object's centre at (0.05, -0.03, 0.7)
+    r = Renderer(640, 480)
+    out = r.render([(RenderMesh.from_object(info, max_texture_px=1024), T)], K)
+    r.close()
+    rng = np.random.default_rng(0)
+    bg = (rng.uniform(40, 200, (480 // 16, 640 // 16, 3))).astype(np.uint8).repeat(16, 0).repeat(16, 1)
+    rgb = np.where(out.depth[..., None] > 0, out.rgb, bg)
+    return rgb, T, info
+
+
+@pytest.fixture(scope="module")
+def worker(mustard_model, tmp_path_factory):
+    from conftest import free_port
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    scorer = Scorer.from_model_folders([mustard_model])
+    stop = threading.Event()
+    with session(hub_config(ep)) as s:
+        w = GpuWorker(s, scorer, WorkerOptions("gpu0", keep_frames=3, policy=BatchPolicy(max_wait_ms=20)))
+        t = threading.Thread(target=w.run, args=(stop,), daemon=True)
+        t.start()
+        with session(peer_config(ep)) as c:
+            assert wait_until(lambda: LivelinessWatcher(c, "gpu").wait_for(1, 10) == ["gpu0"], 15)
+            yield ep, c, w
+        stop.set()
+        t.join(10)
+
+
+def _publish(cam: CameraClient, rgb: np.ndarray, n: int = 1) -> int:
+    assert cam.wait_for_subscribers(10)
+    fid = 0
+    for _ in range(n):
+        fid = cam.publish(rgb, K)
+    time.sleep(0.2)
+    return fid
+
+
+def test_true_pose_scores_best(worker, rendered, mustard_model):
+    from conftest import REPO
+
+    if mustard_model.parent != REPO / "models":
+        pytest.skip("needs the shipped (trained) model")
+    _, c, _ = worker
+    rgb, T, info = rendered
+    t = T[:3, :3] @ info.center_m + T[:3, 3]
+    with CameraClient("camA", session=c) as cam:
+        fid = _publish(cam, rgb)
+        side = 0.3 * 600 * info.diameter_m / t[2]  # ~0.3 of the object's image size
+        shifted = t + np.array([side * t[2] / 600, 0, 0])
+        cands = np.array([t, t * [1, 1, 1.3], t * [1, 1, 0.75], shifted], np.float32)
+        rep = score(c, ScoreRequest(1, "t", info.name, "camA", fid, cands, top_k=4))
+    assert rep.ok, rep.error
+    best = rep.best
+    assert best[0] > best[1] and best[0] > best[2] and best[0] > best[3], best
+
+
+def test_reply_shapes_and_timings(worker, rendered):
+    _, c, _ = worker
+    rgb, T, info = rendered
+    with CameraClient("camB", session=c) as cam:
+        fid = _publish(cam, rgb)
+        tr = np.tile(T[:3, 3], (100, 1)).astype(np.float32)
+        rep = score(c, ScoreRequest(2, "t", info.name, "camB", fid, tr, support=np.arange(50, dtype=np.int32), top_k=8))
+        assert rep.ok, rep.error
+        assert rep.support_sims.shape == (100, 50) and rep.top_idx.shape == (100, 8) and rep.best.shape == (100,)
+        assert {"queue", "crop", "encode", "compare"} <= set(rep.timings_ms)
+        full = score(c, ScoreRequest(3, "t", info.name, "camB", fid, tr[:5], all_rotations=True, top_k=0))
+        assert full.ok and full.support_sims.shape[1] > 1000
+        assert np.allclose(full.support_sims.max(axis=1).astype(np.float32), full.best, atol=2e-3)
+
+
+def test_errors_are_replies(worker, rendered):
+    ep, c, w = worker
+    rgb, T, info = rendered
+    tr = np.tile(T[:3, 3], (4, 1)).astype(np.float32)
+    with CameraClient("camC", session=c) as cam:
+        first = _publish(cam, rgb)
+        _publish(cam, rgb, n=4)  # keep_frames=3: the first frame is evicted
+        rep = score(c, ScoreRequest(4, "t", info.name, "camC", first, tr))
+        assert not rep.ok and "gone" in rep.error
+    rep = score(c, ScoreRequest(5, "t", "no_such_object", "camC", first, tr))
+    assert not rep.ok and "unknown object" in rep.error
+    rep = score(c, ScoreRequest(6, "t", info.name, "no_camera", 1, tr))
+    assert not rep.ok and "unknown camera" in rep.error
+    replies = list(c.get(keys.score("gpu0"), payload=b"\x93garbage", timeout=5))
+    rep = ScoreReply.decode(replies[0].ok.payload.to_bytes())
+    assert not rep.ok and "malformed" in rep.error
+    assert w.bad.counts.get("score_request", 0) >= 1
+
+
+def test_batched_and_unbatched_replies_identical(worker, rendered):
+    _, c, _ = worker
+    rgb, T, info = rendered
+    rng = np.random.default_rng(1)
+    with CameraClient("camD", session=c) as cam:
+        fid = _publish(cam, rgb)
+        reqs = [ScoreRequest(100 + i, f"t{i}", info.name, "camD", fid,
+                             (T[:3, 3] + rng.normal(0, 0.01, (100, 3))).astype(np.float32),
+                             support=np.arange(200, dtype=np.int32), top_k=8) for i in range(8)]
+        one_by_one = [score(c, r) for r in reqs]
+        together: list = [None] * 8
+
+        def go(i):
+            together[i] = score(c, reqs[i])
+
+        threads = [threading.Thread(target=go, args=(i,)) for i in range(8)]
+        [t.start() for t in threads]
+        [t.join() for t in threads]
+    assert max(r.batch_rois for r in together) > 100, "the concurrent requests were not batched"
+    for a, b in zip(one_by_one, together, strict=True):
+        assert a.ok and b.ok
+        assert np.array_equal(a.support_sims, b.support_sims)
+        assert np.array_equal(a.top_idx, b.top_idx) and np.array_equal(a.best, b.best)
+
+
+def test_killed_client_does_not_disturb_others(worker, rendered):
+    ep, c, _ = worker
+    rgb, T, info = rendered
+    with CameraClient("camE", session=c) as cam:
+        fid = _publish(cam, rgb)
+        code = textwrap.dedent(f"""
+            import sys, numpy as np
+            sys.path.insert(0, "tests")
+            from busutil import peer_config
+            from rbpose.common.bus import session
+            from rbpose.proto import ScoreRequest, keys
+            with session(peer_config({ep!r})) as s:
+                req = ScoreRequest(9, "victim", {info.name!r}, "camE", {fid}, np.full((2000, 3), 0.7, np.float32),
+                                   all_rotations=True)
+                print("sending", flush=True)
+                for r in s.get(keys.score("gpu0"), payload=req.encode(), timeout=30):
+                    pass
+        """)
+        victim = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+        assert victim.stdout.readline().strip() == "sending"
+        time.sleep(0.05)
+        victim.kill()
+        victim.wait()
+        tr = np.tile(T[:3, 3], (10, 1)).astype(np.float32)
+        for i in range(3):
+            rep = score(c, ScoreRequest(200 + i, "other", info.name, "camE", fid, tr))
+            assert rep.ok, rep.error
