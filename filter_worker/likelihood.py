@@ -18,9 +18,10 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["SIMILARITY_LIMIT", "likelihood_table", "similarity_likelihood", "log_similarity_likelihood"]
+__all__ = ["SIMILARITY_LIMIT", "LIKELIHOOD_FLUSH", "likelihood_table", "similarity_likelihood", "log_similarity_likelihood"]
 
 SIMILARITY_LIMIT = 1.001  # cosine similarities beyond ±this are invalid (float16 rounding allowed)
+LIKELIHOOD_FLUSH = 1e-150  # likelihoods below this are 0 (rows left all-zero are redone in log space)
 
 # Every float16 bit pattern as float64, computed once.
 _F16_VALUES = np.arange(1 << 16, dtype=np.uint32).astype(np.uint16).view(np.float16).astype(np.float64)
@@ -41,7 +42,9 @@ def likelihood_table(s_max: float, sigma: float) -> np.ndarray:
     _check(s_max, sigma)
     x = _F16_VALID_VALUES / s_max - 1.0
     table = np.full(1 << 16, np.nan)
-    table[_F16_VALID_CODES] = np.exp(x * x * (-0.5 / (sigma * sigma)))
+    values = np.exp(x * x * (-0.5 / (sigma * sigma)))
+    values[values < LIKELIHOOD_FLUSH] = 0.0  # keep L · p normal (see rotation._FLUSH)
+    table[_F16_VALID_CODES] = values
     return table
 
 
@@ -58,6 +61,7 @@ def similarity_likelihood(sims: np.ndarray, s_max: float, sigma: float) -> np.nd
     with np.errstate(invalid="ignore", over="ignore"):
         x = s / s_max - 1.0
         out = np.exp(x * x * (-0.5 / (sigma * sigma)))
+    out[out < LIKELIHOOD_FLUSH] = 0.0
     bad = ~(np.abs(s) <= SIMILARITY_LIMIT)  # NaN compares False: caught too
     if bad.any():
         out[bad] = np.nan

@@ -59,7 +59,7 @@ __all__ = ["RBPFTracker", "ScoringPlan", "TrackEstimate", "ScoreError", "TrackSt
 
 # Per-axis variance (rad²) of the rotation vector of a uniformly random rotation: E[θ²] / 3 = (π²/3 + 2) / 3.
 _UNIFORM_ROTATION_VAR = (math.pi**2 / 3.0 + 2.0) / 3.0
-_TINY = 1e-280  # marginals below this are recomputed in the log domain (float64 precision is gone)
+_TINY = 1e-100  # marginals below this are recomputed in the log domain (flushed likelihoods may matter)
 _INIT_CHUNK_ROWS = 128  # rows of a full-codebook reply turned into likelihoods at a time (memory bound)
 
 COUNTERS = (

@@ -36,6 +36,10 @@ import scipy.sparse as sp
 
 from rbpose.common.geometry import markley_mean, normalize_quaternion, quaternion_conjugate, quaternion_multiply
 
+# Probabilities and kernel weights below this are set to 0. It keeps every product of two stored values a
+# normal float64 (> 2.2e-308): denormal arithmetic is ~50x slower on x86 and would stall the filter.
+_FLUSH = 1e-150
+
 __all__ = [
     "CodebookView",
     "RotationGraph",
@@ -136,18 +140,20 @@ class RotationGraph:
         support (the support and all its neighbours), conserving every particle's mass exactly.
         """
         support = np.asarray(support, dtype=np.int64)
-        nbr = self.neighbours[support]
-        w = np.exp(self.theta2[support] * (-0.5 / (sigma_rad * sigma_rad))) / self.kernel_norm(sigma_rad)
+        nbr = self.neighbours[support]  # (S, W): self first, padding points at self with weight 0
+        w = np.exp(self.theta2[support] * (-0.5 / (sigma_rad * sigma_rad)))
+        w *= 1.0 / self.kernel_norm(sigma_rad)
+        w[w < _FLUSH] = 0.0
         w[:, 0] = 1.0 - w[:, 1:].sum(axis=1)
-        valid = np.isfinite(self.theta2[support])
         mask = np.zeros(self.size, dtype=bool)
-        mask[nbr[valid]] = True
+        mask[nbr] = True
         new_support = np.flatnonzero(mask).astype(np.int32)
         lut = np.empty(self.size, dtype=np.int64)
         lut[new_support] = np.arange(new_support.size)
-        indptr = np.zeros(support.size + 1, dtype=np.int64)
-        np.cumsum(valid.sum(axis=1), out=indptr[1:])
-        Dt = sp.csc_matrix((w[valid], lut[nbr[valid]], indptr), shape=(new_support.size, support.size))
+        width = nbr.shape[1]
+        indptr = np.arange(0, support.size * width + 1, width)
+        # Padding repeats the column's own row index with weight 0; duplicates are summed by the product.
+        Dt = sp.csc_matrix((w.ravel(), lut[nbr].ravel(), indptr), shape=(new_support.size, support.size))
         return new_support, Dt
 
     def diffuse(self, posterior: RotationPosterior, sigma_rad: float, steps: int = 1) -> RotationPosterior:
@@ -281,7 +287,7 @@ def _pruned(support: np.ndarray, prob: np.ndarray, mass: np.ndarray, max_size: i
     ``prob`` (S, N) (consumed; any positive scale per column)."""
     total = mass.sum()
     rel = mass / total if total > 0 else np.full(mass.size, 1.0 / mass.size)
-    keep = rel >= min_mass
+    keep = (rel >= min_mass) & (rel > 0)  # rotations without mass are dropped even when min_mass is 0
     if keep.sum() > max_size:
         keep = np.zeros(mass.size, dtype=bool)
         keep[np.argpartition(-rel, max_size - 1)[:max_size]] = True
@@ -295,6 +301,7 @@ def _pruned(support: np.ndarray, prob: np.ndarray, mass: np.ndarray, max_size: i
         prob[:, empty] = (rel / rel.sum())[:, None]
         col[empty] = 1.0
     prob /= col
+    np.copyto(prob, 0.0, where=prob < _FLUSH)
     return RotationPosterior(support, prob)
 
 

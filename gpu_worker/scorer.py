@@ -15,7 +15,8 @@ particle's code can change in the last bits with the batch it is encoded in (mea
 layers and the codebook matmul differ by ~1e-6 between batch sizes, convolutions do not). With
 ``batch_invariant=True`` (default) the encoder and the matmul always run on fixed-size chunks of
 ``chunk_rois`` rows (the last one zero-padded), which makes every result bit-identical whatever the batch
-composition, at the cost of padding (< ``chunk_rois`` rows per object and call). ``batch_invariant=False``
+composition, at the cost of padding (< ``chunk_rois`` rows per object and call; a 1-RoI job costs a whole
+chunk). ``batch_invariant=False``
 makes one call per object (results then agree to ~1e-6 in float32 and ~1e-2 in bfloat16).
 
 Precision: codes are held on the encoder's device, float32 on CPU (bf16 matmul output would quantise cosines
@@ -76,8 +77,13 @@ class CodebookLike(Protocol):
 
 
 def default_chunk_rois(device: torch.device) -> int:
-    """Rows per fixed-shape encoder / matmul call in batch-invariant mode: 32 on CPU, 256 on CUDA."""
-    return 256 if device.type == "cuda" else 32
+    """Rows per fixed-shape encoder / matmul call in batch-invariant mode: 50 on CPU, 200 on CUDA.
+
+    Particle counts are usually multiples of 50 (100, 200, 300), so little is padded; on 1 CPU thread
+    (fast profile, bf16) chunks of 50 cost 9.8 ms for 100 RoIs against 9.4 ms in one call, and 81 ms against
+    177 ms for 800 RoIs (smaller working set); chunks of 32 would cost 18.7 ms for 100 RoIs.
+    """
+    return 200 if device.type == "cuda" else 50
 
 
 @dataclass
@@ -345,8 +351,12 @@ class ObjectScorer:
             if job.support is None or len(job.support) == 0:
                 support_sims = np.zeros((counts[j], 0), np.float16)
             else:
-                sup = torch.as_tensor(np.asarray(job.support, dtype=np.int64), device=self.device)
-                support_sims = sims[rows].index_select(1, sup).to(torch.float16).cpu().numpy()
+                sup_np = np.asarray(job.support, dtype=np.int64)
+                if len(sup_np) == self.num_codes and np.array_equal(sup_np, np.arange(self.num_codes)):
+                    support_sims = sims[rows].to(torch.float16).cpu().numpy()  # all rotations: no gather
+                else:
+                    sup = torch.as_tensor(sup_np, device=self.device)
+                    support_sims = sims[rows].index_select(1, sup).to(torch.float16).cpu().numpy()
             top_sims, top_idx = tops[j]
             results.append(
                 ScoreResult(

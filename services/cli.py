@@ -15,6 +15,10 @@ import sys
 
 # Rendering is headless everywhere: pick EGL before anything imports OpenGL.
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+# Several rbpose processes share few cores: OpenMP threads that spin while waiting make every process that
+# shares a core with them crawl (measured: a 100-RoI encode took 105 ms instead of 11 ms next to one other
+# busy process). Passive waiting must be chosen before torch loads its OpenMP runtime.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 #: subcommand -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {

@@ -47,6 +47,7 @@ def bus_env(endpoint: str, base: dict[str, str] | None = None) -> dict[str, str]
     env["RBPOSE_ZENOH_LISTEN"] = "tcp/127.0.0.1:0"
     env["RBPOSE_ZENOH_MULTICAST"] = "0"
     env.setdefault("PYOPENGL_PLATFORM", "egl")
+    env.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # see services/cli.py
     env["PYTHONUNBUFFERED"] = "1"
     return env
 

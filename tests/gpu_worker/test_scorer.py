@@ -83,7 +83,7 @@ def mixed_jobs() -> list[ScoreJob]:
     img_a, img_b = textured_image(0), textured_image(1)
     return [
         ScoreJob("bowl", img_a, K, translations(7, 1), None, 0),
-        ScoreJob("mug", img_a, K, translations(50, 2), np.array([3, 1, 4, 1, 5], np.int32), 5),
+        ScoreJob("mug", img_a, K, translations(120, 2), np.array([3, 1, 4, 1, 5], np.int32), 5),
         ScoreJob("bowl", img_b, K, translations(1, 3), np.arange(40, dtype=np.int32), 5),
         ScoreJob("bowl", img_b, K, translations(33, 4), np.array([0, 99], np.int32), 20),
         ScoreJob("mug", torch.from_numpy(img_b), K, translations(0, 5), np.array([2], np.int32), 3),
@@ -165,11 +165,24 @@ def test_result_fields_follow_the_contract(scorers: dict) -> None:
         assert res.best.shape == (n,) and res.best.dtype == np.float32
         assert set(res.timings) == {"crop", "encode", "compare", "total"}
         assert all(v >= 0 for v in res.timings.values())
-    # batch_rois counts the RoIs of the object's encoder call: bowl 7 + 1 + 33, mug 50 + 0
-    assert [r.batch_rois for r in results] == [41, 50, 41, 41, 50]
+    # batch_rois counts the RoIs of the object's encoder call: bowl 7 + 1 + 33, mug 120 + 0
+    assert [r.batch_rois for r in results] == [41, 120, 41, 41, 120]
     # the support entry repeated in a job gives the same column twice
     assert np.array_equal(results[1].support_sims[:, 1], results[1].support_sims[:, 3])
     assert np.all(results[1].top_sims[:, 0].astype(np.float32) >= results[1].support_sims.max(axis=1) - 1e-3)
+
+
+def test_all_rotations_support_is_the_whole_similarity_row(scorers: dict) -> None:
+    scorer = scorers[torch.float32]
+    M = scorer["bowl"].num_codes
+    (res,) = scorer.score([ScoreJob("bowl", textured_image(0), K, translations(9, 3), np.arange(M), top_k=7)])
+    full = res.support_sims.astype(np.float32)
+    assert full.shape == (9, M)
+    assert np.allclose(full.max(axis=1), res.best, atol=1e-3)
+    assert np.array_equal(np.sort(full, axis=1)[:, ::-1][:, :7], res.top_sims.astype(np.float32))
+    assert np.array_equal(np.take_along_axis(full, res.top_idx.astype(np.int64), axis=1), res.top_sims)
+    (sub,) = scorer.score([ScoreJob("bowl", textured_image(0), K, translations(9, 3), np.arange(M)[::-1])])
+    assert np.array_equal(sub.support_sims, res.support_sims[:, ::-1])
 
 
 def test_encoder_and_codebook_sizes_must_match() -> None:

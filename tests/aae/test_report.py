@@ -1,0 +1,56 @@
+"""Report figures and the aae commands (rbpose codebook / model report / bench encoder) on the tiny model."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+
+from rbpose.aae.codebook import RotationCodebook
+from rbpose.aae.report import rotation_errors_deg
+from rbpose.common.geometry import axis_angle_to_matrix, random_rotations
+from rbpose.services.cli import main as rbpose_main
+
+
+def test_rotation_errors_ignore_the_symmetry_axis_only():
+    R = random_rotations(20, np.random.default_rng(0))
+    spin = axis_angle_to_matrix(np.array([0.0, 0.0, 1.3]))  # about the object's z axis
+    tilt = axis_angle_to_matrix(np.array([0.3, 0.0, 0.0]))
+    sym = {"type": "continuous", "axis": [0.0, 0.0, 1.0]}
+    assert np.allclose(rotation_errors_deg(R @ spin, R, sym), 0.0, atol=1e-5)
+    assert np.allclose(rotation_errors_deg(R @ spin, R), np.degrees(1.3))
+    assert np.allclose(rotation_errors_deg(R @ tilt, R, sym), np.degrees(0.3), atol=1e-5)
+
+
+def test_codebook_command_rebuilds_with_another_spacing(tmp_path, tiny_run, capsys):
+    _, result = tiny_run
+    folder = tmp_path / "m"
+    shutil.copytree(result.out_dir, folder, ignore=shutil.ignore_patterns("cache", "checkpoint.pt"))
+    assert rbpose_main(["codebook", "--model", str(folder), "--spacing", "40", "--no-progress"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    cb = RotationCodebook.load(folder)
+    assert out["size"] == cb.size and cb.spacing_deg == 40.0 and cb.size < 400
+
+
+def test_model_report_command(tmp_path, tiny_run, capsys):
+    _, result = tiny_run
+    png = tmp_path / "r.png"
+    rc = rbpose_main(["model", "report", str(result.out_dir), "--queries", "20", "--depth-rotations", "3",
+                      "--png", str(png)])
+    assert rc == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert png.is_file() and png.stat().st_size > 10_000
+    for key in ("clean", "augmented", "grid_floor"):
+        assert 0.0 <= rep["retrieval"][key]["median_deg"] <= 180.0
+    d = rep["depth_cue"]
+    assert len(d["crop_scales"]) == len(d["mean_best_similarity"]) == 15 and 0.7 <= d["peak_scale"] <= 1.4
+    assert rep["throughput"]["batch100_rois_per_s"] > 0 and set(rep["bars"]) >= {"depth_peak_within_5pct"}
+
+
+def test_bench_encoder_prints_json(capsys):
+    assert rbpose_main(["bench", "encoder", "--profiles", "fast", "--batch", "1", "8", "--seconds", "0.05",
+                        "--threads", "1"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    case = rep["cases"][0]
+    assert rep["bench"] == "encoder" and case["profile"] == "fast" and case["batch8_rois_per_s"] > 0
