@@ -18,7 +18,13 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["SIMILARITY_LIMIT", "LIKELIHOOD_FLUSH", "likelihood_table", "similarity_likelihood", "log_similarity_likelihood"]
+__all__ = [
+    "SIMILARITY_LIMIT",
+    "LIKELIHOOD_FLUSH",
+    "likelihood_table",
+    "similarity_likelihood",
+    "log_similarity_likelihood",
+]
 
 SIMILARITY_LIMIT = 1.001  # cosine similarities beyond ±this are invalid (float16 rounding allowed)
 LIKELIHOOD_FLUSH = 1e-150  # likelihoods below this are 0 (rows left all-zero are redone in log space)

@@ -33,7 +33,7 @@ def interval_ratio(dt: float, params: FilterParams) -> float:
 
 
 def motion_noise_std(dt: float, params: FilterParams, inflation: float = 1.0) -> np.ndarray:
-    """Per-axis noise std (3,) = (σ_u px, σ_v px, σ_z m) for an interval ``dt`` (s), scaled by ``inflation``."""
+    """Per-axis noise std (3,) = (σ_u px, σ_v px, σ_z m) for an interval ``dt`` (s), times ``inflation``."""
     scale = math.sqrt(interval_ratio(dt, params)) * inflation
     return np.array([params.sigma_uv_px, params.sigma_uv_px, params.sigma_z_m]) * scale
 
@@ -63,7 +63,9 @@ def predict_uvz(
     return out
 
 
-def velocity_from_means(previous: np.ndarray, current: np.ndarray, elapsed_s: float, params: FilterParams) -> np.ndarray:
+def velocity_from_means(
+    previous: np.ndarray, current: np.ndarray, elapsed_s: float, params: FilterParams
+) -> np.ndarray:
     """Mean displacement (3,) per reference interval between two estimates (u, v, z) ``elapsed_s`` apart."""
     ratio = interval_ratio(elapsed_s, params)
     return (np.asarray(current, dtype=np.float64) - np.asarray(previous, dtype=np.float64)) / ratio

@@ -117,10 +117,12 @@ class FilterParams:
         if self.motion_model not in MOTION_MODELS:
             raise ParamsError(f"motion_model must be one of {MOTION_MODELS}, got {self.motion_model!r}")
         if self.min_depth_m >= self.max_depth_m:
-            raise ParamsError(f"min_depth_m ({self.min_depth_m}) must be below max_depth_m ({self.max_depth_m})")
+            raise ParamsError(
+                f"min_depth_m ({self.min_depth_m}) must be below max_depth_m ({self.max_depth_m})"
+            )
         depths = self.search_depths_m
         if not isinstance(depths, tuple) or not depths or not all(_is_real(d) and d > 0 for d in depths):
-            raise ParamsError(f"search_depths_m must be a non-empty tuple of positive depths (m), got {depths!r}")
+            raise ParamsError(f"search_depths_m must be a non-empty tuple of positive depths, got {depths}")
 
     # ------------------------------------------------------------------------------------------------
     @classmethod

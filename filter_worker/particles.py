@@ -29,7 +29,9 @@ class TranslationParticles:
         self.uvz = np.asarray(self.uvz, dtype=np.float64)
         self.log_w = np.asarray(self.log_w, dtype=np.float64)
         if self.uvz.ndim != 2 or self.uvz.shape[1] != 3 or self.log_w.shape != (self.uvz.shape[0],):
-            raise ValueError(f"particles: uvz (N, 3) and log_w (N,) disagree: {self.uvz.shape} vs {self.log_w.shape}")
+            raise ValueError(
+                f"particles: uvz (N, 3) and log_w (N,) disagree: {self.uvz.shape} vs {self.log_w.shape}"
+            )
 
     @classmethod
     def uniform(cls, uvz: np.ndarray) -> TranslationParticles:

@@ -161,9 +161,12 @@ class RBPFTracker:
         self.K = K
         self.params = FilterParams() if params is None else params
         self.rng = np.random.default_rng() if rng is None else rng
-        self.graph = RotationGraph.from_codebook(codebook, self.params.rotation_diffusion_deg) if graph is None else graph
-        if self.graph.size != np.asarray(codebook.quaternions).shape[0]:
-            raise ValueError(f"graph has {self.graph.size} rotations, codebook {np.asarray(codebook.quaternions).shape[0]}")
+        if graph is None:
+            graph = RotationGraph.from_codebook(codebook, self.params.rotation_diffusion_deg)
+        self.graph = graph
+        m = np.asarray(codebook.quaternions).shape[0]
+        if graph.size != m:
+            raise ValueError(f"rotation graph has {graph.size} rotations, the codebook {m}")
         spacing = getattr(codebook, "spacing_deg", None)
         self._spacing_rad = math.radians(spacing) if isinstance(spacing, (int, float)) and spacing > 0 else (
             self.graph.spacing_rad
@@ -229,7 +232,8 @@ class RBPFTracker:
         q_allo = matrix_to_quaternion(egocentric_to_allocentric(R, t))
         n = self.params.n_particles
         uvz = np.repeat(translation_to_uvz(t, self.K)[None, :], n, axis=0)
-        self._reset(TranslationParticles.uniform(uvz), RotationPosterior.concentrated(n, int(self.graph.nearest(q_allo))))
+        nearest = int(self.graph.nearest(q_allo))
+        self._reset(TranslationParticles.uniform(uvz), RotationPosterior.concentrated(n, nearest))
         self._state = "initialising"
 
     def init_from_box(self, x: float, y: float, w: float, h: float) -> None:
@@ -456,11 +460,11 @@ class RBPFTracker:
             stats.mode_masses, self._frame_id, ess, self.rotations.size,
         )
 
-    # ------------------------------------------------------------------------------------------------ internals
+    # -------------------------------------------------------------------------------------------- internals
     def _require_started(self, what: str) -> None:
         if self._state == "empty":
             raise TrackStateError(
-                f"{what}: track not initialised; call init_from_pose, init_from_box or accept_global_search first"
+                f"{what}: track not initialised; call init_from_pose, init_from_box or accept_global_search"
             )
 
     def _newer(self, frame_id: int | None, stream: str) -> bool:
@@ -562,7 +566,8 @@ class RBPFTracker:
             if a is None:
                 self._reject(f"score result has no {name!r}")
             arrays[name] = np.asarray(a)
-        sims, top_idx, top_sims, best = arrays["support_sims"], arrays["top_idx"], arrays["top_sims"], arrays["best"]
+        sims, top_idx = arrays["support_sims"], arrays["top_idx"]
+        top_sims, best = arrays["top_sims"], arrays["best"]
         n = plan.translations.shape[0]
         s = self.n_rotations if plan.support is None else plan.support.shape[0]
         if sims.size == 0 or best.size == 0:

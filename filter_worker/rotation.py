@@ -34,7 +34,12 @@ from typing import Protocol
 import numpy as np
 import scipy.sparse as sp
 
-from rbpose.common.geometry import markley_mean, normalize_quaternion, quaternion_conjugate, quaternion_multiply
+from rbpose.common.geometry import (
+    markley_mean,
+    normalize_quaternion,
+    quaternion_conjugate,
+    quaternion_multiply,
+)
 
 # Probabilities and kernel weights below this are set to 0. It keeps every product of two stored values a
 # normal float64 (> 2.2e-308): denormal arithmetic is ~50x slower on x86 and would stall the filter.
@@ -84,7 +89,7 @@ class RotationGraph:
         m = q.shape[0]
         nb = np.asarray(neighbours)
         if nb.ndim != 2 or nb.shape[0] != m or not np.issubdtype(nb.dtype, np.integer):
-            raise ValueError(f"codebook neighbours must be an integer (M={m}, k) array, got {nb.dtype} {nb.shape}")
+            raise ValueError(f"codebook neighbours must be integer (M={m}, k), got {nb.dtype}{nb.shape}")
         if nb.size and (nb.min() < 0 or nb.max() >= m):
             raise ValueError(f"codebook neighbour indices must lie in [0, {m})")
         rows = np.repeat(np.arange(m), nb.shape[1])
@@ -92,9 +97,8 @@ class RotationGraph:
         keep = rows != cols
         rows, cols = rows[keep], cols[keep]
         # Symmetrise: j ~ n if either lists the other (kNN lists are not symmetric).
-        adj = sp.csr_matrix(
-            (np.ones(2 * rows.size), (np.concatenate([rows, cols]), np.concatenate([cols, rows]))), shape=(m, m)
-        )
+        both = (np.concatenate([rows, cols]), np.concatenate([cols, rows]))
+        adj = sp.csr_matrix((np.ones(2 * rows.size), both), shape=(m, m))
         adj.sum_duplicates()
         degree = np.diff(adj.indptr)
         width = 1 + (int(degree.max()) if degree.size else 0)
@@ -191,7 +195,8 @@ class RotationPosterior:
         self.prob = np.ascontiguousarray(self.prob, dtype=np.float64)
         if self.support.ndim != 1 or self.prob.ndim != 2 or self.prob.shape[0] != self.support.shape[0]:
             raise ValueError(
-                f"rotation posterior: support (S,) and prob (S, N) disagree: {self.support.shape} vs {self.prob.shape}"
+                f"rotation posterior: support (S,) and prob (S, N) disagree: "
+                f"{self.support.shape} vs {self.prob.shape}"
             )
 
     @classmethod
@@ -381,4 +386,4 @@ def rotation_statistics(
     delta = quaternion_log(quaternion_multiply(qt[members], quaternion_conjugate(dominant)[None, :]))
     wm = wt[members] / wt[members].sum()
     cov = (delta * wm[:, None]).T @ delta + np.eye(3) * (quantisation_rad**2 / 12.0)
-    return RotationStatistics(mean=dominant, covariance=cov, modes=np.stack(means), mode_masses=cluster_mass[reported])
+    return RotationStatistics(dominant, cov, np.stack(means), cluster_mass[reported])

@@ -52,8 +52,9 @@ def synthetic_codebook(
 
     The crop side is 1.2 × the object's projected diameter at ``d_render_m``.
     """
-    q = make_rotation_grid(spacing_deg).quaternions if quaternions is None else normalize_quaternion(quaternions)
-    q = q.astype(np.float32)
+    if quaternions is None:
+        quaternions = make_rotation_grid(spacing_deg).quaternions
+    q = normalize_quaternion(quaternions).astype(np.float32)
     nb, ang = nearest_neighbours(q, k)
     spacing = float(np.median(ang[:, 0]))
     cb = RotationCodebook(
@@ -104,8 +105,10 @@ class SyntheticSimilarity:
     noise: float = 0.005
     symmetries: np.ndarray = field(default_factory=lambda: np.array([[1.0, 0.0, 0.0, 0.0]]))
 
-    def similarities(self, translations: np.ndarray, T_cam_obj: np.ndarray | None, rng: np.random.Generator) -> np.ndarray:
-        """Full similarity matrix (N, M) float32 of particle translations (N, 3) m; ``T_cam_obj`` None = absent."""
+    def similarities(
+        self, translations: np.ndarray, T_cam_obj: np.ndarray | None, rng: np.random.Generator
+    ) -> np.ndarray:
+        """Full similarities (N, M) float32 of particle translations (N, 3) m; ``T_cam_obj`` None = absent."""
         t = np.asarray(translations, dtype=np.float64)
         m = self.codebook.quaternions.shape[0]
         sims = np.full((t.shape[0], m), self.background, dtype=np.float64)
@@ -118,10 +121,13 @@ class SyntheticSimilarity:
             dots = dots.reshape(t.shape[0], -1, m).max(axis=1)
             theta = 2.0 * np.arccos(np.clip(dots, 0.0, 1.0))
             f = self.K[0, 0]
-            side = self.codebook.crop_side_px * (self.codebook.d_render_m / t[:, 2]) * (f / self.codebook.f_ref_px)
-            centre_err = np.linalg.norm(project_points(t, self.K) - project_points(T[:3, 3], self.K), axis=1) / side
+            cb = self.codebook
+            side = cb.crop_side_px * (cb.d_render_m / t[:, 2]) * (f / cb.f_ref_px)
+            offset = project_points(t, self.K) - project_points(T[:3, 3], self.K)
+            centre_err = np.linalg.norm(offset, axis=1) / side
             scale_err = np.log(t[:, 2] / T[2, 3])
-            trans = np.exp(-0.5 * (centre_err / self.centre_sigma) ** 2 - 0.5 * (scale_err / self.scale_sigma) ** 2)
+            z2 = (centre_err / self.centre_sigma) ** 2 + (scale_err / self.scale_sigma) ** 2
+            trans = np.exp(-0.5 * z2)
             rot = np.exp(-0.5 * (theta / np.radians(self.rotation_sigma_deg)) ** 2)
             sims += (self.peak - self.background) * rot * trans[:, None]
         sims += rng.standard_normal(sims.shape) * self.noise
@@ -147,4 +153,5 @@ class SyntheticSimilarity:
             top_idx = np.zeros((n, 0), dtype=np.int32)
         top_sims = np.take_along_axis(full, top_idx, 1).astype(np.float16)
         sub = full if support is None else full[:, np.asarray(support)]
-        return SimilarityScores(sub.astype(np.float16), top_idx, top_sims, full.max(axis=1).astype(np.float32))
+        best = full.max(axis=1).astype(np.float32)
+        return SimilarityScores(sub.astype(np.float16), top_idx, top_sims, best)

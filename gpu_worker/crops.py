@@ -379,4 +379,5 @@ def crop_rois(
     if is_tensor:
         return crop_rois_grid_sample(image, K, translations, geometry, antialias)
     _check_image_numpy(image)
+    image = np.ascontiguousarray(image)  # e.g. a BGR→RGB view with negative strides
     return crop_rois_grid_sample(torch.from_numpy(image), K, translations, geometry, antialias).numpy()

@@ -351,7 +351,7 @@ class ObjectScorer:
             if job.support is None or len(job.support) == 0:
                 support_sims = np.zeros((counts[j], 0), np.float16)
             else:
-                sup_np = np.asarray(job.support, dtype=np.int64)
+                sup_np = np.ascontiguousarray(job.support, dtype=np.int64)
                 if len(sup_np) == self.num_codes and np.array_equal(sup_np, np.arange(self.num_codes)):
                     support_sims = sims[rows].to(torch.float16).cpu().numpy()  # all rotations: no gather
                 else:

@@ -2,9 +2,10 @@
 
 The scores come from the synthetic measurement model (:mod:`rbpose.filter_worker.synthetic`) for a moving
 object and are computed outside the timed region: the figure is everything the filter process does per frame
-except waiting for the scorer (see :func:`bench_step` for the replay that separates the two). Scenarios: the default parameters (the support settles where the posterior
-has mass) and supports forced to a fixed size (``support_min_mass`` 0, ``support_max_size`` S) to bound the
-cost of a wide posterior; particle counts 50 / 100 / 200 / 400 on a ~15,000-rotation codebook (10° grid).
+except waiting for the scorer (see :func:`bench_step` for the replay that separates the two). Scenarios:
+the default parameters (the support settles where the posterior has mass) and supports forced to a fixed
+size (``support_min_mass`` 0, ``support_max_size`` S) to bound the cost of a wide posterior; particle
+counts 50 / 100 / 200 / 400 on a ~15,000-rotation codebook (10° grid).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ __all__ = ["add_arguments", "run", "bench_step"]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--spacing-deg", type=float, default=10.0, help="codebook grid spacing (10° ≈ 14,868)")
+    parser.add_argument("--spacing-deg", type=float, default=10.0, help="grid spacing (10° ≈ 14,868)")
     parser.add_argument("--neighbours", type=int, default=12, help="k of the codebook neighbour lists")
     parser.add_argument("--frames", type=int, default=60, help="timed frames per scenario")
     parser.add_argument("--warmup", type=int, default=15, help="untimed frames before timing")

@@ -123,7 +123,8 @@ def run(args: argparse.Namespace) -> int:
             time.sleep(1.0)  # let the last poses arrive
             client.stop("demo")
             time.sleep(0.3)
-    failed = [n for n in group.failed() if n != "camera" or group.procs[n].returncode not in (0, -15)]
+    # After Ctrl-C the children were stopped on purpose: their exit codes say nothing.
+    failed = [] if stop.is_set() else group.failed()
     if stop.is_set():
         print("rbpose demo: interrupted; all processes stopped", file=sys.stderr)
     report = write_report(out, args, scene, folder)

@@ -162,6 +162,10 @@ def test_output_follows_the_input_type_and_empty_batches_work() -> None:
     assert crop_rois_grid_sample(timg, K, t, GEOM).device == timg.device
     for method in ("cv2", "grid_sample"):
         assert crop_rois(img, K, np.zeros((0, 3)), GEOM, method=method).shape == (0, 64, 64, 3)
+        flipped = img[:, :, ::-1]  # a channel-reversed view (negative strides), as from BGR → RGB
+        assert np.array_equal(
+            crop_rois(flipped, K, t, GEOM, method=method), crop_rois(flipped.copy(), K, t, GEOM, method=method)
+        )
 
 
 def test_geometry_is_read_from_any_codebook_like_object() -> None:
