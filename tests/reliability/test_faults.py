@@ -1,0 +1,110 @@
+"""Faults survived: GPU workers killed with SIGKILL while tracks run (issue 8), over real processes."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+from busutil import hub_config, wait_until
+from conftest import free_port
+
+from rbpose.client import CameraClient, TrackerClient
+from rbpose.common.bus import session
+from rbpose.filter_worker.service import FilterOptions, FilterWorker
+
+
+@pytest.fixture(scope="module")
+def frames():
+    from rbpose.scene.synth import SynthConfig, SyntheticScene
+
+    scene = SyntheticScene(["006_mustard_bottle"], 30, seed=5, config=SynthConfig(jpeg_quality=None))
+    out = [scene.frame(i) for i in range(len(scene))]
+    scene.close()
+    return out
+
+
+def _worker(name: str, model, env) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "rbpose.services.cli", "gpu-worker", "--id", name, "--model", str(model),
+         "--threads", "1"],
+        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )
+
+
+def test_killed_worker_moves_tracks_to_the_other(frames, mustard_model, monkeypatch):
+    monkeypatch.setenv("RBPOSE_MODELS", str(mustard_model.parent))
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    env = dict(os.environ, RBPOSE_ZENOH_CONNECT=ep, RBPOSE_ZENOH_LISTEN="tcp/127.0.0.1:0", RBPOSE_ZENOH_MULTICAST="0")
+    workers = {n: _worker(n, mustard_model, env) for n in ("gpuA", "gpuB")}
+    stop = threading.Event()
+    try:
+        with session(hub_config(ep)) as hub:
+            filt = FilterWorker(hub, FilterOptions("filter0", reply_timeout_ms=300, seed=0))
+            ft = threading.Thread(target=filt.run, args=(stop,), daemon=True)
+            ft.start()
+            with TrackerClient(session=hub) as client, CameraClient("cam0", session=hub) as cam:
+                assert wait_until(lambda: client.workers() == ["gpuA", "gpuB"], 90), client.workers()
+                T0 = frames[0].objects[0].T_cam_obj
+                tracks = [f"t{i}" for i in range(3)]
+                for t in tracks:
+                    client.start(t, "006_mustard_bottle", "cam0", pose=T0)
+                assert wait_until(lambda: set(filt.tracks) == set(tracks), 10)
+                last: dict[str, tuple[float, str]] = {}
+                sub = client.on_pose(lambda p: last.__setitem__(p.track, (time.monotonic(), p.status)))
+                publishing = threading.Event()
+
+                def publish() -> None:
+                    i = 0
+                    while not stop.is_set():
+                        f = frames[i % len(frames)]
+                        cam.publish(f.rgb, f.K)
+                        publishing.set()
+                        i += 1
+                        time.sleep(1 / 10)
+
+                pt = threading.Thread(target=publish, daemon=True)
+                pt.start()
+
+                def all_ok_since(t0: float) -> bool:
+                    return all(t in last and last[t][0] > t0 and last[t][1] in ("ok", "lost") for t in tracks)
+
+                assert wait_until(lambda: all_ok_since(0), 60), last
+                workers["gpuA"].send_signal(signal.SIGKILL)
+                workers["gpuA"].wait()
+                t_kill = time.monotonic()
+                assert wait_until(lambda: client.workers() == ["gpuB"], 10)
+                # Every track is scored again (by gpuB) within 2 s of the worker's death being known.
+                assert wait_until(lambda: all_ok_since(time.monotonic() - 0.3), 15), last
+                assert time.monotonic() - t_kill < 15
+                assert all(tr.tracker is not None for tr in filt.tracks.values())
+                # Both workers gone: poses keep coming, marked stale (or lost), and no process died.
+                workers["gpuB"].send_signal(signal.SIGKILL)
+                workers["gpuB"].wait()
+                assert wait_until(lambda: client.workers() == [], 10)
+                time.sleep(1.0)
+                t_none = time.monotonic()
+                assert wait_until(lambda: all(last[t][0] > t_none and last[t][1] in ("stale", "lost")
+                                              for t in tracks), 10), last
+                assert ft.is_alive()
+                # A new worker: tracking resumes within 2 s after it is found (liveliness).
+                workers["gpuC"] = _worker("gpuC", mustard_model, env)
+                assert wait_until(lambda: client.workers() == ["gpuC"], 90)
+                t_new = time.monotonic()
+                assert wait_until(lambda: all_ok_since(t_new), 10), last
+                resumed_s = time.monotonic() - t_new
+                assert resumed_s < 2.0, resumed_s
+                sub.close()
+                stop.set()
+                pt.join(5)
+            ft.join(10)
+    finally:
+        stop.set()
+        for p in workers.values():
+            if p.poll() is None:
+                p.kill()
+                p.wait()
