@@ -273,13 +273,15 @@ def photometric(x: torch.Tensor, cfg: AugmentConfig, g: torch.Generator) -> torc
 
 
 def augment_batch(views: torch.Tensor, backgrounds: BackgroundPool, cfg: AugmentConfig,
-                  g: torch.Generator, random_inplane: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+                  g: torch.Generator, random_inplane: bool = True, info: dict | None = None,
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
     """(input, target) pair (B, 3, S, S) float in [0, 1] from clean views (B, 4, S, S) uint8 RGBA.
 
     Target: the view after a uniformly random in-plane rotation (``random_inplane``: the cached views have
     in-plane angle 0, so this completes uniform SO(3) sampling) and the RoI scale / shift jitter (black
     background). Input: the same warped view on a real background, occluded, dropped out and
-    photometrically jittered.
+    photometrically jittered. ``info`` (a dict), if given, receives ``occlusion`` (B,): the fraction of
+    each object covered by occluders.
     """
     if views.ndim != 4 or views.shape[1] != 4:
         raise ValueError(f"views must be (B, 4, S, S) RGBA, got {tuple(views.shape)}")
@@ -304,6 +306,8 @@ def augment_batch(views: torch.Tensor, backgrounds: BackgroundPool, cfg: Augment
     use_flat = (torch.rand(b, 1, 1, 1, generator=g) < 0.3)
     fill = torch.where(use_flat, flat, patch)
     x = x * (1 - occ) + occ * fill
+    if info is not None:
+        info["occlusion"] = (occ * alpha).flatten(1).sum(1) / alpha.flatten(1).sum(1).clamp_min(1e-6)
     # Coarse dropout (input only): ~s/16-pixel cells set to black, at most a few % of the crop.
     drop_on = (torch.rand(b, 1, 1, 1, generator=g) < cfg.p_dropout).float()
     cells = max(4, s // 4)

@@ -1,9 +1,10 @@
 """Quality report of a model folder (``rbpose model report DIR``): retrieval, depth cue, throughput.
 
 - **Retrieval**: held-out renders at uniformly random rotations (rendered directly, not warped), clean and
-  augmented (random real background, occluders covering up to 30 % of the object, lighting / colour
-  jitter). Error = geodesic angle between the query rotation and the best codebook entry (for continuous
-  symmetric objects the angle between the symmetry axes, i.e. the rotation about the axis is ignored).
+  augmented (random real background, occluders covering up to 30 % of the object, lighting: gain,
+  contrast, brightness; mild noise). Error = geodesic angle between the query rotation and the best
+  codebook entry (for continuous symmetric objects the angle between the symmetry axes, i.e. the rotation
+  about the axis is ignored).
   The grid floor (error of the nearest codebook rotation, a perfect encoder) is reported beside it.
 - **Depth cue**: mean best similarity against crop-scale error 0.70 … 1.40 (the crop side scaled, the
   object rendered exactly): must peak at 1.0 for depth to be observable through crop scale.
@@ -118,19 +119,23 @@ def model_report(folder: str | os.PathLike, n_queries: int = 300, n_depth: int =
     idx_c, sim_c = retrieve(np.ascontiguousarray(clean[..., :3]))
     err_c = rotation_errors_deg(R_cb[idx_c], R_q, sym)
 
-    # Augmented queries: background, occluders (budget 30 % of the object), lighting / colour / blur / noise.
+    # Augmented queries: random real background, occluders (as many shapes as fit in 30 % of the object),
+    # lighting (gain 0.6-1.4, contrast 0.6-1.4, brightness ±0.15) and mild sensor noise; no colour shift,
+    # no blur, no geometric jitter.
     from rbpose.aae.train import _background_pool
 
     pool = _background_pool(geometry.input_size, seed + 1)
     acfg = AugmentConfig(scale_min=1.0, scale_max=1.0, shift_frac=0.0, p_occlusion=1.0, min_occlusion=0.3,
-                         max_occlusion=0.3, n_occluders=6, p_dropout=0.0)
+                         max_occlusion=0.3, n_occluders=6, p_dropout=0.0, hue_deg=0.0, saturation=(1.0, 1.0),
+                         p_blur=0.0, noise_sigma=0.02)
     g = torch.Generator().manual_seed(seed + 2)
     v = torch.from_numpy(clean).permute(0, 3, 1, 2).contiguous()
-    x, _ = augment_batch(v, pool, acfg, g, random_inplane=False)
+    aug_info: dict = {}
+    x, _ = augment_batch(v, pool, acfg, g, random_inplane=False, info=aug_info)
+    occlusion = aug_info["occlusion"].numpy()
     aug_u8 = (x.clamp(0, 1) * 255).round().to(torch.uint8).permute(0, 2, 3, 1).contiguous()
     idx_a, sim_a = retrieve(aug_u8)
     err_a = rotation_errors_deg(R_cb[idx_a], R_q, sym)
-    # Measured occlusion: the fraction of object pixels whose input differs from the clean composite strongly.
     floor = _nearest_grid_error(R_q, R_cb, sym)
 
     depth_curve = []
@@ -160,7 +165,11 @@ def model_report(folder: str | os.PathLike, n_queries: int = 300, n_depth: int =
             "clean": {"median_deg": float(np.median(err_c)), "p90_deg": float(np.percentile(err_c, 90)),
                       "mean_best_similarity": float(sim_c.mean())},
             "augmented": {"median_deg": float(np.median(err_a)), "p90_deg": float(np.percentile(err_a, 90)),
-                          "mean_best_similarity": float(sim_a.mean()), "occlusion_budget": 0.3},
+                          "mean_best_similarity": float(sim_a.mean()), "occlusion_budget": 0.3,
+                          "occlusion_mean": float(occlusion.mean()),
+                          "occlusion_p90": float(np.percentile(occlusion, 90)),
+                          "protocol": "real background, occluders <= 30 % of the object, lighting "
+                                      "(gain/contrast/brightness), noise 0.02"},
             "grid_floor": {"median_deg": float(np.median(floor)), "p90_deg": float(np.percentile(floor, 90))},
         },
         "depth_cue": {"crop_scales": list(DEPTH_SCALES), "mean_best_similarity": [round(s, 5) for s in depth_curve],

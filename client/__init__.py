@@ -5,12 +5,14 @@
   :class:`~rbpose.proto.PoseEstimate` s (blocking iterator, callback or asyncio).
 
 Both connect with the same settings as the services (:mod:`rbpose.common.config`): peer on loopback by
-default, a router's client in deployments.
+default, a router's client in deployments. :class:`NotReachableError` says, after a timeout, that no GPU
+worker or filter worker is up (``TrackerClient.wait_ready``) or that no filter took a track up
+(``TrackerClient.wait_track``). Runnable examples: ``examples/*.py``.
 """
 
 from rbpose.proto import PoseEstimate
 
-from .camera import CameraClient
-from .tracker import NotReachableError, TrackerClient
+from .camera import CameraClient, check_intrinsics
+from .tracker import NotReachableError, PoseSubscription, TrackerClient
 
-__all__ = ["CameraClient", "TrackerClient", "NotReachableError", "PoseEstimate"]
+__all__ = ["CameraClient", "TrackerClient", "PoseSubscription", "NotReachableError", "PoseEstimate", "check_intrinsics"]

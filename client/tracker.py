@@ -1,4 +1,16 @@
-"""Start tracks and receive poses from your own code: :class:`TrackerClient`."""
+"""Start tracks and receive poses from your own code: :class:`TrackerClient`.
+
+A *track* is one object followed on one camera by a filter worker. ``TrackerClient.start`` sends the command
+(any live filter worker picks it up), and the poses of every track are published on the bus; ``poses()``
+subscribes to them. Three ways to consume them:
+
+- blocking: ``for est in client.poses(track="t1"): ...`` or ``sub.get(timeout=0.1)``;
+- callback: ``client.on_pose(fn, track="t1")`` calls ``fn(est)`` from Zenoh's thread;
+- asyncio: ``async for est in client.poses(): ...``.
+
+Each ends cleanly when its subscription (or the client) is closed. Malformed messages on the pose keys are
+skipped and counted (``PoseSubscription.malformed``), never raised into user code.
+"""
 
 from __future__ import annotations
 
@@ -7,6 +19,7 @@ import logging
 import queue
 import threading
 import time
+import weakref
 from collections.abc import AsyncIterator, Callable, Iterator
 
 import numpy as np
@@ -17,15 +30,22 @@ from rbpose.common.config import BusConfig, bus_config_from
 from rbpose.common.geometry import matrix_to_quaternion
 from rbpose.proto import PoseEstimate, ProtocolError, TrackCommand, TrackList, keys
 
+__all__ = ["NotReachableError", "PoseSubscription", "TrackerClient"]
+
 log = logging.getLogger("rbpose.client")
 
 
 class NotReachableError(TimeoutError):
-    """No GPU worker or filter worker answered within the timeout."""
+    """No GPU worker or filter worker answered within the timeout (or a track was not taken up)."""
 
 
 class PoseSubscription:
-    """A live subscription to pose estimates; iterate over it, or :meth:`close` it."""
+    """A live subscription to pose estimates; iterate over it (blocking or ``async for``), or :meth:`close` it.
+
+    Created by :meth:`TrackerClient.poses` / :meth:`TrackerClient.on_pose`. Counters: ``received`` estimates
+    that passed the filters, ``malformed`` payloads skipped because they did not decode, ``dropped`` estimates
+    discarded because the queue (``maxsize``) was full (the oldest goes first: a slow reader sees the newest).
+    """
 
     def __init__(
         self,
@@ -36,73 +56,128 @@ class PoseSubscription:
         callback: Callable[[PoseEstimate], None] | None,
         maxsize: int,
     ) -> None:
+        for value, what in ((track, "track"), (object, "object"), (camera, "camera")):
+            if value is not None:
+                keys.check_id(value, what)
+        if maxsize < 1:
+            raise ValueError(f"maxsize must be >= 1, got {maxsize}")
         self._filter = (track, object, camera)
         self._callback = callback
         self._queue: queue.Queue[PoseEstimate | None] = queue.Queue(maxsize)
         self._closed = threading.Event()
-        self.skipped = client.bad  # malformed poses are counted, never raised into user code
+        self._callback_thread: int | None = None
+        self.skipped = client.bad  # the client's per-kind log of refused messages (shared by its subscriptions)
         self.received = 0
+        self.malformed = 0
+        self.dropped = 0
         key = keys.pose(track) if track else keys.ALL_POSES
         self._sub = client.session.declare_subscriber(key, self._on_sample)
 
+    @property
+    def closed(self) -> bool:
+        """True once :meth:`close` was called (iterators then end after the queued estimates)."""
+        return self._closed.is_set()
+
     def _on_sample(self, sample: zenoh.Sample) -> None:
+        if self._closed.is_set():
+            return
         try:
             est = PoseEstimate.decode(sample.payload.to_bytes())
         except ProtocolError as exc:
-            self.skipped.refuse("pose_estimate", str(exc))
+            self.malformed += 1
+            self.skipped.refuse("pose_estimate", f"{sample.key_expr}: {exc}")
             return
         track, obj, cam = self._filter
         if (track and est.track != track) or (obj and est.object != obj) or (cam and est.camera != cam):
             return
         self.received += 1
         if self._callback is not None:
+            self._callback_thread = threading.get_ident()
             try:
                 self._callback(est)
             except Exception:  # a user callback must not break the session's thread
                 log.exception("pose callback failed")
+            finally:
+                self._callback_thread = None
             return
-        try:
-            self._queue.put_nowait(est)
-        except queue.Full:  # latest wins: drop the oldest
+        while True:
             try:
-                self._queue.get_nowait()
-            except queue.Empty:
-                pass
-            self._queue.put_nowait(est)
+                self._queue.put_nowait(est)
+                return
+            except queue.Full:  # latest wins: drop the oldest
+                try:
+                    self._queue.get_nowait()
+                    self.dropped += 1
+                except queue.Empty:
+                    pass
 
     def get(self, timeout: float | None = None) -> PoseEstimate | None:
-        """The next estimate, or None after ``timeout`` s or once closed."""
+        """The next estimate, or None after ``timeout`` s (None: wait until one comes or the subscription is
+        closed) or once closed and drained."""
         if self._closed.is_set() and self._queue.empty():
             return None
-        try:
-            return self._queue.get(timeout=timeout)
-        except queue.Empty:
-            return None
+        end = None if timeout is None else time.monotonic() + timeout
+        while True:
+            step = 0.1 if end is None else min(0.1, max(0.0, end - time.monotonic()))
+            try:
+                est = self._queue.get(timeout=step)
+            except queue.Empty:
+                est = None
+            if est is not None:
+                return est
+            if self._closed.is_set() and self._queue.empty():
+                return None
+            if end is not None and time.monotonic() >= end:
+                return None
 
     def __iter__(self) -> Iterator[PoseEstimate]:
-        while not self._closed.is_set() or not self._queue.empty():
+        """Yield estimates until the subscription is closed (then the queued ones, then stop)."""
+        while True:
             est = self.get(timeout=0.1)
             if est is not None:
                 yield est
+            elif self._closed.is_set() and self._queue.empty():
+                return
 
     async def __aiter__(self) -> AsyncIterator[PoseEstimate]:
-        while not self._closed.is_set() or not self._queue.empty():
-            est = await asyncio.to_thread(self.get, 0.1)
+        """``async for est in sub``: like iteration, without blocking the event loop."""
+        while True:
+            try:
+                est = self._queue.get_nowait()
+            except queue.Empty:
+                est = None
             if est is not None:
                 yield est
+            elif self._closed.is_set() and self._queue.empty():
+                return
+            else:
+                await asyncio.to_thread(self._wait_not_empty, 0.1)
+
+    def _wait_not_empty(self, timeout: float) -> None:
+        end = time.monotonic() + timeout
+        while self._queue.empty() and not self._closed.is_set() and time.monotonic() < end:
+            time.sleep(0.005)
 
     def close(self) -> None:
-        """Stop the subscription; iterators end cleanly."""
-        if not self._closed.is_set():
-            self._closed.set()
-            try:
-                self._sub.undeclare()
-            except Exception:
-                pass
-            try:
-                self._queue.put_nowait(None)
-            except queue.Full:
-                pass
+        """Stop the subscription (idempotent); iterators end cleanly after the estimates already queued."""
+        if self._closed.is_set():
+            return
+        self._closed.set()
+        if self._callback_thread == threading.get_ident():
+            # Closed from inside its own callback: undeclaring there would wait for the callback to finish.
+            threading.Thread(target=self._undeclare, daemon=True).start()
+        else:
+            self._undeclare()
+        try:
+            self._queue.put_nowait(None)  # wakes a blocked get()
+        except queue.Full:
+            pass
+
+    def _undeclare(self) -> None:
+        try:
+            self._sub.undeclare()
+        except Exception:  # already undeclared, or the session is closed
+            pass
 
     def __enter__(self) -> PoseSubscription:
         return self
@@ -114,22 +189,33 @@ class PoseSubscription:
 class TrackerClient:
     """Control tracks and read poses.
 
-    ``start(track, object, camera, bbox=(x, y, w, h) | pose=T_cam_obj (4x4) | neither)``; ``stop(track)``;
-    ``reset(track, ...)``; ``workers()`` / ``filters()`` list live services; ``tracks()`` asks the filters;
-    ``poses(...)`` returns a :class:`PoseSubscription` (blocking iterator / asyncio ``async for``);
+    ``start(track, object, camera, bbox=(x, y, w, h) | pose=T_cam_obj (4x4) or (quaternion_wxyz, translation_m)
+    | neither)``; ``stop(track)``; ``reset(track, ...)``; ``workers()`` / ``filters()`` list live services;
+    ``wait_ready()`` waits for both; ``tracks()`` asks the filters; ``wait_track(track)`` waits until a filter
+    hosts it; ``poses(...)`` returns a :class:`PoseSubscription` (blocking iterator / asyncio ``async for``);
     ``on_pose(callback, ...)`` calls ``callback(estimate)`` for each estimate (from Zenoh's thread: keep it
-    short). Each :class:`PoseEstimate` offers ``matrix()``, ``quaternion_wxyz``, ``translation_m``,
-    ``covariance`` (6x6) and ``status``.
+    short). Each :class:`PoseEstimate` offers ``matrix()`` (4x4 ``T_cam_obj``, metres), ``quaternion_wxyz``
+    and ``translation_m`` (metres, OpenCV camera frame), ``covariance`` (6x6 over x, y, z, rx, ry, rz; m², rad²),
+    ``confidence`` and ``status`` ("initialising" | "ok" | "stale" | "lost").
+
+    ``config``: connection settings (default :func:`rbpose.common.config.bus_config_from`); ``session``: share
+    an open Zenoh session instead (not closed by :meth:`close`). Closing the client closes its subscriptions.
     """
 
     def __init__(self, config: BusConfig | None = None, *, session: zenoh.Session | None = None) -> None:
         self._own = session is None
-        self.session = session if session is not None else open_session(config or bus_config_from())
+        self.config = config if session is None else None
+        if session is None:
+            self.config = config or bus_config_from()
+            session = open_session(self.config)
+        self.session = session
         self.bad = BadInputLog(log)
         self._gpus = LivelinessWatcher(self.session, "gpu")
         self._filters = LivelinessWatcher(self.session, "filter")
         self._publishers: dict[str, zenoh.Publisher] = {}
+        self._subscriptions: weakref.WeakSet[PoseSubscription] = weakref.WeakSet()
         self._seq = 0
+        self._closed = False
 
     # -- discovery ------------------------------------------------------------------------------------------
     def workers(self) -> list[str]:
@@ -140,18 +226,40 @@ class TrackerClient:
         """Ids of the live filter workers."""
         return self._filters.alive()
 
+    def _where(self) -> str:
+        if self.config is None:
+            return "on the shared session"
+        c = self.config
+        return f"as a Zenoh {c.mode} connecting to {', '.join(c.connect) or 'nothing'}"
+
     def wait_ready(self, timeout: float = 10.0) -> None:
-        """Block until at least one GPU worker and one filter worker are alive; NotReachableError otherwise."""
+        """Block until at least one GPU worker and one filter worker are alive (liveliness tokens).
+
+        Raises NotReachableError after ``timeout`` s, naming what is missing and where this client looked.
+        """
         end = time.monotonic() + timeout
         while time.monotonic() < end:
             if self.workers() and self.filters():
                 return
             time.sleep(0.05)
-        missing = [n for n, ids in (("GPU worker", self.workers()), ("filter worker", self.filters())) if not ids]
-        raise NotReachableError(f"no {' and no '.join(missing)} reachable within {timeout:.1f} s")
+        missing = [
+            (name, cmd)
+            for name, cmd, ids in (
+                ("GPU worker", "rbpose gpu-worker", self.workers()),
+                ("filter worker", "rbpose filter-worker", self.filters()),
+            )
+            if not ids
+        ]
+        if not missing:
+            return
+        raise NotReachableError(
+            f"no {' and no '.join(n for n, _ in missing)} reachable within {timeout:.1f} s "
+            f"({self._where()}); start {' and '.join(f'`{c}`' for _, c in missing)} on the same Zenoh network "
+            "(or `rbpose up`), or pass the right --connect / --mode / --config"
+        )
 
     def tracks(self, timeout: float = 2.0) -> list[dict[str, str]]:
-        """Tracks hosted by the live filters: ``[{track, object, camera, status, filter}]``."""
+        """Tracks hosted by the live filters: ``[{track, object, camera, status, filter}]`` sorted by track."""
         out = []
         for reply in self.session.get(keys.ALL_FILTER_TRACKS, timeout=timeout):
             if reply.ok is None:
@@ -164,13 +272,37 @@ class TrackerClient:
             out += [{**t, "filter": tl.filter_id} for t in tl.tracks]
         return sorted(out, key=lambda t: t["track"])
 
+    def wait_track(self, track: str, timeout: float = 10.0) -> dict[str, str]:
+        """Block until a filter hosts ``track``; returns its :meth:`tracks` entry.
+
+        Raises NotReachableError after ``timeout`` s (no filter up, or the filter refused the start: an
+        object without a model folder, a malformed box; the filter's log says which).
+        """
+        keys.check_id(track, "track")
+        end = time.monotonic() + timeout
+        while True:
+            left = end - time.monotonic()
+            for t in self.tracks(timeout=max(0.1, min(1.0, left))):
+                if t["track"] == track:
+                    return t
+            if time.monotonic() >= end:
+                break
+            time.sleep(0.05)
+        hint = "no filter worker is up" if not self.filters() else "the filters refused it (see their log)"
+        raise NotReachableError(f"track {track!r} is not hosted by any filter after {timeout:.1f} s: {hint}")
+
     # -- commands -------------------------------------------------------------------------------------------
     def _send(self, cmd: TrackCommand) -> None:
-        self._seq += 1
-        cmd.seq = self._seq
+        if self._closed:
+            raise RuntimeError("the tracker client is closed")
+        cmd.seq = self._seq + 1
         cmd.stamp_ns = time.time_ns()
         payload = cmd.encode()
-        TrackCommand.decode(payload)  # validate here: a bad command raises in the caller, not in a filter
+        try:
+            TrackCommand.decode(payload)  # validate here: a bad command raises in the caller, not in a filter
+        except ProtocolError as exc:
+            raise ValueError(f"invalid {cmd.action} command for track {cmd.track!r}: {exc}") from None
+        self._seq = cmd.seq  # numbers only the commands actually sent
         pub = self._publishers.get(cmd.track)
         if pub is None:
             pub = self._publishers[cmd.track] = data_publisher(
@@ -189,16 +321,28 @@ class TrackerClient:
         image_size: tuple[int, int] | None = None,
         params: dict[str, float] | None = None,
     ) -> None:
-        """Start ``track`` of ``object`` on ``camera``, from a 2D box, a pose, or (neither) a global search."""
+        """Start ``track`` of ``object`` on ``camera``, from a 2D box, a pose, or (neither) a global search.
+
+        ``bbox``: (x, y, w, h) pixels; ``pose``: (4, 4) ``T_cam_obj`` in metres or ``(quaternion_wxyz (4,),
+        translation_m (3,))``; ``image_size`` (width, height) lets the box be checked against the image;
+        ``params``: per-track filter parameter overrides. Raises ValueError for a malformed command. Call
+        :meth:`wait_ready` first: a command sent while no filter listens is lost.
+        """
         self._send(self._command("start", track, object, camera, bbox, pose, image_size, params))
 
-    def reset(self, track: str, object: str, camera: str, **kw) -> None:
-        """Re-initialise ``track`` (same arguments as :meth:`start`)."""
-        self._send(
-            self._command(
-                "reset", track, object, camera, kw.get("bbox"), kw.get("pose"), kw.get("image_size"), kw.get("params")
-            )
-        )
+    def reset(
+        self,
+        track: str,
+        object: str | None = None,
+        camera: str | None = None,
+        *,
+        bbox: tuple[float, float, float, float] | None = None,
+        pose: np.ndarray | tuple[np.ndarray, np.ndarray] | None = None,
+        image_size: tuple[int, int] | None = None,
+        params: dict[str, float] | None = None,
+    ) -> None:
+        """Re-initialise ``track`` (arguments as :meth:`start`; object and camera default to the track's)."""
+        self._send(self._command("reset", track, object, camera, bbox, pose, image_size, params))
 
     def stop(self, track: str) -> None:
         """Stop ``track``."""
@@ -209,21 +353,29 @@ class TrackerClient:
         q = t = None
         if pose is not None:
             if isinstance(pose, tuple):
+                if len(pose) != 2:
+                    raise ValueError("pose as a tuple must be (quaternion_wxyz, translation_m)")
                 q, t = np.asarray(pose[0], np.float64), np.asarray(pose[1], np.float64)
+                if q.shape != (4,) or t.shape != (3,):
+                    raise ValueError(f"pose needs a (4,) quaternion and a (3,) translation, got {q.shape}, {t.shape}")
             else:
                 T = np.asarray(pose, np.float64)
                 if T.shape != (4, 4):
                     raise ValueError(f"pose must be a 4x4 matrix or (quaternion_wxyz, translation_m), got {T.shape}")
                 q, t = matrix_to_quaternion(T[:3, :3]), T[:3, 3].copy()
+            if not (np.isfinite(q).all() and np.isfinite(t).all()):
+                raise ValueError("pose contains NaN or infinite values")
+        if bbox is not None and len(bbox) != 4:
+            raise ValueError(f"bbox must be (x, y, w, h) pixels, got {bbox!r}")
         return TrackCommand(
             action,
             keys.check_id(track, "track"),
-            object,
-            camera,
+            None if object is None else keys.check_id(object, "object"),
+            None if camera is None else keys.check_id(camera, "camera"),
             bbox=None if bbox is None else tuple(float(v) for v in bbox),
             quaternion_wxyz=q,
             translation_m=t,
-            image_size=image_size,
+            image_size=None if image_size is None else (int(image_size[0]), int(image_size[1])),
             params=params,
         )
 
@@ -231,8 +383,12 @@ class TrackerClient:
     def poses(
         self, track: str | None = None, object: str | None = None, camera: str | None = None, maxsize: int = 1000
     ) -> PoseSubscription:
-        """Subscribe to estimates (optionally of one track / object / camera); iterate over the result."""
-        return PoseSubscription(self, track, object, camera, None, maxsize)
+        """Subscribe to estimates (optionally of one track / object / camera); iterate over the result.
+
+        At most ``maxsize`` estimates wait in the queue (then the oldest are dropped)."""
+        sub = PoseSubscription(self, track, object, camera, None, maxsize)
+        self._subscriptions.add(sub)
+        return sub
 
     def on_pose(
         self,
@@ -241,10 +397,21 @@ class TrackerClient:
         object: str | None = None,
         camera: str | None = None,
     ) -> PoseSubscription:
-        """Call ``callback(estimate)`` for each estimate; returns the subscription (``close()`` to stop)."""
-        return PoseSubscription(self, track, object, camera, callback, 1)
+        """Call ``callback(estimate)`` for each estimate; returns the subscription (``close()`` to stop).
+
+        The callback runs on Zenoh's thread: keep it short; an exception in it is logged, not raised."""
+        sub = PoseSubscription(self, track, object, camera, callback, 1)
+        self._subscriptions.add(sub)
+        return sub
 
     def close(self) -> None:
+        """Close the subscriptions (their iterators end), the publishers, and the session if this client
+        opened it. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        for sub in list(self._subscriptions):
+            sub.close()
         for pub in self._publishers.values():
             try:
                 pub.undeclare()

@@ -17,6 +17,7 @@ Depth is clipped to ``[min_depth_m, max_depth_m]`` so no particle ever sits behi
 from __future__ import annotations
 
 import math
+import numbers
 
 import numpy as np
 
@@ -27,7 +28,7 @@ __all__ = ["interval_ratio", "motion_noise_std", "predict_uvz", "velocity_from_m
 
 def interval_ratio(dt: float, params: FilterParams) -> float:
     """``dt / dt_ref`` after checking ``dt`` (s) is a finite positive interval."""
-    if not isinstance(dt, (int, float)) or not math.isfinite(dt) or dt <= 0:
+    if not isinstance(dt, numbers.Real) or isinstance(dt, bool) or not math.isfinite(dt) or dt <= 0:
         raise ValueError(f"frame interval dt must be a finite positive number of seconds, got {dt!r}")
     return float(dt) / params.frame_interval_s
 

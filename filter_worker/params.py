@@ -79,6 +79,9 @@ class FilterParams:
     search_stride: float = 0.25  # grid step as a fraction of the crop side at each depth
     search_max_rois: int = 2048  # the stride grows until the grid fits
     search_interval_frames: int = 10  # frames between global searches while lost
+    # best similarity a global search needs to (re)start the track; None = confidence_threshold. A coarse grid
+    # peaks lower than a tracked crop (its centres and scales are off by up to half a step).
+    search_threshold: float | None = None
 
     # ------------------------------------------------------------------------------------------------
     def __post_init__(self) -> None:
@@ -120,6 +123,9 @@ class FilterParams:
             raise ParamsError(
                 f"min_depth_m ({self.min_depth_m}) must be below max_depth_m ({self.max_depth_m})"
             )
+        st = self.search_threshold
+        if st is not None and (not _is_real(st) or not (-1.0 <= st <= 1.0)):
+            raise ParamsError(f"search_threshold must be None or a number in [-1, 1], got {st!r}")
         depths = self.search_depths_m
         if not isinstance(depths, tuple) or not depths or not all(_is_real(d) and d > 0 for d in depths):
             raise ParamsError(f"search_depths_m must be a non-empty tuple of positive depths, got {depths}")
@@ -147,8 +153,8 @@ class FilterParams:
         coerced: dict[str, Any] = {}
         for name, v in changes.items():
             default = getattr(self, name)
-            if isinstance(default, bool):
-                coerced[name] = v
+            if isinstance(default, bool) or default is None:
+                coerced[name] = float(v) if _is_real(v) else v
             elif isinstance(default, int) and isinstance(v, float) and v.is_integer():
                 coerced[name] = int(v)
             elif isinstance(default, float) and isinstance(v, int) and not isinstance(v, bool):

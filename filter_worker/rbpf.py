@@ -29,6 +29,7 @@ for a frame other than the pending one, and replies with nothing pending are ign
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -155,7 +156,7 @@ class RBPFTracker:
             raise ValueError(f"K must be a finite (3, 3) intrinsics matrix with fx, fy > 0, got {K.tolist()}")
         for name in ("d_render_m", "f_ref_px", "crop_side_px"):
             v = getattr(codebook, name, None)
-            if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+            if not _is_real(v) or v <= 0:
                 raise ValueError(f"codebook.{name} must be a positive number, got {v!r}")
         self.codebook = codebook
         self.K = K
@@ -168,9 +169,7 @@ class RBPFTracker:
         if graph.size != m:
             raise ValueError(f"rotation graph has {graph.size} rotations, the codebook {m}")
         spacing = getattr(codebook, "spacing_deg", None)
-        self._spacing_rad = math.radians(spacing) if isinstance(spacing, (int, float)) and spacing > 0 else (
-            self.graph.spacing_rad
-        )
+        self._spacing_rad = math.radians(spacing) if _is_real(spacing) and spacing > 0 else graph.spacing_rad
         self.particles: TranslationParticles | None = None
         self.rotations: RotationPosterior | None = None
         self.counters: dict[str, int] = dict.fromkeys(COUNTERS, 0)
@@ -209,10 +208,9 @@ class RBPFTracker:
 
     @property
     def global_search_due(self) -> bool:
-        """True when the caller should run :meth:`global_search_plan`: no track yet (and no box or pose), or
-        lost for ``search_interval_frames`` frames since the last search, and no search pending."""
-        if self._pending_search is not None:
-            return False
+        """True when the caller should run :meth:`global_search_plan`: the track has not started (no box, no
+        pose: searching is all it can do), or it is lost and ``search_interval_frames`` frames have passed
+        since the last search (a search whose reply never came is then replaced)."""
         if self._state == "empty":
             return True
         return self._state == "lost" and self._frames_since_search >= self.params.search_interval_frames
@@ -245,8 +243,9 @@ class RBPFTracker:
         N particles around them.
         """
         vals = (x, y, w, h)
-        if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in vals) or w <= 0 or h <= 0:
+        if not all(_is_real(v) for v in vals) or w <= 0 or h <= 0:
             raise ValueError(f"box must be finite (x, y, w, h) pixels with w, h > 0, got {vals}")
+        x, y, w, h = (float(v) for v in vals)
         p = self.params
         cb = self.codebook
         side = max(w, h) * p.box_to_crop_ratio
@@ -266,10 +265,13 @@ class RBPFTracker:
         codebook in one request; pass the reply to :meth:`accept_global_search`.
 
         The grid step at depth z is ``search_stride`` × the crop side there, widened until the grid has at
-        most ``search_max_rois`` RoIs. Returns None (counted) for a frame id not newer than the last search.
+        most ``search_max_rois`` RoIs. A search still pending is replaced (counted as a missed reply).
+        Returns None (counted) for a frame id not newer than the last search.
         """
-        if not (isinstance(width, int) and isinstance(height, int) and width > 0 and height > 0):
-            raise ValueError(f"image size must be positive integers, got {width} × {height}")
+        integral = isinstance(width, numbers.Integral) and isinstance(height, numbers.Integral)
+        if not integral or min(width, height) < 1:
+            raise ValueError(f"image size must be positive integers, got {width!r} × {height!r}")
+        width, height = int(width), int(height)
         if not self._newer(frame_id, "search"):
             return None
         p, cb = self.params, self.codebook
@@ -298,6 +300,8 @@ class RBPFTracker:
             jitter.append(np.tile([0.5 * width / nu[d], 0.5 * height / nv[d], half_z[d] * z], (c, 1)))
         cand, jit = np.concatenate(uvz), np.concatenate(jitter)
         plan = ScoringPlan(self._translations(cand), None, p.global_top_k, "search", frame_id)
+        if self._pending_search is not None:
+            self.counters["missed_replies"] += 1
         self._pending_search = _Pending(plan, cand, jit)
         self._frames_since_search = 0
         self.counters["global_searches"] += 1
@@ -305,7 +309,8 @@ class RBPFTracker:
 
     def accept_global_search(self, result: object, frame_id: int | None = None) -> bool:
         """Consume the reply to :meth:`global_search_plan`; re-initialise the track if the frame's best
-        similarity reaches ``confidence_threshold``. Returns whether the object was found."""
+        similarity reaches ``search_threshold`` (default: ``confidence_threshold``). Returns whether the
+        object was found."""
         pending = self._pending_search
         if pending is None:
             self.counters["unexpected_replies"] += 1
@@ -314,7 +319,8 @@ class RBPFTracker:
             self.counters["late_replies"] += 1
             return False
         scores = self._validated(result, pending.plan)
-        if scores.s_max < self.params.confidence_threshold:
+        threshold = self.params.search_threshold
+        if scores.s_max < (self.params.confidence_threshold if threshold is None else threshold):
             self._pending_search = None
             self.counters["search_misses"] += 1
             return False
@@ -629,6 +635,11 @@ class RBPFTracker:
         self.counters["updates"] += 1
         self._after_measurement(s_max)
         self._last_mean_uvz = new_uvz.mean(axis=0)
+
+
+def _is_real(v: object) -> bool:
+    """A finite real number (Python or numpy scalar), not a bool."""
+    return isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v)
 
 
 def _log_domain_rows(sims: np.ndarray, prior: np.ndarray | None, s_max: float, sigma: float

@@ -26,7 +26,6 @@ from rbpose.common.bus import (
     BadInputLog,
     DeferredQueryable,
     FifoSubscriber,
-    LatestByKey,
     LivelinessWatcher,
     StopFlag,
     data_publisher,
@@ -406,12 +405,31 @@ class FilterWorker:
             ],
         )
 
+    def _newest_infos(self, infos: FifoSubscriber) -> dict[str, FrameInfo]:
+        """The newest valid frame notice per camera among those queued (invalid ones are counted): latest
+        wins, but only among valid messages, so garbage on a camera's key cannot hide its frames."""
+        newest: dict[str, FrameInfo] = {}
+        while (item := infos.get(timeout=0)) is not None:
+            key, payload = item
+            try:
+                info = FrameInfo.decode(payload)
+            except ProtocolError as exc:
+                self.bad.refuse("frame_info", str(exc))
+                continue
+            if keys.frame_info(info.camera) != key:
+                self.bad.refuse("frame_info", f"camera {info.camera!r} on {key}")
+                continue
+            prev = newest.get(info.camera)
+            if prev is None or info.frame_id > prev.frame_id:
+                newest[info.camera] = info
+        return newest
+
     # -- loop ----------------------------------------------------------------------------------------------
     def run(self, stop: StopFlag | threading.Event) -> None:
         fid = self.options.filter_id
         self._gpus = LivelinessWatcher(self.session, "gpu", on_change=lambda *_: self._wake.set())
         self._filters = LivelinessWatcher(self.session, "filter", on_change=lambda *_: self._wake.set())
-        infos = LatestByKey(self.session, keys.ALL_FRAME_INFOS, wake=self._wake)
+        infos = FifoSubscriber(self.session, keys.ALL_FRAME_INFOS, maxsize=4096, wake=self._wake)
         commands = FifoSubscriber(self.session, keys.ALL_TRACK_COMMANDS, wake=self._wake)
         listing = DeferredQueryable(self.session, keys.filter_tracks(fid), wake=self._wake)
         token = self.session.liveliness().declare_token(keys.alive("filter", fid))
@@ -429,15 +447,7 @@ class FilterWorker:
                     except queue.Empty:
                         break
                     self._handle_reply(track, rid, payload, err)
-                for key, payload in infos.take(timeout=0).items():
-                    try:
-                        info = FrameInfo.decode(payload)
-                    except ProtocolError as exc:
-                        self.bad.refuse("frame_info", str(exc))
-                        continue
-                    if keys.frame_info(info.camera) != key:
-                        self.bad.refuse("frame_info", f"camera {info.camera!r} on {key}")
-                        continue
+                for info in self._newest_infos(infos).values():
                     for track, tr in list(self.tracks.items()):
                         if tr.cmd.camera == info.camera:
                             try:

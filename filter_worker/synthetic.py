@@ -11,7 +11,8 @@ pose: the similarity of particle i's RoI to codebook rotation j is a smooth func
 
     S_ij = b + (a - b) · exp(-θ_ij² / 2σ_R²) · exp(-|Δc_i|² / 2σ_c²) · exp(-log²(z_i / z) / 2σ_s²) + noise,
 
-with ``b`` the similarity of background crops (also what every particle gets when the object is absent).
+with ``b`` the similarity of background crops (also what every particle gets when the object is absent) and
+independent uniform noise of standard deviation ``noise`` on every entry.
 It is a measurement model with the shape of a trained encoder's response, not a stand-in for the bus or
 the renderer.
 
@@ -110,28 +111,34 @@ class SyntheticSimilarity:
     ) -> np.ndarray:
         """Full similarities (N, M) float32 of particle translations (N, 3) m; ``T_cam_obj`` None = absent."""
         t = np.asarray(translations, dtype=np.float64)
-        m = self.codebook.quaternions.shape[0]
-        sims = np.full((t.shape[0], m), self.background, dtype=np.float64)
+        n, m = t.shape[0], self.codebook.quaternions.shape[0]
+        # uniform noise of standard deviation ``noise`` (cheaper to draw than Gaussian for N × M entries)
+        sims = rng.random((n, m), dtype=np.float32)
+        sims -= np.float32(0.5)
+        sims *= np.float32(self.noise * np.sqrt(12.0))
+        sims += np.float32(self.background)
         if T_cam_obj is not None:
             T = np.asarray(T_cam_obj, dtype=np.float64)
-            R_allo = egocentric_to_allocentric(np.broadcast_to(T[:3, :3], (t.shape[0], 3, 3)), t)
+            R_allo = egocentric_to_allocentric(np.broadcast_to(T[:3, :3], (n, 3, 3)), t)
             q_seen = matrix_to_quaternion(R_allo)  # (N, 4)
             q_sym = quaternion_multiply(q_seen[:, None, :], self.symmetries[None, :, :])  # (N, G, 4)
-            dots = np.abs(q_sym.reshape(-1, 4) @ self.codebook.quaternions.astype(np.float64).T)
-            dots = dots.reshape(t.shape[0], -1, m).max(axis=1)
-            theta = 2.0 * np.arccos(np.clip(dots, 0.0, 1.0))
-            f = self.K[0, 0]
+            dots = np.abs(q_sym.reshape(-1, 4).astype(np.float32) @ self.codebook.quaternions.T)
+            dots = dots.reshape(n, -1, m).max(axis=1)
+            theta = np.arccos(np.clip(dots, 0.0, 1.0, out=dots), out=dots)  # half the rotation angle
             cb = self.codebook
-            side = cb.crop_side_px * (cb.d_render_m / t[:, 2]) * (f / cb.f_ref_px)
+            side = cb.crop_side_px * (cb.d_render_m / t[:, 2]) * (self.K[0, 0] / cb.f_ref_px)
             offset = project_points(t, self.K) - project_points(T[:3, 3], self.K)
             centre_err = np.linalg.norm(offset, axis=1) / side
             scale_err = np.log(t[:, 2] / T[2, 3])
             z2 = (centre_err / self.centre_sigma) ** 2 + (scale_err / self.scale_sigma) ** 2
-            trans = np.exp(-0.5 * z2)
-            rot = np.exp(-0.5 * (theta / np.radians(self.rotation_sigma_deg)) ** 2)
-            sims += (self.peak - self.background) * rot * trans[:, None]
-        sims += rng.standard_normal(sims.shape) * self.noise
-        return np.clip(sims, -1.0, 1.0).astype(np.float32)
+            gain = ((self.peak - self.background) * np.exp(-0.5 * z2)).astype(np.float32)
+            # exp(-θ² / 2σ_R²) with θ = 2 · theta
+            theta *= theta
+            theta *= np.float32(-2.0 / np.radians(self.rotation_sigma_deg) ** 2)
+            rot = np.exp(theta, out=theta)
+            rot *= gain[:, None]
+            sims += rot
+        return np.clip(sims, -1.0, 1.0, out=sims)
 
     def score(
         self,

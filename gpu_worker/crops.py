@@ -202,6 +202,9 @@ def _check_image_tensor(image: torch.Tensor) -> torch.Tensor:
     return image
 
 
+_MAX_LEVEL = 6  # 640 px / 2**6 = 10 px: deeper levels would hold nothing
+
+
 def pyramid_levels(sides: np.ndarray, input_size: int, antialias: bool = True) -> np.ndarray:
     """Pyramid level (N,) int each RoI is sampled from: ``floor(log2(side / S))`` (0 without antialias).
 
@@ -212,9 +215,6 @@ def pyramid_levels(sides: np.ndarray, input_size: int, antialias: bool = True) -
     if not antialias:
         return np.zeros(len(a), dtype=np.int64)
     return np.clip(np.floor(np.log2(np.maximum(a, 1.0)) + 1e-9), 0, _MAX_LEVEL).astype(np.int64)
-
-
-_MAX_LEVEL = 6
 
 
 def _level_affine(a: np.ndarray, b: np.ndarray, level: int) -> tuple[np.ndarray, np.ndarray]:

@@ -1,7 +1,7 @@
 """The GPU worker service: frames in, RoI scores out.
 
 A thin loop around :class:`rbpose.gpu_worker.scorer.Scorer`: it keeps the latest frames of every camera
-(latest-wins subscriber, a short history by frame id, uploaded to the device once), takes scoring queries
+(a bounded queue decoded in order into a short history by frame id, uploaded to the device once), takes scoring queries
 from a queryable that only enqueues, forms one batch from all pending requests (any objects, any cameras,
 :class:`rbpose.gpu_worker.batcher.Batcher`), scores it and replies to each query from this same thread.
 It declares a liveliness token and publishes a ``WorkerStatus`` once a second. Bad input is answered with an
@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
-from rbpose.common.bus import BadInputLog, DeferredQueryable, LatestByKey, StopFlag, data_publisher
+from rbpose.common.bus import BadInputLog, DeferredQueryable, FifoSubscriber, StopFlag, data_publisher
 from rbpose.proto import Frame, ProtocolError, ScoreReply, ScoreRequest, WorkerStatus, keys
 
 from .batcher import Batcher, BatchPolicy, Pending
@@ -37,6 +37,7 @@ class WorkerOptions:
     keep_frames: int = 8
     policy: BatchPolicy = None  # type: ignore[assignment]
     status_period_s: float = 1.0
+    frame_queue: int = 32  # frames (all cameras) waiting to be decoded; the oldest are dropped beyond it
 
     def __post_init__(self) -> None:
         keys.check_id(self.worker_id, "worker id")
@@ -64,9 +65,13 @@ class GpuWorker:
         self._on_device = first is not None and first.device.type == "cuda"
 
     # -- inputs ---------------------------------------------------------------------------------------------
-    def _ingest_frames(self, latest: LatestByKey) -> None:
-        items = latest.take(timeout=0)
-        for key, payload in items.items():
+    def _ingest_frames(self, frames: FifoSubscriber) -> None:
+        # Every frame that arrived is decoded (the store keeps the last few per camera): a burst of invalid
+        # messages on a camera's key cannot push out the valid frame before it was seen.
+        items = []
+        while (item := frames.get(timeout=0)) is not None:
+            items.append(item)
+        for key, payload in items:
             try:
                 f = Frame.decode(payload)
                 image = f.rgb()
@@ -226,7 +231,7 @@ class GpuWorker:
     def run(self, stop: StopFlag | threading.Event) -> None:
         """Serve until ``stop`` is set. Everything (decode, batch, score, reply, status) runs in this thread."""
         wid = self.options.worker_id
-        latest = LatestByKey(self.session, keys.ALL_FRAMES, wake=self._wake)
+        frames_in = FifoSubscriber(self.session, keys.ALL_FRAMES, maxsize=self.options.frame_queue, wake=self._wake)
         dq = DeferredQueryable(self.session, keys.score(wid), wake=self._wake)
         status_pub = data_publisher(self.session, keys.worker_status(wid))
         token = self.session.liveliness().declare_token(keys.alive("gpu", wid))
@@ -239,7 +244,7 @@ class GpuWorker:
                 timeout = 0.05 if deadline is None else max(0.0, min(0.05, deadline - now))
                 self._wake.wait(timeout)
                 self._wake.clear()
-                self._ingest_frames(latest)
+                self._ingest_frames(frames_in)
                 self._ingest_queries(dq)
                 now = time.monotonic()
                 for p, reason in self.batcher.expired(now):
@@ -250,14 +255,17 @@ class GpuWorker:
                         break
                     self._score(batch)
                     # Frames and queries that arrived while scoring join the next batch.
-                    self._ingest_frames(latest)
+                    self._ingest_frames(frames_in)
                     self._ingest_queries(dq)
                 if now >= next_status:
                     next_status = now + self.options.status_period_s
-                    status_pub.put(self.status().encode())
+                    try:
+                        status_pub.put(self.status().encode())
+                    except Exception as exc:  # session closing under us: the loop ends with it
+                        log.debug("status not published: %s", exc)
         finally:
             for p in self.batcher.ready + self.batcher.waiting:
                 self._fail(p.reply, p.request.request_id, p.request.track, p.request.frame_id, "worker stopping")
             token.undeclare()
             dq.close()
-            latest.close()
+            frames_in.close()

@@ -24,8 +24,8 @@ __all__ = ["add_arguments", "run", "bench_step"]
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--spacing-deg", type=float, default=10.0, help="grid spacing (10° ≈ 14,868)")
     parser.add_argument("--neighbours", type=int, default=12, help="k of the codebook neighbour lists")
-    parser.add_argument("--frames", type=int, default=60, help="timed frames per scenario")
-    parser.add_argument("--warmup", type=int, default=15, help="untimed frames before timing")
+    parser.add_argument("--frames", type=int, default=40, help="timed frames per scenario")
+    parser.add_argument("--warmup", type=int, default=10, help="untimed frames before timing")
     parser.add_argument("--particles", type=int, nargs="+", default=[50, 100, 200, 400])
     parser.add_argument("--supports", type=int, nargs="+", default=[300, 1000, 2000],
                         help="forced support sizes (support_max_size with support_min_mass 0)")

@@ -13,6 +13,11 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests"))
+# Test folders are packages (so equal file names in two folders do not clash); their helper modules
+# (busutil, factories, aae_fixtures, ...) are also importable by plain name.
+for _d in sorted((REPO / "tests").iterdir()):
+    if _d.is_dir() and (_d / "__init__.py").is_file() and str(_d) not in sys.path:
+        sys.path.insert(1, str(_d))
 
 
 def free_port() -> int:

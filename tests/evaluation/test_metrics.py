@@ -7,6 +7,7 @@ import pytest
 import trimesh
 from hypothesis import given, settings
 from hypothesis import strategies as st
+
 from rbpose.common.geometry import axis_angle_to_matrix
 from rbpose.evaluation import metrics as m
 

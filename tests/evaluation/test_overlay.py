@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 import pytest
 import trimesh
+
 from rbpose.common.geometry import axis_angle_to_matrix, project_points
 from rbpose.evaluation import overlay as ov
 

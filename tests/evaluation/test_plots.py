@@ -7,6 +7,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+
 from rbpose.common.geometry import axis_angle_to_matrix
 from rbpose.evaluation import plots
 

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from rbpose.common.geometry import axis_angle_to_matrix
 from rbpose.evaluation import metrics
 from rbpose.evaluation import results as r

@@ -42,7 +42,8 @@ def score(model: SyntheticSimilarity, plan: ScoringPlan, T: np.ndarray | None, r
     return model.score(plan.translations, plan.support, T, rng, plan.top_k)
 
 
-def step(tracker: RBPFTracker, model: SyntheticSimilarity, T: np.ndarray | None, rng, frame: int, dt: float = DT):
+def step(tracker: RBPFTracker, model: SyntheticSimilarity, T: np.ndarray | None, rng, frame: int,
+         dt: float = DT):
     """One frame of the loop a service runs: plan, score (synthetic), update; returns the estimate."""
     plan = tracker.plan(dt, frame)
     tracker.update(score(model, plan, T, rng), frame)

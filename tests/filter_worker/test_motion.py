@@ -27,7 +27,8 @@ def test_random_walk_noise_grows_with_sqrt_of_the_interval(ratio):
 def test_constant_velocity_drift_is_damped_and_proportional_to_the_interval(ratio):
     p = FilterParams(motion_model="constant_velocity", sigma_uv_px=0.0, sigma_z_m=0.0)
     v = np.array([4.0, -2.0, 0.01])
-    out = predict_uvz(np.array([[100.0, 100.0, 1.0]]), ratio * p.frame_interval_s, p, np.random.default_rng(0), v)
+    rng = np.random.default_rng(0)
+    out = predict_uvz(np.array([[100.0, 100.0, 1.0]]), ratio * p.frame_interval_s, p, rng, v)
     np.testing.assert_allclose(out[0] - [100.0, 100.0, 1.0], p.velocity_damping * ratio * v)
     # the velocity estimate is per reference interval, whatever the gap between the two estimates
     np.testing.assert_allclose(velocity_from_means(np.zeros(3), 2 * v, 2 * p.frame_interval_s, p), v)

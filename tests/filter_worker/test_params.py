@@ -37,6 +37,7 @@ def test_from_dict_and_override_coerce_and_keep_the_rest():
         ({"min_depth_m": 3.0, "max_depth_m": 2.0}, "min_depth_m"),
         ({"global_top_k": 100}, "global_top_k"),
         ({"search_depths_m": ()}, "search_depths_m"),
+        ({"search_threshold": 2.0}, "search_threshold"),
         ({"velocity": 1.0}, "unknown"),
     ],
 )

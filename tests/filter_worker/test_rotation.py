@@ -49,8 +49,7 @@ def test_diffusion_is_symmetric_so_the_uniform_distribution_is_stationary():
     graph = grid_graph()
     m = graph.size
     _, Dt = graph.diffusion_operator(np.arange(m), SIGMA)
-    D = Dt.toarray()
-    np.testing.assert_allclose(D, D.T, atol=1e-12)
+    assert abs(Dt - Dt.T).max() < 1e-12
     uniform = RotationPosterior(np.arange(m), np.full((m, 1), 1.0 / m))
     np.testing.assert_allclose(graph.diffuse(uniform, SIGMA, 5).prob, 1.0 / m, rtol=1e-9)
 
@@ -64,8 +63,8 @@ def _euler_grid_codebook(step_deg: float = 15.0):
     for ip in angles:
         for el in elevations:
             for az in angles:
-                R = inplane_rotation(ip) @ axis_angle_to_matrix(np.array([np.radians(el), 0, 0])) @ inplane_rotation(az)
-                rows.append(R)
+                tilt = axis_angle_to_matrix(np.array([np.radians(el), 0.0, 0.0]))
+                rows.append(inplane_rotation(ip) @ tilt @ inplane_rotation(az))
                 labels.append((az, el, ip))
     q = matrix_to_quaternion(np.stack(rows))
     return synthetic_codebook(quaternions=q, k=12), np.array(labels)
@@ -115,7 +114,8 @@ def test_particle_weight_is_the_marginal_over_rotations_not_the_max():
                               sims.astype(np.float32).max(axis=1))
     tracker.update(result)
     w = tracker.particles.weights
-    L = np.exp(-((sims.astype(np.float64) / 0.95 - 1.0) ** 2) / (2 * 0.05**2))
+    s_max = sims.astype(np.float64).max()  # the frame's best similarity (0.95 in float16)
+    L = np.exp(-((sims.astype(np.float64) / s_max - 1.0) ** 2) / (2 * 0.05**2))
     # Max-based weights (max_j L_ij, or max_j L_ij p_ij) prefer particle 1; the marginal prefers particle 0.
     assert L[1].max() > L[0].max() and (L[1] * 0.1).max() > (L[0] * 0.1).max()
     assert w[0] > w[1]

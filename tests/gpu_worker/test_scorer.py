@@ -21,6 +21,7 @@ from rbpose.common.geometry import (
     allocentric_to_egocentric,
     normalize_quaternion,
     pose_matrix,
+    quaternion_angle_deg,
     quaternion_to_matrix,
     uvz_to_translation,
 )
@@ -266,33 +267,62 @@ MODEL = REPO / "models" / "006_mustard_bottle"
 HAVE_MODEL = (REPO / "models" / "READY").exists() and (MODEL / "codebook.npz").exists()
 
 
-@pytest.mark.skipif(not HAVE_MODEL, reason="no trained model models/006_mustard_bottle yet")
-def test_trained_model_prefers_the_true_translation() -> None:
-    """Render the mustard bottle at a known pose (its reference point ``center_m`` at t); the best similarity
-    at the true translation must beat a wrong depth (z × 1.3, z × 0.75) and a centre shifted by 0.3 × the
-    crop side."""
+@pytest.fixture(scope="module")
+def trained():
+    """The trained mustard-bottle scorer, its codebook and a renderer with the mesh."""
     from rbpose.scene.objects import get_object
     from rbpose.scene.renderer import Renderer, RenderMesh
 
     scorer = Scorer.from_model_folders([MODEL], device="cpu")
-    obj = scorer["006_mustard_bottle"]
-    cb = RotationCodebook.load(MODEL)
-    j = cb.size // 3
+    renderer = Renderer(640, 480, msaa=False)
+    yield scorer, RotationCodebook.load(MODEL), RenderMesh.from_object(get_object("006_mustard_bottle")), renderer
+    renderer.close()
+
+
+@pytest.mark.skipif(not HAVE_MODEL, reason="no trained model models/006_mustard_bottle yet")
+@pytest.mark.parametrize("background", ["black", "noise"])
+@pytest.mark.parametrize("j", [100, 4956, 12000])
+def test_trained_model_prefers_the_true_translation(trained, background: str, j: int) -> None:
+    """Render the mustard bottle with codebook rotation j (allocentric) at a known translation (its reference
+    point ``center_m`` at t); the best similarity at the true translation must beat a wrong depth (z × 1.3,
+    z × 0.75) and centres shifted by 0.3 × the crop side, and retrieve rotation j (within 15°)."""
+    scorer, cb, mesh, renderer = trained
     t_true = np.array([0.04, -0.03, 0.75])
     R = allocentric_to_egocentric(quaternion_to_matrix(cb.quaternions[j]), t_true)
     Kc = np.array([[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]])
-    renderer = Renderer(640, 480, msaa=True)
-    try:
-        mesh = RenderMesh.from_object(get_object("006_mustard_bottle"))
-        out = renderer.render([(mesh, pose_matrix(R, t_true - R @ np.asarray(cb.center_m)))], Kc)
-    finally:
-        renderer.close()
-    bg = textured_image(5) // 2
+    out = renderer.render([(mesh, pose_matrix(R, t_true - R @ np.asarray(cb.center_m)))], Kc)
+    if background == "black":
+        bg = np.zeros_like(out.rgb)
+    else:  # smooth grey-ish clutter (no yellow blobs that could pass for the bottle)
+        rng = np.random.default_rng(j)
+        bg = cv2.GaussianBlur(rng.integers(0, 256, (60, 80, 3), dtype=np.uint8), (0, 0), 1.0)
+        bg = (cv2.resize(bg, (640, 480), interpolation=cv2.INTER_CUBIC) * 0.6).astype(np.uint8)
     image = np.where(out.mask[..., None] > 0, out.rgb, bg)
-    side = obj.geometry.crop_side_px * obj.geometry.d_render_m / t_true[2] * 600.0 / obj.geometry.f_ref_px
+    side = cb.crop_side_px * cb.d_render_m / t_true[2] * 600.0 / cb.f_ref_px
     shift_m = 0.3 * side * t_true[2] / 600.0
-    candidates = np.array([
-        t_true, t_true * 1.3, t_true * 0.75, t_true + [shift_m, 0, 0], t_true + [0, shift_m, 0],
-    ], np.float32)
-    (res,) = scorer.score([ScoreJob("006_mustard_bottle", image, Kc, candidates, top_k=5)])
-    assert res.best[0] > res.best[1:].max(), res.best
+    candidates = np.array(
+        [t_true, t_true * 1.3, t_true * 0.75, t_true + [shift_m, 0, 0], t_true + [0, -shift_m, 0]], np.float32
+    )
+    (res,) = scorer.score([ScoreJob("006_mustard_bottle", image, Kc, candidates, np.array([j]), top_k=5)])
+    assert res.best[0] > res.best[1:].max() + 0.03, res.best
+    assert res.support_sims[0, 0] > 0.9, res.support_sims[:, 0]
+    err = quaternion_angle_deg(cb.quaternions[res.top_idx[0, 0]], cb.quaternions[j])
+    assert err < 15.0, err
+
+
+@pytest.mark.skipif(not HAVE_MODEL, reason="no trained model models/006_mustard_bottle yet")
+def test_trained_model_batched_and_alone_are_identical(trained) -> None:
+    """The shipped encoder (bf16 on AMX CPUs): 3 tracks × 100 particles batched = scored one by one."""
+    scorer, cb, mesh, renderer = trained
+    t = np.array([0.0, 0.02, 0.8])
+    R = allocentric_to_egocentric(quaternion_to_matrix(cb.quaternions[321]), t)
+    Kc = np.array([[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]])
+    image = renderer.render([(mesh, pose_matrix(R, t - R @ np.asarray(cb.center_m)))], Kc).rgb
+    rng = np.random.default_rng(0)
+    jobs = [
+        ScoreJob("006_mustard_bottle", image, Kc, (t + rng.normal(0, 0.01, (100, 3))).astype(np.float32),
+                 cb.neighbours[321], top_k=10)
+        for _ in range(3)
+    ]
+    for job, res in zip(jobs, scorer.score(jobs), strict=True):
+        assert_identical(res, scorer.score([job])[0])

@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import msgpack
 import pytest
-from factories import examples
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from rbpose.proto import ProtocolError
+from tests.proto.factories import examples
 
 EXAMPLES = examples()
 NAMES = sorted(EXAMPLES)

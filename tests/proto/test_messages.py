@@ -7,10 +7,10 @@ import dataclasses
 import msgpack
 import numpy as np
 import pytest
-from factories import K, examples, frame
 
 from rbpose.proto import ALL_MESSAGES, Frame, PoseEstimate, ProtocolError, ScoreReply, ScoreRequest, TrackCommand
 from rbpose.proto.codec import array_to_wire
+from tests.proto.factories import K, examples, frame
 
 
 def _equal(a, b) -> bool:

@@ -1,0 +1,13 @@
+"""The filter bench runs end to end on a small configuration and reports what it promises."""
+
+from __future__ import annotations
+
+from rbpose.filter_worker.params import FilterParams
+from rbpose.services.bench_filter import bench_step
+from tests.filter_worker.filter_fixtures import K, grid_codebook, grid_graph
+
+
+def test_bench_step_reports_timings_and_support_sizes():
+    r = bench_step(grid_codebook(), grid_graph(), K, FilterParams(n_particles=30), frames=6, warmup=2, seed=0)
+    assert r["status"] == "ok" and r["plan_support_max"] >= r["plan_support_mean"] > 0
+    assert 0 < r["median_ms"] <= r["p90_ms"] and len(r["median_plan_update_estimate_ms"]) == 3

@@ -1,0 +1,280 @@
+"""The tracker in closed loop with a synthetic measurement model, its lifecycle and its input checks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rbpose.common.geometry import (
+    axis_angle_to_matrix,
+    matrix_to_quaternion,
+    pose_matrix,
+    project_points,
+    quaternion_angle_deg,
+    quaternion_multiply,
+    rotation_angle_deg,
+)
+from rbpose.filter_worker.params import FilterParams
+from rbpose.filter_worker.rbpf import RBPFTracker, ScoreError, TrackStateError
+from rbpose.filter_worker.synthetic import SimilarityScores, SyntheticSimilarity, synthetic_codebook
+from tests.filter_worker.filter_fixtures import (
+    DT,
+    HEIGHT,
+    WIDTH,
+    K,
+    MovingObject,
+    grid_codebook,
+    grid_graph,
+    score,
+    step,
+)
+
+
+def _tracker(params: FilterParams | None = None, seed: int = 1) -> RBPFTracker:
+    return RBPFTracker(grid_codebook(), K, params, np.random.default_rng(seed), grid_graph())
+
+
+def _box_around(T: np.ndarray, offset_px=(12.0, -8.0), scale: float = 1.1):
+    cb = grid_codebook()
+    side = cb.crop_side_px * cb.d_render_m / T[2, 3] * K[0, 0] / cb.f_ref_px * scale
+    u, v = project_points(T[:3, 3], K) + np.asarray(offset_px)
+    return u - side / 2, v - side / 2, side, side
+
+
+@pytest.mark.parametrize("motion_model", ["random_walk", "constant_velocity"])
+def test_closed_loop_tracking_converges(motion_model):
+    """From an offset, mis-scaled 2D box the translation error converges and the rotation error ends well
+    below twice the codebook spacing, for a moving, rotating object."""
+    rng = np.random.default_rng(0)
+    obj = MovingObject(seed=3)
+    model = SyntheticSimilarity(grid_codebook(), K)
+    tracker = _tracker(FilterParams(motion_model=motion_model))
+    tracker.init_from_box(*_box_around(obj.pose(0)))
+    first = tracker.estimate()
+    assert first.status == "initialising"
+    t_err, r_err = [np.linalg.norm(first.translation - obj.pose(0)[:3, 3])], []
+    for k in range(40):
+        T = obj.pose(k)
+        est = step(tracker, model, T, rng, k)
+        assert est.status == "ok"
+        t_err.append(np.linalg.norm(est.translation - T[:3, 3]))
+        r_err.append(rotation_angle_deg(est.T_cam_obj[:3, :3], T[:3, :3]))
+        cov = est.covariance
+        assert np.allclose(cov, cov.T) and np.linalg.eigvalsh(cov).min() > -1e-12
+    spacing = grid_codebook().spacing_deg
+    assert t_err[0] > 0.02  # the box put the track ~3 cm off
+    assert np.mean(t_err[-10:]) < 0.01
+    assert max(r_err[-10:]) < 2 * spacing and np.median(r_err[-10:]) < spacing
+    assert tracker.counters["updates"] == 40 and tracker.counters["rejected_replies"] == 0
+
+
+def test_symmetric_object_keeps_several_rotation_modes():
+    """Object symmetric under 180° about its z axis, codebook closed under that symmetry: every entry has a
+    twin that is exactly as similar. The posterior keeps both modes (resampling never collapses them, as
+    rotations are integrated per particle) and the estimate is one of them, not their average."""
+    rng = np.random.default_rng(1)
+    flip = np.array([0.0, 0.0, 0.0, 1.0])  # wxyz: 180° about the object's z axis
+    grid = grid_codebook().quaternions.astype(np.float64)
+    cb = synthetic_codebook(quaternions=np.concatenate([grid, quaternion_multiply(grid, flip)]))
+    obj = MovingObject(seed=4)
+    model = SyntheticSimilarity(cb, K, symmetries=np.array([[1.0, 0, 0, 0], flip]))
+    tracker = RBPFTracker(cb, K, FilterParams(), np.random.default_rng(2))
+    tracker.init_from_box(*_box_around(obj.pose(0), offset_px=(0, 0), scale=1.0))
+    for k in range(25):
+        est = step(tracker, model, obj.pose(k), rng, k)
+    assert est.status == "ok" and est.modes.shape[0] >= 2
+    assert est.mode_masses[:2].min() > 0.2
+    T = obj.pose(24)
+    q_true = matrix_to_quaternion(T[:3, :3])
+    q_twin = matrix_to_quaternion(T[:3, :3] @ axis_angle_to_matrix(np.array([0.0, 0.0, np.pi])))
+    spacing = cb.spacing_deg
+
+    def error(q):
+        return min(quaternion_angle_deg(q, q_true), quaternion_angle_deg(q, q_twin))
+
+    assert error(est.modes[0]) < 2 * spacing and error(est.modes[1]) < 2 * spacing
+    assert quaternion_angle_deg(est.modes[0], est.modes[1]) > 150
+    assert error(est.quaternion) < spacing
+
+
+def _snapshot(tracker: RBPFTracker):
+    return (tracker.particles.uvz.copy(), tracker.particles.log_w.copy(), tracker.rotations.support.copy(),
+            tracker.rotations.prob.copy(), tracker.status, tracker.confidence)
+
+
+def _same(a, b) -> bool:
+    return all(np.array_equal(x, y) if isinstance(x, np.ndarray) else x == y
+               for x, y in zip(a, b, strict=True))
+
+
+def test_bad_scores_are_rejected_with_a_clear_error_and_the_track_survives():
+    rng = np.random.default_rng(2)
+    obj = MovingObject(seed=5)
+    model = SyntheticSimilarity(grid_codebook(), K)
+    tracker = _tracker()
+    tracker.init_from_pose(obj.pose(0))
+    for k in range(3):
+        step(tracker, model, obj.pose(k), rng, k)
+    plan = tracker.plan(DT, 3)
+    good = score(model, plan, obj.pose(3), rng)
+    before = _snapshot(tracker)
+    n, s = good.support_sims.shape
+
+    def variant(**changes) -> SimilarityScores:
+        fields = dict(support_sims=good.support_sims.copy(), top_idx=good.top_idx.copy(),
+                      top_sims=good.top_sims.copy(), best=good.best.copy())
+        fields.update(changes)
+        return SimilarityScores(**fields)
+
+    nan_sims = good.support_sims.copy()
+    nan_sims[n // 2, s // 2] = np.nan
+    inf_best = good.best.copy()
+    inf_best[0] = np.inf
+    big = good.support_sims.copy()
+    big[0, 0] = 3.0
+    bad = [
+        (variant(support_sims=nan_sims), "NaN"),
+        (variant(support_sims=big), "outside"),
+        (variant(best=inf_best), "best"),
+        (variant(support_sims=good.support_sims[:, :-1]), "support_sims has shape"),
+        (variant(support_sims=np.zeros((0, s), np.float16), best=np.zeros(0, np.float32)), "empty"),
+        (variant(top_idx=good.top_idx + 10**6), "top_idx"),
+        (variant(top_sims=good.top_sims[:, :2]), "top_sims"),
+        (object(), "no 'support_sims'"),
+    ]
+    for result, message in bad:
+        with pytest.raises(ScoreError, match=message):
+            tracker.update(result, 3)
+        assert _same(before, _snapshot(tracker)), message
+    assert tracker.counters["rejected_replies"] == len(bad)
+    assert tracker.update(good, 3) and tracker.status == "ok"  # the pending plan is still usable
+
+
+def test_nan_in_a_full_codebook_init_reply_is_rejected():
+    rng = np.random.default_rng(3)
+    obj = MovingObject(seed=6)
+    model = SyntheticSimilarity(grid_codebook(), K)
+    tracker = _tracker()
+    tracker.init_from_box(*_box_around(obj.pose(0)))
+    plan = tracker.plan(DT, 0)
+    assert plan.kind == "init" and plan.support is None and plan.translations.shape == (300, 3)
+    good = score(model, plan, obj.pose(0), rng)
+    sims = good.support_sims.copy()
+    sims[200, 17] = np.inf
+    with pytest.raises(ScoreError, match="NaN/inf"):
+        tracker.update(SimilarityScores(sims, good.top_idx, good.top_sims, good.best), 0)
+    assert tracker.status == "initialising" and tracker.rotations is None
+    assert tracker.update(good, 0) and tracker.status == "ok" and tracker.particles.n == 100
+
+
+def test_loss_and_recovery_by_global_search_without_ground_truth():
+    """The object disappears (every RoI looks like background), the track goes lost, keeps predicting and
+    searches; when the object reappears elsewhere a global search finds it and tracking resumes. The
+    tracker never sees the true pose: only the measurement model does."""
+    rng = np.random.default_rng(4)
+    # The synthetic similarity falls off fast with the crop-centre error, so the coarse search grid peaks
+    # lower (~0.54) than a tracked crop (~0.9): the search threshold is set for this similarity scale.
+    params = FilterParams(search_threshold=0.5, lost_after_frames=3, search_interval_frames=5)
+    model = SyntheticSimilarity(grid_codebook(), K)
+    first = MovingObject(seed=7)
+    second = MovingObject(seed=7, t0=(-0.12, 0.06, 0.75))  # reappears ~130 px away
+    tracker = _tracker(params)
+    tracker.init_from_pose(first.pose(0))
+    statuses, found_at = [], None
+    for k in range(60):
+        T = first.pose(k) if k < 15 else (None if k < 30 else second.pose(k))
+        if tracker.global_search_due:
+            tracker.predict_only(DT, k)
+            plan = tracker.global_search_plan(WIDTH, HEIGHT, k)
+            if tracker.accept_global_search(score(model, plan, T, rng), k) and found_at is None:
+                found_at = k
+            statuses.append(tracker.status)
+            continue
+        est = step(tracker, model, T, rng, k)
+        statuses.append(est.status)
+    assert all(s == "ok" for s in statuses[:15])
+    assert "lost" in statuses[15:30] and statuses[29] == "lost"
+    assert tracker.counters["losses"] == 1 and tracker.counters["search_misses"] >= 2
+    assert found_at is not None and 30 <= found_at <= 36
+    assert all(s == "ok" for s in statuses[found_at + 1:])
+    final = tracker.estimate()
+    assert np.linalg.norm(final.translation - second.pose(59)[:3, 3]) < 0.01
+    spacing = grid_codebook().spacing_deg
+    assert rotation_angle_deg(final.T_cam_obj[:3, :3], second.pose(59)[:3, :3]) < 2 * spacing
+    assert tracker.counters["recoveries"] >= 1
+
+
+def test_detector_free_start_by_global_search():
+    rng = np.random.default_rng(5)
+    model = SyntheticSimilarity(grid_codebook(), K)
+    obj = MovingObject(seed=8, t0=(0.0, 0.0, 0.75))
+    tracker = _tracker(FilterParams(search_threshold=0.5))
+    assert tracker.global_search_due and tracker.status == "initialising"
+    with pytest.raises(TrackStateError, match="not initialised"):
+        tracker.plan(DT, 0)
+    lost_plan = tracker.global_search_plan(WIDTH, HEIGHT, 0)  # its reply never comes
+    assert tracker.global_search_due  # so the caller can search again
+    plan = tracker.global_search_plan(WIDTH, HEIGHT, 1)
+    assert plan.kind == "search" and plan.support is None and plan.translations.shape[0] <= 2048
+    assert not tracker.accept_global_search(score(model, lost_plan, obj.pose(0), rng), 0)  # late: ignored
+    assert tracker.counters["missed_replies"] == 1 and tracker.counters["late_replies"] == 1
+    assert tracker.accept_global_search(score(model, plan, obj.pose(0), rng), 1)
+    assert not tracker.global_search_due
+    for k in range(2, 16):
+        est = step(tracker, model, obj.pose(k), rng, k)
+    assert est.status == "ok" and np.linalg.norm(est.translation - obj.pose(15)[:3, 3]) < 0.01
+
+
+def test_duplicate_older_and_late_frames_are_ignored_and_counted():
+    rng = np.random.default_rng(6)
+    obj = MovingObject(seed=9)
+    model = SyntheticSimilarity(grid_codebook(), K)
+    tracker = _tracker()
+    tracker.init_from_pose(obj.pose(0))
+    step(tracker, model, obj.pose(5), rng, 5)
+    before = _snapshot(tracker)
+    assert tracker.plan(DT, 5) is None and tracker.plan(DT, 3) is None and not tracker.predict_only(DT, 4)
+    assert _same(before, _snapshot(tracker))
+    plan = tracker.plan(DT, 6)
+    reply = score(model, plan, obj.pose(6), rng)
+    assert not tracker.update(reply, 5)  # a reply for another frame than the pending one
+    assert tracker.update(reply, 6)
+    assert not tracker.update(reply, 6)  # nothing pending any more
+    c = tracker.counters
+    counts = (c["duplicate_frames"], c["older_frames"], c["late_replies"], c["unexpected_replies"])
+    assert counts == (1, 2, 1, 1)
+
+
+def test_missing_reply_leaves_a_stale_prediction():
+    rng = np.random.default_rng(7)
+    obj = MovingObject(seed=10)
+    model = SyntheticSimilarity(grid_codebook(), K)
+    tracker = _tracker()
+    tracker.init_from_pose(obj.pose(0))
+    assert tracker.estimate().status == "initialising"
+    step(tracker, model, obj.pose(0), rng, 0)
+    assert tracker.status == "ok"
+    tracker.plan(DT, 1)  # its reply never comes
+    assert tracker.estimate().status == "stale"
+    assert tracker.predict_only(2 * DT, 3) and tracker.status == "stale"
+    assert tracker.counters["missed_replies"] == 1
+    est = step(tracker, model, obj.pose(4), rng, 4)
+    assert est.status == "ok" and np.linalg.norm(est.translation - obj.pose(4)[:3, 3]) < 0.02
+
+
+def test_init_from_pose_and_box_geometry():
+    obj = MovingObject(seed=11)
+    T = obj.pose(0)
+    tracker = _tracker()
+    tracker.init_from_pose(T)
+    est = tracker.estimate()
+    np.testing.assert_allclose(est.translation, T[:3, 3], atol=1e-9)
+    assert rotation_angle_deg(est.T_cam_obj[:3, :3], T[:3, :3]) < grid_codebook().spacing_deg
+    # a box exactly the crop size at depth z gives candidates around z
+    tracker.init_from_box(*_box_around(T, offset_px=(0, 0), scale=1.0))
+    z = tracker.particles.uvz[:, 2]
+    assert tracker.particles.n == 300 and abs(np.median(z) - T[2, 3]) < 0.05 * T[2, 3]
+    with pytest.raises(ValueError, match="box"):
+        tracker.init_from_box(10, 10, 0, 5)
+    with pytest.raises(ValueError, match="rotation"):
+        tracker.init_from_pose(pose_matrix(np.diag([1.0, 1.0, -1.0]), T[:3, 3]))
