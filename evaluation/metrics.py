@@ -32,8 +32,9 @@ from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from rbpose.common.geometry import axis_angle_to_matrix, project_points
 from scipy.spatial import cKDTree
+
+from rbpose.common.geometry import axis_angle_to_matrix, project_points
 
 __all__ = [
     "MetricInputError",

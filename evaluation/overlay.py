@@ -21,6 +21,7 @@ from types import TracebackType
 
 import cv2
 import numpy as np
+
 from rbpose.common.geometry import project_points
 
 __all__ = [

@@ -15,6 +15,7 @@ matplotlib.use("Agg")  # headless: never open a window (must precede pyplot)
 
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+
 from rbpose.common.geometry import rotation_angle_deg  # noqa: E402
 from rbpose.evaluation.metrics import YCB_AUC_MAX_THRESHOLD_M, accuracy_curve, auc_ycb  # noqa: E402
 
