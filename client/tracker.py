@@ -204,7 +204,8 @@ class TrackerClient:
 
     def __init__(self, config: BusConfig | None = None, *, session: zenoh.Session | None = None) -> None:
         self._own = session is None
-        self.config = config if session is None else None
+        #: the connection settings when this client opened its own session (None on a shared session)
+        self.config: BusConfig | None = None
         if session is None:
             self.config = config or bus_config_from()
             session = open_session(self.config)

@@ -98,7 +98,9 @@ class ScoringPlan:
 class TrackEstimate:
     """The filter's estimate of one frame.
 
-    ``T_cam_obj`` (4, 4), ``quaternion`` (4,) wxyz egocentric (camera frame), ``translation`` (3,) m,
+    ``T_cam_obj`` (4, 4) in the mesh's own frame (the particles track the codebook's reference point
+    ``center_m``; the estimate is moved back to the mesh origin), ``quaternion`` (4,) wxyz egocentric (camera
+    frame), ``translation`` (3,) m of the mesh origin,
     ``covariance`` (6, 6) over (x, y, z, rx, ry, rz) (m², rad²; rotation as a left perturbation about the
     camera axes, ROS PoseWithCovariance order), ``confidence`` the frame's best similarity, ``status``
     "initialising" | "ok" | "stale" | "lost", ``modes`` (K, 4) wxyz egocentric rotation modes (dominant
@@ -159,6 +161,8 @@ class RBPFTracker:
             if not _is_real(v) or v <= 0:
                 raise ValueError(f"codebook.{name} must be a positive number, got {v!r}")
         self.codebook = codebook
+        # The codebook's reference point (object frame, m) that crops are centred on (RotationCodebook.center_m).
+        self._center = np.asarray(getattr(codebook, "center_m", (0.0, 0.0, 0.0)), dtype=np.float64).reshape(3)
         self.K = K
         self.params = FilterParams() if params is None else params
         self.rng = np.random.default_rng() if rng is None else rng
@@ -227,6 +231,7 @@ class RBPFTracker:
             raise ValueError("T_cam_obj rotation block is not a rotation matrix")
         if t[2] <= 0:
             raise ValueError(f"T_cam_obj translation must be in front of the camera (z > 0), got z={t[2]}")
+        t = t + R @ self._center  # particles track the codebook's reference point, not the mesh origin
         q_allo = matrix_to_quaternion(egocentric_to_allocentric(R, t))
         n = self.params.n_particles
         uvz = np.repeat(translation_to_uvz(t, self.K)[None, :], n, axis=0)
@@ -461,8 +466,10 @@ class RBPFTracker:
         R_ray = R_ego[0] @ R_allo[0].T
         cov[3:, 3:] = R_ray @ stats.covariance @ R_ray.T
         cov = 0.5 * (cov + cov.T)
+        # Poses are reported in the mesh's own frame: back from the reference point to the mesh origin.
+        t_origin = t - R_ego[0] @ self._center
         return TrackEstimate(
-            pose_matrix(R_ego[0], t), modes[0], t, cov, self._confidence, self.status, modes,
+            pose_matrix(R_ego[0], t_origin), modes[0], t_origin, cov, self._confidence, self.status, modes,
             stats.mode_masses, self._frame_id, ess, self.rotations.size,
         )
 

@@ -165,12 +165,14 @@ class FilterWorker:
         if keys.track_command(cmd.track) != key:
             self.bad.refuse("track_command", f"track {cmd.track!r} sent on {key}")
             return
+        prev = self.known.get(cmd.track)
+        if prev is not None and (prev.stamp_ns, prev.seq, prev.action) == (cmd.stamp_ns, cmd.seq, cmd.action):
+            return  # the same command announced again (a client re-announcing its tracks to a new filter)
         self.counters["commands"] += 1
         if cmd.action == "stop":
             self.known.pop(cmd.track, None)
             self.tracks.pop(cmd.track, None)
             return
-        prev = self.known.get(cmd.track)
         if cmd.action == "reset" and prev is not None:
             cmd.object = cmd.object or prev.object
             cmd.camera = cmd.camera or prev.camera

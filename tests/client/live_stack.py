@@ -4,7 +4,7 @@
 their own Zenoh sessions (multicast off, an explicit free port), and yields a :class:`Stack` whose ``conf``
 lets a client (or an example's ``main``) join as a peer. :func:`render_clip` renders a short synthetic video
 with ground truth and writes it with ``cv2.VideoWriter``; :func:`load_example` imports ``examples/<name>.py``.
-Shared by ``tests/client`` and ``tests/examples`` (which puts this folder on ``sys.path``).
+Shared by ``tests/client`` and ``tests/examples`` (tests/conftest.py puts every test folder on ``sys.path``).
 """
 
 from __future__ import annotations

@@ -141,7 +141,7 @@ def test_filters_by_track_object_and_camera(bus):
         for e in sent:
             pubs[e.track].put(e.encode())
         time.sleep(0.5)
-        seen = {name: sorted(p.track for p in iter(lambda s=s: s.get(timeout=0.2), None)) for name, s in subs.items()}
+        seen = {name: sorted(p.track for p in iter(lambda s=s: s.get(timeout=0.1), None)) for name, s in subs.items()}
     assert seen == {"all": ["a", "b", "c"], "track b": ["b"], "obj1": ["a", "c"], "cam1": ["c"],
                     "obj1 on cam0": ["a"]}
 

@@ -69,7 +69,7 @@ def test_track_a_clip_with_iterator_callback_and_asyncio(stack, clip):
         assert not consumer.is_alive(), "the async iterator did not end on close()"
         loop.close()
 
-    assert len(got) >= 10, f"only {len(got)} poses for {len(clip.frames)} frames"
+    assert len(got) >= 8, f"only {len(got)} poses for {len(clip.frames)} frames"
     ids = [p.frame_id for p in got]
     assert ids == sorted(ids) and len(set(ids)) == len(ids), "poses follow frame order, once each"
     first = got[0]

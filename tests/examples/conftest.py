@@ -9,7 +9,6 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(REPO / "tests" / "client"))  # live_stack: the services fixture shared with tests/client
 
 SECOND_OBJECT = "003_cracker_box"
 
@@ -19,7 +18,7 @@ def second_model(tmp_path_factory) -> Path:
     """The shipped model of ``003_cracker_box`` if there is one, else a tiny one trained with ``rbpose train``
     (about 10 s; enough for plumbing, not for accuracy)."""
     shipped = REPO / "models" / SECOND_OBJECT
-    if (shipped / "codebook.npz").is_file() and (shipped / "encoder.pt").is_file():
+    if all((shipped / f).is_file() for f in ("model.json", "encoder.pt", "codebook.npz")):
         return shipped
     out = tmp_path_factory.mktemp("models2") / SECOND_OBJECT
     subprocess.run(

@@ -6,6 +6,8 @@ from __future__ import annotations
 import io
 import json
 import os
+import re
+import select
 import struct
 import subprocess
 import sys
@@ -61,6 +63,21 @@ def _estimate(**overrides) -> PoseEstimate:
     return PoseEstimate(**fields)
 
 
+def _wait_for_line(stream, text: str, timeout: float) -> bool:
+    """Read ``stream`` (a text pipe) until a line containing ``text`` arrives, at most ``timeout`` s."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        ready, _, _ = select.select([stream], [], [], max(0.0, end - time.monotonic()))
+        if not ready:
+            return False
+        line = stream.readline()
+        if not line:
+            return False
+        if text in line:
+            return True
+    return False
+
+
 # -- publish_video + print_poses --------------------------------------------------------------------------------
 def test_publish_video_and_print_poses(stack, clip):
     out = io.StringIO()
@@ -110,7 +127,7 @@ def test_examples_run_as_scripts(stack, clip):
 
     helps = [script(name, "--help") for name in ("publish_video", "print_poses", "track_two_objects", "ros2_bridge")]
     printer = script("print_poses", *flags, "--camera", "scr", "--count", "3", "--duration", "60")
-    assert "listening" in printer.stderr.readline()
+    assert _wait_for_line(printer.stderr, "listening", 30), "print_poses.py did not start listening"
     with TrackerClient(stack.conf) as client:
         _start(client, "scr.mustard", "scr", clip.T0[MUSTARD])
         publisher = script("publish_video", str(clip.path), *flags, "--camera", "scr", "--fps", "20")
@@ -125,6 +142,26 @@ def test_examples_run_as_scripts(stack, clip):
     for h in helps:
         stdout, err = h.communicate(timeout=60)
         assert h.returncode == 0 and "--connect" in stdout and "--mode" in stdout, err
+
+
+def test_readme_example_runs(stack, clip, tmp_path):
+    """The README's "Use it from your code" snippet, run as written: only the capture device becomes the clip,
+    and the connection comes from the environment (the same loader as the services)."""
+    readme = (REPO / "README.md").read_text()
+    section = readme.split("## Use it from your code", 1)[1]
+    code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
+    assert "cv2.VideoCapture(0)" in code
+    script = tmp_path / "readme_example.py"
+    script.write_text(code.replace("cv2.VideoCapture(0)", f"cv2.VideoCapture({str(clip.path)!r})"))
+    env = {**os.environ, "RBPOSE_ZENOH_CONNECT": stack.endpoint, "RBPOSE_ZENOH_LISTEN": "tcp/127.0.0.1:0",
+           "RBPOSE_ZENOH_MULTICAST": "0"}
+    env.pop("RBPOSE_CONFIG", None)
+    out = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.splitlines()
+    assert lines and all(line.split()[0] in TRACK_STATUSES for line in lines), out.stdout
+    with TrackerClient(stack.conf) as client:
+        assert wait_until(lambda: client.tracks() == [], 5), "the README example stops its track"
 
 
 # -- track_two_objects --------------------------------------------------------------------------------------------
@@ -197,7 +234,7 @@ def test_ros2_mapping_of_a_pose_estimate():
     assert ros2_bridge.detections_key("robot1/rbpose", "7cam") == "robot1/rbpose/n7cam/detections"
     assert ros2_bridge.ros_name("a..b__c") == "a_b_c"
     with pytest.raises(ValueError, match="prefix"):
-        ros2_bridge.main(None, prefix="/rbpose")
+        ros2_bridge.main(None, prefix="/rbpose", encoding="json")
 
 
 def test_ros2_cdr_layout_matches_the_ros_wire_format():
@@ -240,7 +277,7 @@ def test_ros2_bridge_forwards_live_poses(stack, clip):
         bridge.start()
         assert ready.wait(10) and cam.wait_for_subscribers(10)
         time.sleep(0.3)  # the bridge's subscription reaches the filter's session
-        for i, rgb in enumerate(clip.frames[:20]):
+        for i, rgb in enumerate(clip.frames):
             cam.publish(rgb, clip.K, stamp_ns=2_000_000_000 + i * 66_666_667)
             time.sleep(1 / 15)
             if not bridge.is_alive():

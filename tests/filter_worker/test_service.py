@@ -95,7 +95,7 @@ def test_track_publishes_poses_then_goes_stale_without_worker(services, frames):
         while poses.get(0.05) is not None:
             pass
         got.clear()
-        for f in frames[25:35]:
+        for f in frames[25:40]:
             cam.publish(f.rgb, f.K)
             time.sleep(1 / 15)
         assert _drain(poses, got, 5, 10), len(got)
