@@ -77,10 +77,17 @@ def _pose(d: dict) -> tuple[np.ndarray, np.ndarray]:
 
 
 def score(
-    rec: Recording, models: dict[str, ObjectModel], tracks: dict[str, tuple[str, str]] | None = None
+    rec: Recording,
+    models: dict[str, ObjectModel],
+    tracks: dict[str, tuple[str, str]] | None = None,
+    hold_last_s: float | None = None,
 ) -> list[ScoredFrame]:
     """Errors of every (track, ground-truth frame). ``tracks``: track -> (object, camera); by default from
-    the poses (each track follows the ground-truth object of its name on its camera)."""
+    the poses (each track follows the ground-truth object of its name on its camera).
+
+    ``hold_last_s``: a frame the tracker skipped (it publishes at most one pose per frame and skips frames
+    while busy) is scored with the track's latest earlier estimate if that is at most this old: what a
+    real-time consumer holds at that moment (status "held"). None: a skipped frame is a failure."""
     if tracks is None:
         tracks = {}
         for p in rec.poses:
@@ -96,6 +103,7 @@ def score(
         if not frames:
             continue
         t0 = frames[0]["stamp_ns"]
+        held: dict | None = None
         for g in frames:
             gobj = next((o for o in g["objects"] if o["object"] == obj), None)
             if gobj is None:
@@ -103,6 +111,12 @@ def score(
             R_gt, t_gt = _pose(gobj)
             est = by_key.get((track, int(g["frame_id"])))
             time_s = (g["stamp_ns"] - t0) / 1e9
+            status = None
+            if est is not None:
+                held = est
+            elif held is not None and hold_last_s is not None:
+                if (g["stamp_ns"] - held["stamp_ns"]) / 1e9 <= hold_last_s:
+                    est, status = held, "held"
             if est is None:
                 rec_ = FrameRecord.missing(
                     obj, g["frame_id"], model.diameter_m, model.symmetric, time_s=time_s, status="missing"
@@ -123,6 +137,7 @@ def score(
                 )
                 continue
             R, t = _pose(est)
+            status = status or est["status"]
             errs = metrics.pose_errors(model.points, R, t, R_gt, t_gt)
             rec_ = FrameRecord.from_errors(
                 obj,
@@ -131,10 +146,10 @@ def score(
                 model.diameter_m,
                 model.symmetric,
                 time_s=time_s,
-                status=est["status"],
+                status=status,
                 confidence=est["confidence"],
             )
-            out.append(ScoredFrame(track, obj, g["frame_id"], time_s, t_gt, R_gt, t, R, est["status"], rec_))
+            out.append(ScoredFrame(track, obj, g["frame_id"], time_s, t_gt, R_gt, t, R, status, rec_))
     return out
 
 
@@ -182,6 +197,6 @@ def reacquisition_s(scored: list[ScoredFrame], occlusion: tuple[float, float], t
         if s.time_s < end:
             continue
         err = s.record.adds_m if s.record.symmetric else s.record.add_m
-        if math.isfinite(err) and err < threshold_m and s.status == "ok":
+        if math.isfinite(err) and err < threshold_m and s.status in ("ok", "held"):
             return round(s.time_s - end, 3)
     return None

@@ -36,7 +36,10 @@ class FilterParams:
     n_init: int = 300  # candidates scored against the full codebook when initialising from a 2D box
 
     # --- measurement (§4)
-    likelihood_sigma: float = 0.05  # σ of L = exp(-(S/S_max - 1)² / (2σ²)), in units of S/S_max
+    # σ of L = exp(-(S/S_max - 1)² / (2σ²)), in units of S/S_max. The reference 0.05 suits PoseRBPF's encoder;
+    # our fast encoder's similarities are compressed near 1, and 0.02 measured best (rbpose demo --lockstep,
+    # 300 frames, no occlusion: ADD/ADD-S AUC 58/70 at 0.05, 82/91 at 0.02, 81/91 at 0.01).
+    likelihood_sigma: float = 0.02
     global_top_k: int = 8  # per-particle global top-k codebook entries requested with every scoring plan
     topk_floor: float = 1e-3  # minimum probability given to a particle's global top-k entries (new modes)
 

@@ -122,6 +122,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--depth", action="store_true", help="send depth when the source has it")
     parser.add_argument("--loop", action="store_true", help="start again at the end")
     parser.add_argument("--max-frames", type=int, help="stop after this many frames")
+    parser.add_argument("--lockstep", type=float, metavar="TIMEOUT_S",
+                        help="publish the next frame only once every track on this camera published a pose for "
+                             "this one (or after TIMEOUT_S): accuracy runs independent of speed")
     parser.add_argument("--wait-roles", help="comma-separated service roles (gpu,filter,...) to wait for first")
     parser.add_argument(
         "--wait-subscribers",
@@ -152,6 +155,42 @@ def frames_for(args: argparse.Namespace) -> Iterator[CameraFrame]:
     return recorded_frames(args)
 
 
+class _Lockstep:
+    """Waits until every track seen on ``camera`` has published a pose for a given frame id."""
+
+    def __init__(self, s, camera: str) -> None:
+        import threading
+
+        from rbpose.proto import PoseEstimate, ProtocolError, keys
+
+        self._cond = threading.Condition()
+        self._last: dict[str, int] = {}
+
+        def on_pose(sample) -> None:
+            try:
+                p = PoseEstimate.decode(sample.payload.to_bytes())
+            except ProtocolError:
+                return
+            if p.camera == camera:
+                with self._cond:
+                    self._last[p.track] = max(p.frame_id, self._last.get(p.track, -1))
+                    self._cond.notify_all()
+
+        self._sub = s.declare_subscriber(keys.ALL_POSES, on_pose)
+
+    def wait(self, frame_id: int, timeout: float, stop: StopFlag) -> bool:
+        end = time.monotonic() + timeout
+        with self._cond:
+            while not stop.is_set():
+                if self._last and all(v >= frame_id for v in self._last.values()):
+                    return True
+                left = end - time.monotonic()
+                if left <= 0:
+                    return False
+                self._cond.wait(min(left, 0.05))
+        return False
+
+
 def run(args: argparse.Namespace) -> int:
     from rbpose.client import CameraClient
 
@@ -175,6 +214,7 @@ def run(args: argparse.Namespace) -> int:
         t_next = time.monotonic()
         n = 0
         frame = first
+        lock = _Lockstep(s, args.camera) if args.lockstep else None
         while not stop.is_set():
             stamp = time.time_ns()
             fid = cam.publish(frame.rgb, frame.K, stamp_ns=stamp, depth=frame.depth)
@@ -188,6 +228,8 @@ def run(args: argparse.Namespace) -> int:
                     ],
                 )
             n += 1
+            if lock is not None:
+                lock.wait(fid, args.lockstep, stop)
             if args.max_frames and n >= args.max_frames:
                 break
             frame = next(frames, None)

@@ -40,6 +40,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", help="output folder (default runs/<timestamp>)")
     parser.add_argument("--no-video", dest="video", action="store_false", help="skip the overlay video")
     parser.add_argument("--timeout", type=float, default=600.0, help="give up after this many seconds")
+    parser.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="filter parameter override (repeatable), e.g. likelihood_sigma=0.02",
+    )
+    parser.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="publish each frame only once its pose is out (accuracy independent of speed)",
+    )
 
 
 def _scene_args(args: argparse.Namespace) -> list[str]:
@@ -86,8 +98,10 @@ def run(args: argparse.Namespace) -> int:
     hub_cfg = BusConfig(mode="peer", listen=(endpoint,), connect=(), multicast=False)
     with session(hub_cfg) as hub, ProcessGroup(env, out / "logs", echo=True) as group:
         group.start("gpu", ["gpu-worker", "--id", "gpu0", "--model", str(folder)])
+        params = [a for p in args.param for a in ("--param", p)]
         group.start(
-            "filter", ["filter-worker", "--id", "filter0", "--particles", str(args.particles), "--seed", str(args.seed)]
+            "filter",
+            ["filter-worker", "--id", "filter0", "--particles", str(args.particles), "--seed", str(args.seed), *params],
         )
         group.start("consumer", ["watch", "--record", str(out / "recording")])
         group.start(
@@ -101,6 +115,7 @@ def run(args: argparse.Namespace) -> int:
                 *_scene_args(args),
                 "--wait-roles",
                 "gpu,filter,consumer",
+                *(["--lockstep", "5"] if args.lockstep else []),
             ],
         )
         with TrackerClient(session=hub) as client:
@@ -160,7 +175,8 @@ def write_report(out: Path, args: argparse.Namespace, scene, folder: Path) -> di
     pts = np.asarray(mesh.vertices)
     pts = pts[np.random.default_rng(0).choice(len(pts), min(len(pts), 2000), replace=False)]
     model = ObjectModel(pts, info.diameter_m, info.symmetry == "continuous")
-    scored = score(rec, {args.object: model}, {"demo": (args.object, "cam0")})
+    # Real-time view: a frame the pipeline skipped is scored with the pose a consumer held then (<= 0.5 s old).
+    scored = score(rec, {args.object: model}, {"demo": (args.object, "cam0")}, hold_last_s=0.5)
     metrics = summary(scored)
     tm = timing(rec)
     worker = _worker_info(out / "logs" / "gpu.log")
@@ -173,6 +189,8 @@ def write_report(out: Path, args: argparse.Namespace, scene, folder: Path) -> di
         "object": args.object,
         "frames": tm["frames"],
         "frames_scored": len(scored),
+        "frames_with_own_pose": sum(s.status not in ("held", "missing") for s in scored),
+        "scoring": "frames without their own pose are scored with the last pose published before (<= 0.5 s)",
         "frame_rate_hz": tm["frame_rate_hz"],
         "poses": tm["poses"],
         "pose_rate_hz": tm["pose_rate_hz"],
@@ -254,5 +272,3 @@ def _worker_info(path: Path) -> dict:
     except OSError:
         pass
     return {}
-
-

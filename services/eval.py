@@ -54,7 +54,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--init", choices=INIT_MODES, default="first-pose", help="how tracks start")
     parser.add_argument("--out", help="output folder (default runs/eval-<timestamp>)")
-    parser.add_argument("--fps", type=float, default=30.0, help="frames published per second (0: as fast as possible)")
+    parser.add_argument("--fps", type=float, default=30.0,
+                        help="frames published per second (0: as fast as possible, each frame once its poses are out)")
     parser.add_argument("--particles", type=int, default=100, help="particles per track (default 100)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-bop-metrics", dest="bop_metrics", action="store_false", help="skip MSSD / MSPD")
@@ -358,7 +359,9 @@ def play(plan: EvalPlan, args: argparse.Namespace, out: Path) -> list[str]:
                     name = f"camera-{sp.scene_id}"
                     group.start(name, ["camera", "--source", "bop", "--path", str(plan.camera_path), "--scene",
                                        str(sp.scene_id), "--camera", sp.camera, "--fps", str(args.fps),
-                                       "--wait-roles", "gpu,filter,consumer"])
+                                       "--wait-roles", "gpu,filter,consumer",
+                                       # as fast as possible = each frame once its poses are out (lockstep)
+                                       *(["--lockstep", "10"] if args.fps == 0 else [])])
                     n = len(sp.image_ids)
                     with tqdm(total=n, desc=f"scene {sp.scene_id}", unit="frame", file=sys.stderr) as bar:
                         while group.alive(name) and not stop.is_set() and not group.failed():

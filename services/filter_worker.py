@@ -15,12 +15,36 @@ def default_filter_id() -> str:
     return f"filter-{host}-{os.getpid()}"
 
 
+def parse_params(items: list[str]) -> dict:
+    """``["likelihood_sigma=0.02", "motion_model=constant_velocity"]`` -> typed dict (numbers where they parse)."""
+    out: dict = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or not name:
+            raise ValueError(f"--param expects NAME=VALUE, got {item!r}")
+        try:
+            out[name] = int(value)
+        except ValueError:
+            try:
+                out[name] = float(value)
+            except ValueError:
+                out[name] = value
+    return out
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_bus_arguments(parser)
     parser.add_argument("--id", dest="filter_id", help="filter id (default filter-<host>-<pid>)")
     parser.add_argument("--particles", type=int, help="particles per track (default 100)")
     parser.add_argument("--reply-timeout-ms", type=float, help="abandon a scoring reply after this (default 250)")
     parser.add_argument("--seed", type=int, help="random seed (reproducible runs)")
+    parser.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="filter parameter override for every track (repeatable), e.g. likelihood_sigma=0.02",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -31,6 +55,8 @@ def run(args: argparse.Namespace) -> int:
     params = FilterParams.from_dict(section.get("params"))
     if args.particles:
         params = params.override(n_particles=args.particles)
+    if args.param:
+        params = params.override(**parse_params(args.param))
     options = FilterOptions(
         filter_id=args.filter_id or section.get("id") or default_filter_id(),
         params=params,

@@ -9,7 +9,8 @@ from rbpose.filter_worker.params import FilterParams, ParamsError
 
 def test_reference_defaults():
     p = FilterParams()
-    assert (p.n_particles, p.n_init, p.likelihood_sigma) == (100, 300, 0.05)
+    # likelihood_sigma is calibrated to our encoder (0.02), not the reference 0.05: see params.py.
+    assert (p.n_particles, p.n_init, p.likelihood_sigma) == (100, 300, 0.02)
     assert (p.sigma_uv_px, p.sigma_z_m, p.velocity_damping) == (5.0, 0.015, 0.5)
     assert (p.ess_threshold, p.estimate_top_k, p.confidence_threshold) == (0.5, 300, 0.6)
     assert p.motion_model == "random_walk" and p.rotation_diffusion_deg == 10.0

@@ -92,7 +92,8 @@ def test_diffusion_wraps_across_azimuth_and_inplane_without_a_seam():
 
 def _two_particle_tracker(support, prob):
     params = FilterParams(n_particles=2, rotation_diffusion_deg=0.0, sigma_uv_px=0.0, sigma_z_m=0.0,
-                          topk_floor=0.0, support_min_mass=0.0, ess_threshold=0.0)
+                          topk_floor=0.0, support_min_mass=0.0, ess_threshold=0.0,
+                          likelihood_sigma=0.05)  # the hand-computed cases below use σ = 0.05
     cb = grid_codebook()
     tracker = RBPFTracker(cb, K, params, np.random.default_rng(0), grid_graph())
     tracker.init_from_pose(pose_matrix(np.eye(3), np.array([0.0, 0.0, 0.8])))
