@@ -122,9 +122,9 @@ def model_report(folder: str | os.PathLike, n_queries: int = 300, n_depth: int =
     # Augmented queries: random real background, occluders (as many shapes as fit in 30 % of the object),
     # lighting (gain 0.6-1.4, contrast 0.6-1.4, brightness ±0.15) and mild sensor noise; no colour shift,
     # no blur, no geometric jitter.
-    from rbpose.aae.train import _background_pool
+    from rbpose.aae.train import background_pool
 
-    pool = _background_pool(geometry.input_size, seed + 1)
+    pool = background_pool(geometry.input_size, seed + 1)
     acfg = AugmentConfig(scale_min=1.0, scale_max=1.0, shift_frac=0.0, p_occlusion=1.0, min_occlusion=0.3,
                          max_occlusion=0.3, n_occluders=6, p_dropout=0.0, hue_deg=0.0, saturation=(1.0, 1.0),
                          p_blur=0.0, noise_sigma=0.02)

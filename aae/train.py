@@ -35,9 +35,14 @@ from rbpose.aae.model_folder import git_revision, save_model_folder
 from rbpose.aae.target_object import TargetObject, resolve_object
 from rbpose.aae.views import ViewRenderer, choose_geometry, load_or_render_training_views
 
-__all__ = ["TrainConfig", "TrainResult", "train", "CHECKPOINT_FILE", "PREVIEW_FILE"]
+__all__ = ["TrainConfig", "TrainResult", "CheckpointExistsError", "train", "background_pool", "CHECKPOINT_FILE", "PREVIEW_FILE"]
 
 CHECKPOINT_FILE = "checkpoint.pt"
+
+
+class CheckpointExistsError(ValueError):
+    """The output folder already holds a training checkpoint and ``resume`` was not asked for."""
+
 PREVIEW_FILE = "preview.png"
 
 
@@ -95,7 +100,8 @@ def _preview_png(path: Path, x: torch.Tensor, y: torch.Tensor, out: torch.Tensor
     os.replace(tmp, path)
 
 
-def _background_pool(size: int, seed: int) -> BackgroundPool:
+def background_pool(size: int, seed: int) -> BackgroundPool:
+    """Patches of the images in ``assets/backgrounds/`` (random noise textures when there are none)."""
     from rbpose.scene.assets import background_images
 
     paths = background_images()
@@ -124,7 +130,7 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = False, pr
     out.mkdir(parents=True, exist_ok=True)
     ck_path = out / CHECKPOINT_FILE
     if ck_path.exists() and not resume:
-        raise FileExistsError(f"{ck_path} exists: pass --resume to continue it, or choose another --out")
+        raise CheckpointExistsError(f"{ck_path} exists: pass --resume to continue it, or choose another --out")
     torch.set_num_threads(max(1, cfg.threads))
     profile = get_profile(cfg.profile)
     choice = select_device()
@@ -138,7 +144,7 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = False, pr
     try:
         cache = load_or_render_training_views(out, view_renderer, cfg.n_views, cfg.seed, progress=progress)
         views = torch.from_numpy(cache.views).permute(0, 3, 1, 2).contiguous()  # (N, 4, S, S) uint8
-        pool = _background_pool(profile.input_size, cfg.seed)
+        pool = background_pool(profile.input_size, cfg.seed)
 
         torch.manual_seed(cfg.seed)
         model = AutoEncoder(profile).to(device).to(memory_format=torch.channels_last)

@@ -68,7 +68,9 @@ class FilterParams:
     max_modes: int = 8
 
     # --- confidence and loss (§6, §7)
-    confidence_threshold: float = 0.6  # best similarity below this counts as a bad frame (encoder-specific)
+    # Best similarity below this counts as a bad frame. Encoder-specific: the reference 0.6 never fires with our
+    # fast encoder (tracked crops score 0.95-0.99, a fully occluded object 0.6-0.7; rbpose demo, 2026-12).
+    confidence_threshold: float = 0.85
     lost_after_frames: int = 5  # consecutive bad frames before the track is "lost"
     lost_noise_factor: float = 3.0  # translation noise multiplier while lost
 
@@ -80,11 +82,11 @@ class FilterParams:
     # --- detector-free global search (§7)
     search_depths_m: tuple[float, ...] = field(default=(0.5, 0.75, 1.1, 1.6))
     search_stride: float = 0.25  # grid step as a fraction of the crop side at each depth
-    search_max_rois: int = 2048  # the stride grows until the grid fits
-    search_interval_frames: int = 10  # frames between global searches while lost
+    search_max_rois: int = 512  # the stride grows until the grid fits (2048 took 0.6-0.9 s on 2 CPU cores)
+    search_interval_frames: int = 5  # frames between global searches while lost (5 re-acquired sooner than 10)
     # best similarity a global search needs to (re)start the track; None = confidence_threshold. A coarse grid
     # peaks lower than a tracked crop (its centres and scales are off by up to half a step).
-    search_threshold: float | None = None
+    search_threshold: float | None = 0.8  # our encoder: crops of a fully occluded object score 0.6-0.7
 
     # ------------------------------------------------------------------------------------------------
     def __post_init__(self) -> None:

@@ -64,9 +64,20 @@ _TINY = 1e-100  # marginals below this are recomputed in the log domain (flushed
 _INIT_CHUNK_ROWS = 128  # rows of a full-codebook reply turned into likelihoods at a time (memory bound)
 
 COUNTERS = (
-    "updates", "predictions", "resamples", "duplicate_frames", "older_frames", "late_replies",
-    "unexpected_replies", "missed_replies", "rejected_replies", "degenerate_updates", "losses", "recoveries",
-    "global_searches", "search_misses",
+    "updates",
+    "predictions",
+    "resamples",
+    "duplicate_frames",
+    "older_frames",
+    "late_replies",
+    "unexpected_replies",
+    "missed_replies",
+    "rejected_replies",
+    "degenerate_updates",
+    "losses",
+    "recoveries",
+    "global_searches",
+    "search_misses",
 )
 
 
@@ -198,7 +209,7 @@ class RBPFTracker:
 
     @property
     def status(self) -> str:
-        """"initialising" | "ok" | "stale" | "lost" (see module docstring)."""
+        """ "initialising" | "ok" | "stale" | "lost" (see module docstring)."""
         if self._state in ("empty", "initialising"):
             return "initialising"
         if self._state == "lost":
@@ -259,8 +270,9 @@ class RBPFTracker:
         uvz = np.empty((n, 3))
         uvz[:, 0] = x + 0.5 * w + self.rng.uniform(-p.box_uv_spread_px, p.box_uv_spread_px, n)
         uvz[:, 1] = y + 0.5 * h + self.rng.uniform(-p.box_uv_spread_px, p.box_uv_spread_px, n)
-        uvz[:, 2] = np.clip(z0 * self.rng.uniform(1 - p.box_depth_spread, 1 + p.box_depth_spread, n),
-                            p.min_depth_m, p.max_depth_m)
+        uvz[:, 2] = np.clip(
+            z0 * self.rng.uniform(1 - p.box_depth_spread, 1 + p.box_depth_spread, n), p.min_depth_m, p.max_depth_m
+        )
         self._reset(TranslationParticles.uniform(uvz), None)
         self._box_candidates = uvz
         self._state = "initialising"
@@ -359,8 +371,11 @@ class RBPFTracker:
             return plan
         self._predict(dt)
         plan = ScoringPlan(
-            self._translations(self.particles.uvz), self.rotations.support.copy(), self.params.global_top_k,
-            "track", frame_id,
+            self._translations(self.particles.uvz),
+            self.rotations.support.copy(),
+            self.params.global_top_k,
+            "track",
+            frame_id,
         )
         self._pending = _Pending(plan)
         return plan
@@ -427,8 +442,15 @@ class RBPFTracker:
         else:
             particles = particles.reweighted(log_marginal)
         rotations = correct_rotations(
-            prior.support, joint, marginal, particles.weights, scores.top_idx, p.topk_floor,
-            p.support_max_size, p.support_min_mass, self.n_rotations,
+            prior.support,
+            joint,
+            marginal,
+            particles.weights,
+            scores.top_idx,
+            p.topk_floor,
+            p.support_max_size,
+            p.support_min_mass,
+            self.n_rotations,
         )
         # commit
         self.particles, self.rotations = particles, rotations
@@ -452,12 +474,28 @@ class RBPFTracker:
         if self.rotations is None:  # initialising from a box: rotation unknown
             cov[3:, 3:] = np.eye(3) * _UNIFORM_ROTATION_VAR
             T = pose_matrix(np.eye(3), t)
-            return TrackEstimate(T, np.array([1.0, 0.0, 0.0, 0.0]), t, cov, self._confidence, self.status,
-                                 np.zeros((0, 4)), np.zeros(0), self._frame_id, ess, 0)
+            return TrackEstimate(
+                T,
+                np.array([1.0, 0.0, 0.0, 0.0]),
+                t,
+                cov,
+                self._confidence,
+                self.status,
+                np.zeros((0, 4)),
+                np.zeros(0),
+                self._frame_id,
+                ess,
+                0,
+            )
         mass = self.rotations.weighted(w)
         stats = rotation_statistics(
-            self.graph.quaternions[self.rotations.support], mass, p.estimate_top_k, p.mode_separation_deg,
-            p.mode_min_mass, p.max_modes, self._spacing_rad,
+            self.graph.quaternions[self.rotations.support],
+            mass,
+            p.estimate_top_k,
+            p.mode_separation_deg,
+            p.mode_min_mass,
+            p.max_modes,
+            self._spacing_rad,
         )
         # modes[0] is the dominant mode's mean (the estimate): one batched conversion for all of them.
         R_allo = quaternion_to_matrix(stats.modes)
@@ -469,8 +507,17 @@ class RBPFTracker:
         # Poses are reported in the mesh's own frame: back from the reference point to the mesh origin.
         t_origin = t - R_ego[0] @ self._center
         return TrackEstimate(
-            pose_matrix(R_ego[0], t_origin), modes[0], t_origin, cov, self._confidence, self.status, modes,
-            stats.mode_masses, self._frame_id, ess, self.rotations.size,
+            pose_matrix(R_ego[0], t_origin),
+            modes[0],
+            t_origin,
+            cov,
+            self._confidence,
+            self.status,
+            modes,
+            stats.mode_masses,
+            self._frame_id,
+            ess,
+            self.rotations.size,
         )
 
     # -------------------------------------------------------------------------------------------- internals
@@ -517,8 +564,9 @@ class RBPFTracker:
             particles, rotations = particles.resampled(idx), rotations.resampled(idx)
             self.counters["resamples"] += 1
         lost = self._state == "lost"
-        uvz = predict_uvz(particles.uvz, dt, p, self.rng, None if lost else self._velocity,
-                          p.lost_noise_factor if lost else 1.0)
+        uvz = predict_uvz(
+            particles.uvz, dt, p, self.rng, None if lost else self._velocity, p.lost_noise_factor if lost else 1.0
+        )
         steps, sigma = self._diffusion_schedule(ratio)
         rotations = self.graph.diffuse(rotations, sigma, steps)
         self.particles, self.rotations = particles.moved(uvz), rotations
@@ -583,9 +631,12 @@ class RBPFTracker:
         top_sims, best = arrays["top_sims"], arrays["best"]
         n = plan.translations.shape[0]
         s = self.n_rotations if plan.support is None else plan.support.shape[0]
-        if sims.size == 0 or best.size == 0:
+        # A full-codebook plan may be answered with the global top-k alone (support_sims (N, 0)): see
+        # _initialise_from_scores. Any other plan needs its support's similarities.
+        topk_only = plan.support is None and sims.ndim == 2 and sims.shape == (n, 0) and top_idx.size > 0
+        if (sims.size == 0 and not topk_only) or best.size == 0:
             self._reject(f"empty scores: support_sims {sims.shape}, best {best.shape}; expected ({n}, {s})")
-        if sims.shape != (n, s):
+        if sims.shape != (n, s) and not topk_only:
             self._reject(f"support_sims has shape {sims.shape}, the {plan.kind} plan expects (N={n}, S={s})")
         if not np.issubdtype(sims.dtype, np.floating):
             self._reject(f"support_sims must be floating point, got {sims.dtype}")
@@ -608,14 +659,24 @@ class RBPFTracker:
             s_max = max(s_max, float(top_sims.max()))
         return _Scores(sims, top_idx.astype(np.int64, copy=False), top_sims, best, s_max)
 
-    def _initialise_from_scores(self, uvz: np.ndarray, jitter: np.ndarray, scores: _Scores,
-                                frame_id: int | None) -> None:
+    def _initialise_from_scores(
+        self, uvz: np.ndarray, jitter: np.ndarray, scores: _Scores, frame_id: int | None
+    ) -> None:
         """Initialise from candidates ``uvz`` (C, 3) scored against the full codebook: marginal weights under
         a uniform rotation prior, N particles drawn systematically, spread by U(±jitter), rotation rows the
         drawn candidates' posteriors on the support that holds their mass."""
         p = self.params
         sims, s_max = scores.support_sims, scores.s_max
-        c, m = sims.shape
+        c = sims.shape[0]
+        if sims.shape[1] == 0:
+            # Top-k-only reply: the codebook marginal Σ_j L_ij is approximated by its top-k terms (with σ = 0.02
+            # the others' likelihoods are negligible), on the union of the candidates' top-k rotations.
+            support_idx, inverse_k = np.unique(scores.top_idx, return_inverse=True)
+            sims = np.full((c, support_idx.size), -1.0, dtype=np.float32)  # -1: likelihood 0
+            sims[np.arange(c)[:, None], inverse_k.reshape(scores.top_idx.shape)] = scores.top_sims
+        else:
+            support_idx = np.arange(sims.shape[1], dtype=np.int32)
+        m = self.n_rotations  # uniform prior over the whole codebook
         log_marg = np.empty(c)
         for lo in range(0, c, _INIT_CHUNK_ROWS):
             rows = slice(lo, min(c, lo + _INIT_CHUNK_ROWS))
@@ -631,7 +692,7 @@ class RBPFTracker:
         drawn, inverse = np.unique(idx, return_inverse=True)
         _, post = _log_domain_rows(sims[drawn], None, s_max, p.likelihood_sigma)
         counts = np.bincount(inverse, minlength=drawn.size) / idx.size
-        full = RotationPosterior(np.arange(m, dtype=np.int32), post.T)
+        full = RotationPosterior(support_idx.astype(np.int32), post.T)
         rotations = full.pruned(counts, p.support_max_size, p.support_min_mass).resampled(inverse)
         spread = self.rng.uniform(-1.0, 1.0, (idx.size, 3)) * jitter[idx]
         new_uvz = uvz[idx] + spread
@@ -649,8 +710,9 @@ def _is_real(v: object) -> bool:
     return isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v)
 
 
-def _log_domain_rows(sims: np.ndarray, prior: np.ndarray | None, s_max: float, sigma: float
-                     ) -> tuple[np.ndarray, np.ndarray]:
+def _log_domain_rows(
+    sims: np.ndarray, prior: np.ndarray | None, s_max: float, sigma: float
+) -> tuple[np.ndarray, np.ndarray]:
     """(log marginal (n,), posterior (n, S)) of rows ``sims`` (n, S) under ``prior`` (n, S) (None = uniform
     1/S), computed in the log domain (for rows whose likelihoods all underflow)."""
     log_l = log_similarity_likelihood(sims, s_max, sigma)

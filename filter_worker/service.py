@@ -41,6 +41,7 @@ from rbpose.proto import (
     TrackList,
     keys,
 )
+from rbpose.proto.messages import MAX_TOP_K
 
 from .params import FilterParams
 from .rbpf import RBPFTracker, ScoreError, ScoringPlan
@@ -66,6 +67,7 @@ class FilterOptions:
     params: FilterParams = field(default_factory=FilterParams)
     object_params: dict[str, dict] = field(default_factory=dict)
     reply_timeout_ms: float = 250.0
+    search_timeout_factor: float = 8.0  # global searches and box initialisations may take this much longer
     seed: int | None = None
 
     def __post_init__(self) -> None:
@@ -92,6 +94,7 @@ class _Track:
     next_info: FrameInfo | None = None
     status: str = "initialising"
     published: int = 0
+    last_published_fid: int = -1
     counters: dict[str, int] = field(default_factory=lambda: {"skipped_frames": 0, "stale": 0, "errors": 0})
 
 
@@ -218,8 +221,14 @@ class FilterWorker:
         if tr.last_frame_id is not None and info.frame_id <= tr.last_frame_id:
             return
         if tr.outstanding is not None:
-            late = (time.monotonic() - tr.outstanding.sent_s) * 1e3 > self.options.reply_timeout_ms
-            gone = tr.outstanding.worker not in self._gpus.alive()
+            o = tr.outstanding
+            big = o.plan.kind in ("search", "init")  # full-codebook requests take longer
+            limit_ms = self.options.reply_timeout_ms * (self.options.search_timeout_factor if big else 1.0)
+            late = (time.monotonic() - o.sent_s) * 1e3 > limit_ms
+            gone = o.worker not in self._gpus.alive()
+            if not (late or gone) and o.plan.kind == "search" and tr.tracker.particles is not None:
+                self._advance_stale(track, tr, info)  # lost: keep predicting while the search runs
+                return
             if not (late or gone):
                 if tr.next_info is not None:
                     tr.counters["skipped_frames"] += 1
@@ -285,6 +294,9 @@ class FilterWorker:
     ) -> None:
         self._request_id += 1
         rid = self._request_id
+        # Full-codebook plans (box initialisation, global search) ask for the global top-k only: the (N, M)
+        # similarity matrix of a 2048-RoI search would be a 60 MB reply.
+        full = plan.support is None
         req = ScoreRequest(
             rid,
             track,
@@ -293,8 +305,8 @@ class FilterWorker:
             info.frame_id,
             plan.translations.astype(np.float32),
             support=plan.support,
-            all_rotations=plan.support is None,
-            top_k=plan.top_k,
+            all_rotations=False,
+            top_k=MAX_TOP_K if full else plan.top_k,
             sent_ns=time.time_ns(),
         )
         tr.outstanding = _Outstanding(rid, worker, plan, info, time.monotonic(), lost_search or plan.kind == "search")
@@ -303,7 +315,13 @@ class FilterWorker:
             keys.score(worker),
             handler=lambda reply: self._on_reply(track, rid, reply),
             payload=req.encode(),
-            timeout=max(1.0, 4 * self.options.reply_timeout_ms / 1e3),
+            timeout=max(
+                1.0,
+                4
+                * self.options.reply_timeout_ms
+                / 1e3
+                * (1 if plan.kind == "track" else self.options.search_timeout_factor),
+            ),
         )
 
     def _handle_reply(self, track: str, request_id: int, payload: bytes | None, err: str | None) -> None:
@@ -342,7 +360,8 @@ class FilterWorker:
                 self.bad.refuse("score_reply", f"track {track}: {exc}")
                 tr.counters["errors"] += 1
                 status = "stale"
-        if tracker.particles is not None:
+        # A search reply may come after predicted poses of later frames went out: never publish backwards.
+        if tracker.particles is not None and info.frame_id > tr.last_published_fid:
             self._publish(track, tr, info, status=status, t_reply=t_reply, reply=reply, sent_s=out.sent_s)
         nxt, tr.next_info = tr.next_info, None
         if nxt is not None and track in self.tracks:
@@ -396,6 +415,7 @@ class FilterWorker:
         pub.put(msg.encode())
         tr.status = status
         tr.published += 1
+        tr.last_published_fid = max(tr.last_published_fid, info.frame_id)
         self.counters["poses"] += 1
 
     def track_list(self) -> TrackList:
@@ -460,7 +480,8 @@ class FilterWorker:
                 now = time.monotonic()
                 for tr in self.tracks.values():
                     o = tr.outstanding
-                    if o is not None and (now - o.sent_s) * 1e3 > 4 * self.options.reply_timeout_ms:
+                    factor = self.options.search_timeout_factor if o is not None and o.plan.kind != "track" else 1.0
+                    if o is not None and (now - o.sent_s) * 1e3 > 4 * factor * self.options.reply_timeout_ms:
                         tr.outstanding = None
                         self.counters["timeouts"] += 1
                 while (item := listing.get_nowait()) is not None:
