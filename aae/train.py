@@ -35,15 +35,15 @@ from rbpose.aae.model_folder import git_revision, save_model_folder
 from rbpose.aae.target_object import TargetObject, resolve_object
 from rbpose.aae.views import ViewRenderer, choose_geometry, load_or_render_training_views
 
-__all__ = ["TrainConfig", "TrainResult", "CheckpointExistsError", "train", "background_pool", "CHECKPOINT_FILE", "PREVIEW_FILE"]
+__all__ = ["TrainConfig", "TrainResult", "CheckpointExistsError", "train", "background_pool", "CHECKPOINT_FILE",
+           "PREVIEW_FILE"]
 
 CHECKPOINT_FILE = "checkpoint.pt"
+PREVIEW_FILE = "preview.png"
 
 
 class CheckpointExistsError(ValueError):
     """The output folder already holds a training checkpoint and ``resume`` was not asked for."""
-
-PREVIEW_FILE = "preview.png"
 
 
 @dataclass
@@ -127,7 +127,6 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = False, pr
 
     t_start = time.monotonic()
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     ck_path = out / CHECKPOINT_FILE
     if ck_path.exists() and not resume:
         raise CheckpointExistsError(f"{ck_path} exists: pass --resume to continue it, or choose another --out")
@@ -139,6 +138,7 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = False, pr
     amp_dtype = choice.dtype if choice.dtype != torch.float32 else torch.bfloat16
 
     target = resolve_object(cfg.object_name, cfg.mesh_path, cfg.units) if target is None else target
+    out.mkdir(parents=True, exist_ok=True)
     geometry = choose_geometry(target.vertices, target.diameter_m, profile.input_size, cfg.f_ref_px)
     view_renderer = ViewRenderer(target.render_mesh, geometry)
     try:

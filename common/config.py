@@ -75,8 +75,9 @@ class BusConfig:
         conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(self.multicast)))
         conf.insert_json5("transport/shared_memory/enabled", json.dumps(bool(self.shared_memory)))
         conf.insert_json5("transport/link/rx/max_message_size", json.dumps(int(self.max_message_size)))
-        if self.mode == "peer":
-            # Peers keep retrying the rendezvous endpoint instead of failing when it is not up yet.
+        if self.mode in ("peer", "client"):
+            # Keep retrying the rendezvous endpoint / router instead of failing when it is not up yet (services
+            # may start before their router); callers that need peers wait for them (liveliness, wait_ready).
             conf.insert_json5("connect/exit_on_failure", json.dumps({"peer": False, "client": False}))
             conf.insert_json5("connect/timeout_ms", json.dumps({"peer": -1, "client": -1}))
         for path, value in self.extra.items():

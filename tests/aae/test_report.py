@@ -54,3 +54,13 @@ def test_bench_encoder_prints_json(capsys):
     rep = json.loads(capsys.readouterr().out)
     case = rep["cases"][0]
     assert rep["bench"] == "encoder" and case["profile"] == "fast" and case["batch8_rois_per_s"] > 0
+
+
+def test_train_command_errors_are_clear(tiny_run, box_mesh_file, capsys):
+    _, result = tiny_run
+    # an existing checkpoint is never overwritten silently
+    assert rbpose_main(["train", "--mesh", str(box_mesh_file), "--out", str(result.out_dir)]) == 2
+    assert "--resume" in capsys.readouterr().err
+    assert rbpose_main(["train", "--object", "no_such_object", "--out", str(result.out_dir / "x")]) == 2
+    assert "unknown object" in capsys.readouterr().err
+    assert not (result.out_dir / "x").exists()

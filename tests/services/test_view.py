@@ -169,6 +169,7 @@ def test_view_png_stream_matches_poses_to_frames_by_id(tmp_path, endpoint, bus_e
             poses = {i: _pose(i, x=-0.12 + 0.03 * i) for i in range(0, n, 2)}
             with CameraClient("cam0", session=s) as cam:
                 assert cam.wait_for_subscribers(10)
+                time.sleep(1.0)  # the matching status can be true before the route carries data
                 for i in range(n):
                     if i == 4:
                         pub.put(poses[4].encode())  # early: before its frame
