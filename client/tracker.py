@@ -212,11 +212,36 @@ class TrackerClient:
         self.session = session
         self.bad = BadInputLog(log)
         self._gpus = LivelinessWatcher(self.session, "gpu")
-        self._filters = LivelinessWatcher(self.session, "filter")
+        # Tracks this client started, re-announced (same command, same seq) whenever a filter joins: a
+        # restarted filter re-creates its tracks from them; filters ignore a command they already hold.
+        self._active: dict[str, bytes] = {}
+        self._announce = threading.Event()
+        self._filters = LivelinessWatcher(
+            self.session, "filter", on_change=lambda _id, joined: joined and self._announce.set()
+        )
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._subscriptions: weakref.WeakSet[PoseSubscription] = weakref.WeakSet()
         self._seq = 0
         self._closed = False
+        self._lock = threading.Lock()
+        self._announcer = threading.Thread(target=self._announce_loop, name="rbpose-announce", daemon=True)
+        self._announcer.start()
+
+    def _announce_loop(self) -> None:
+        while not self._closed:
+            if not self._announce.wait(0.2):
+                continue
+            self._announce.clear()
+            time.sleep(0.2)  # let the new filter declare its subscribers
+            with self._lock:
+                items = list(self._active.items())
+            for track, payload in items:
+                if self._closed:
+                    return
+                try:
+                    self._publisher(track).put(payload)
+                except Exception as exc:  # the session is closing
+                    log.debug("re-announcing %s failed: %s", track, exc)
 
     # -- discovery ------------------------------------------------------------------------------------------
     def workers(self) -> list[str]:
@@ -304,12 +329,21 @@ class TrackerClient:
         except ProtocolError as exc:
             raise ValueError(f"invalid {cmd.action} command for track {cmd.track!r}: {exc}") from None
         self._seq = cmd.seq  # numbers only the commands actually sent
-        pub = self._publishers.get(cmd.track)
-        if pub is None:
-            pub = self._publishers[cmd.track] = data_publisher(
-                self.session, keys.track_command(cmd.track), reliable_block=True
-            )
-        pub.put(payload)
+        with self._lock:
+            if cmd.action == "stop":
+                self._active.pop(cmd.track, None)
+            else:
+                self._active[cmd.track] = payload
+        self._publisher(cmd.track).put(payload)
+
+    def _publisher(self, track: str) -> zenoh.Publisher:
+        with self._lock:
+            pub = self._publishers.get(track)
+            if pub is None:
+                pub = self._publishers[track] = data_publisher(
+                    self.session, keys.track_command(track), reliable_block=True
+                )
+            return pub
 
     def start(
         self,
@@ -420,6 +454,7 @@ class TrackerClient:
                 pass
         self._gpus.close()
         self._filters.close()
+        self._announcer.join(timeout=1.0)
         if self._own:
             self.session.close()
 

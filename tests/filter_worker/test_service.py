@@ -112,3 +112,22 @@ def test_bad_commands_are_refused_and_counted(services):
     pub.put(TrackCommand("start", "bad", "no_such_object", "cam0").encode())
     assert wait_until(lambda: filt.bad.counts.get("track_command", 0) >= 2, 5), filt.bad.counts
     assert "bad" not in filt.known
+
+
+def test_re_announced_command_does_not_reset_a_running_track(services, frames):
+    hub, client, _, filt, _ = services
+    with CameraClient("cam1", session=hub) as cam:
+        client.start("t2", "006_mustard_bottle", "cam1", pose=frames[0].objects[0].T_cam_obj)
+        assert wait_until(lambda: "t2" in filt.tracks, 10)
+        assert cam.wait_for_subscribers(10)
+        for f in frames[:5]:
+            cam.publish(f.rgb, f.K)
+            time.sleep(0.1)
+        assert wait_until(lambda: filt.tracks["t2"].tracker is not None, 10)
+        tracker = filt.tracks["t2"].tracker
+        payload = client._active["t2"]  # what the client re-announces when a filter joins
+        hub.put(keys.track_command("t2"), payload)
+        time.sleep(0.5)
+        assert filt.tracks["t2"].tracker is tracker, "an identical re-announcement must not re-initialise"
+        client.reset("t2", "006_mustard_bottle", "cam1", pose=frames[4].objects[0].T_cam_obj)
+        assert wait_until(lambda: filt.tracks.get("t2") is not None and filt.tracks["t2"].tracker is not tracker, 5)

@@ -108,3 +108,70 @@ def test_killed_worker_moves_tracks_to_the_other(frames, mustard_model, monkeypa
             if p.poll() is None:
                 p.kill()
                 p.wait()
+
+
+def _filter_proc(name: str, env) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "rbpose.services.cli", "filter-worker", "--id", name, "--seed", "0"],
+        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )
+
+
+def test_restarted_filter_recreates_its_tracks(frames, mustard_model, monkeypatch):
+    from rbpose.gpu_worker.scorer import Scorer
+    from rbpose.gpu_worker.service import GpuWorker, WorkerOptions
+
+    monkeypatch.setenv("RBPOSE_MODELS", str(mustard_model.parent))
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    env = dict(os.environ, RBPOSE_ZENOH_CONNECT=ep, RBPOSE_ZENOH_LISTEN="tcp/127.0.0.1:0", RBPOSE_ZENOH_MULTICAST="0")
+    stop = threading.Event()
+    filt = _filter_proc("f0", env)
+    try:
+        with session(hub_config(ep)) as hub:
+            gpu = GpuWorker(hub, Scorer.from_model_folders([mustard_model]), WorkerOptions("gpu0"))
+            gt = threading.Thread(target=gpu.run, args=(stop,), daemon=True)
+            gt.start()
+            with TrackerClient(session=hub) as client, CameraClient("cam0", session=hub) as cam:
+                client.wait_ready(90)
+                last: dict[str, float] = {}
+                sub = client.on_pose(lambda p: last.__setitem__(p.track, time.monotonic()))
+                T0 = frames[0].objects[0].T_cam_obj
+                tracks = ["a", "b"]
+                for t in tracks:
+                    client.start(t, "006_mustard_bottle", "cam0", pose=T0)
+
+                def publish() -> None:
+                    i = 0
+                    while not stop.is_set():
+                        f = frames[i % len(frames)]
+                        cam.publish(f.rgb, f.K)
+                        i += 1
+                        time.sleep(1 / 10)
+
+                pt = threading.Thread(target=publish, daemon=True)
+                pt.start()
+
+                def all_since(t0: float) -> bool:
+                    return all(last.get(t, 0) > t0 for t in tracks)
+
+                assert wait_until(lambda: all_since(0), 60), last
+                filt.send_signal(signal.SIGKILL)
+                filt.wait()
+                assert wait_until(lambda: client.filters() == [], 10)
+                time.sleep(0.5)
+                t_dead = time.monotonic()
+                assert not wait_until(lambda: all_since(t_dead + 0.3), 1.0), "poses without a filter?"
+                filt = _filter_proc("f0", env)  # a fresh process: it knows no track until they are re-announced
+                assert wait_until(lambda: client.filters() == ["f0"], 60)
+                t_new = time.monotonic()
+                assert wait_until(lambda: all_since(t_new), 20), last
+                assert {t["track"] for t in client.tracks()} == set(tracks)
+                sub.close()
+                stop.set()
+                pt.join(5)
+            gt.join(10)
+    finally:
+        stop.set()
+        if filt.poll() is None:
+            filt.kill()
+            filt.wait()
