@@ -134,10 +134,16 @@ class DecoderNet(nn.Module):
             layers.append(nn.ConvTranspose2d(c_in, c_out, k, stride=2, padding=k // 2, output_padding=1))
             layers.append(nn.ReLU(inplace=True) if c_out != 3 else nn.Sigmoid())
         self.deconv = nn.Sequential(*layers)
+        # Start near the mostly black targets without saturating the sigmoid (σ(−3) ≈ 0.05).
+        nn.init.constant_(self.deconv[-2].bias, -3.0)
+
+    def logits(self, z: torch.Tensor) -> torch.Tensor:
+        """Pre-sigmoid outputs (B, 3, S, S) (training keeps them in a non-saturated range)."""
+        h = torch.relu(self.fc(z)).view(z.shape[0], self.profile.filters[-1], self.side, self.side)
+        return self.deconv[:-1](h)
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
-        h = torch.relu(self.fc(z)).view(z.shape[0], self.profile.filters[-1], self.side, self.side)
-        return self.deconv(h)
+        return torch.sigmoid(self.logits(z))
 
 
 class AutoEncoder(nn.Module):

@@ -8,7 +8,8 @@ Steps (ALGORITHM.md §8):
    scale / shift jitter (input and target alike), and augments the input only (backgrounds, occluders,
    dropout, lighting, colour, blur, noise): :func:`rbpose.aae.augment.augment_batch`.
 3. Bootstrapped L2 loss (worst 1/4 of the pixels), Adam (lr 2e-4), batch 64; bf16 autocast on AMX CPUs and
-   on CUDA.
+   on CUDA. A small penalty keeps the decoder's pre-sigmoid outputs within ±6 (a saturated sigmoid gives no
+   gradient: the all-black collapse).
 4. Checkpoints (``<out>/checkpoint.pt``: model, optimiser, iteration, RNG states, loss history) every
    ``checkpoint_every`` iterations, on Ctrl-C and at a time limit; ``resume=True`` continues from one. A
    preview (``<out>/preview.png``: input / target / output rows) is written with each checkpoint.
@@ -60,6 +61,10 @@ class TrainConfig:
     seed: int = 0
     n_views: int = 4000
     bootstrap_fraction: float = 0.25
+    # Penalty on decoder logits beyond ±logit_bound: a decoder whose sigmoid saturates (logits → −100s, all
+    # black output) gets no L2 gradient and never recovers; measured on 035_power_drill without it.
+    logit_penalty: float = 0.01
+    logit_bound: float = 6.0
     f_ref_px: float = 500.0
     checkpoint_every: int = 250
     spacing_deg: float = 10.0
@@ -193,8 +198,11 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = False, pr
                 x = x.to(device).contiguous(memory_format=torch.channels_last)
                 y = y.to(device)
                 with torch.autocast(device.type, dtype=amp_dtype, enabled=use_bf16):
-                    recon, _ = model(x)
-                loss = bootstrapped_l2(recon, y, cfg.bootstrap_fraction)
+                    logits = model.decoder.logits(model.encoder(x))
+                logits = logits.float()
+                loss = bootstrapped_l2(torch.sigmoid(logits), y, cfg.bootstrap_fraction)
+                if cfg.logit_penalty > 0:
+                    loss = loss + cfg.logit_penalty * torch.relu(logits.abs() - cfg.logit_bound).pow(2).mean()
                 if not torch.isfinite(loss):
                     raise FloatingPointError(f"loss became {loss.item()} at iteration {it}")
                 opt.zero_grad(set_to_none=True)

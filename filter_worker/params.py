@@ -83,6 +83,9 @@ class FilterParams:
     search_depths_m: tuple[float, ...] = field(default=(0.5, 0.75, 1.1, 1.6))
     search_stride: float = 0.25  # grid step as a fraction of the crop side at each depth
     search_max_rois: int = 512  # the stride grows until the grid fits (2048 took 0.6-0.9 s on 2 CPU cores)
+    # after a global search finds the object, n_init candidates around it within ± this fraction of the crop side
+    # (and ± box_depth_spread in depth) are scored on the next frame (coarse to fine); 0 = no refinement
+    search_refine_frac: float = 0.3
     search_interval_frames: int = 5  # frames between global searches while lost (5 re-acquired sooner than 10)
     # best similarity a global search needs to (re)start the track; None = confidence_threshold. A coarse grid
     # peaks lower than a tracked crop (its centres and scales are off by up to half a step).
@@ -110,7 +113,7 @@ class FilterParams:
             v = getattr(self, name)
             if not _is_real(v) or v <= 0:
                 raise ParamsError(f"{name} must be a positive number, got {v!r}")
-        floats_nonneg = ("sigma_uv_px", "sigma_z_m", "rotation_diffusion_deg", "box_uv_spread_px")
+        floats_nonneg = ("sigma_uv_px", "sigma_z_m", "rotation_diffusion_deg", "box_uv_spread_px", "search_refine_frac")
         for name in floats_nonneg:
             v = getattr(self, name)
             if not _is_real(v) or v < 0:

@@ -266,13 +266,17 @@ class RBPFTracker:
         cb = self.codebook
         side = max(w, h) * p.box_to_crop_ratio
         z0 = cb.d_render_m * cb.crop_side_px * self.K[0, 0] / (cb.f_ref_px * side)
+        self._init_candidates(x + 0.5 * w, y + 0.5 * h, z0, p.box_uv_spread_px, p.box_depth_spread)
+
+    def _init_candidates(self, u: float, v: float, z: float, uv_spread_px: float, depth_spread: float) -> None:
+        """``n_init`` candidates (u, v) ± U(uv_spread_px), z · U(1 ± depth_spread), scored by the next plan
+        against the full codebook (see :meth:`init_from_box`)."""
+        p = self.params
         n = p.n_init
         uvz = np.empty((n, 3))
-        uvz[:, 0] = x + 0.5 * w + self.rng.uniform(-p.box_uv_spread_px, p.box_uv_spread_px, n)
-        uvz[:, 1] = y + 0.5 * h + self.rng.uniform(-p.box_uv_spread_px, p.box_uv_spread_px, n)
-        uvz[:, 2] = np.clip(
-            z0 * self.rng.uniform(1 - p.box_depth_spread, 1 + p.box_depth_spread, n), p.min_depth_m, p.max_depth_m
-        )
+        uvz[:, 0] = u + self.rng.uniform(-uv_spread_px, uv_spread_px, n)
+        uvz[:, 1] = v + self.rng.uniform(-uv_spread_px, uv_spread_px, n)
+        uvz[:, 2] = np.clip(z * self.rng.uniform(1 - depth_spread, 1 + depth_spread, n), p.min_depth_m, p.max_depth_m)
         self._reset(TranslationParticles.uniform(uvz), None)
         self._box_candidates = uvz
         self._state = "initialising"
@@ -346,6 +350,13 @@ class RBPFTracker:
         self._pending_search = None
         if was_lost and self._state == "tracking":
             self.counters["recoveries"] += 1
+        if self.params.search_refine_frac > 0:
+            # Coarse to fine: the grid is off by up to half a step in centre and depth; score n_init candidates
+            # around the find against the full codebook on the next frame (like a detector box).
+            c = self.particles.weights @ self.particles.uvz
+            side = float(self.codebook.crop_side_px * (self.codebook.d_render_m / c[2])
+                         * (self.K[0, 0] / self.codebook.f_ref_px))
+            self._init_candidates(c[0], c[1], c[2], self.params.search_refine_frac * side, self.params.box_depth_spread)
         return True
 
     # ------------------------------------------------------------------------------------------------ frames

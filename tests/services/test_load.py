@@ -1,0 +1,109 @@
+"""``rbpose load``: a short spawned load test gives a valid JSON report; bad arguments give a clear error.
+
+The load test runs the real services as processes (GPU worker on the CPU, one filter worker, one synthetic
+camera with two shipped objects) on a private loopback bus.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from rbpose.common.paths import REPO, shipped_model_folders
+from rbpose.services.load import LoadError, object_cycle, resolve_object_names, sweep_shapes
+
+FPS, DURATION = 10.0, 4.0
+
+
+def _rbpose(*args: str, timeout: float) -> subprocess.CompletedProcess:
+    env = dict(os.environ, PYOPENGL_PLATFORM="egl", OMP_WAIT_POLICY="PASSIVE")
+    return subprocess.run(
+        [sys.executable, "-m", "rbpose.services.cli", "load", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=REPO,
+        env=env,
+    )
+
+
+@pytest.mark.skipif(len(shipped_model_folders()) < 1, reason="needs a shipped model folder")
+def test_spawned_load_run_reports_every_track(tmp_path: Path) -> None:
+    out_file = tmp_path / "load.json"
+    proc = _rbpose(
+        "--spawn", "--cameras", "1", "--objects", "2", "--duration", str(DURATION), "--warmup", "1",
+        "--fps", str(FPS), "--width", "320", "--height", "240", "--frames", "20", "--quiet",
+        "--json-out", str(out_file),
+        timeout=150,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    report = json.loads(proc.stdout)  # stdout holds the report and nothing else
+    assert json.loads(out_file.read_text()) == report
+    assert report["deployment"] == "spawned"
+    assert report["config"] == "1x2" and report["tracks"] == 2
+    assert isinstance(report["held"], bool) and isinstance(report["why_not"], list)
+    assert abs(report["duration_s"] - DURATION) < 0.5
+
+    tracks = report["per_track"]
+    assert len(tracks) == 2 and len({t["track"] for t in tracks}) == 2
+    (camera,) = {t["camera"] for t in tracks}
+    assert camera.endswith("-r0-cam0") and all(t["track"].startswith(camera[: -len("cam0")]) for t in tracks)
+    for t in tracks:
+        assert 0 < t["poses"] and 0 < t["measured_rate_hz"] <= t["pose_rate_hz"] <= FPS * 1.2
+        lat = t["latency_ms"]
+        assert 0 < lat["p50"] <= lat["p99"] <= lat["max"] < 5000
+        assert abs(t["frames_published"] - FPS * DURATION) <= 0.25 * FPS * DURATION
+        assert 0 <= t["frames_with_pose"] <= t["frames_published"]
+        assert t["frames_skipped"] == t["frames_published"] - t["frames_with_pose"]
+        assert sum(t["statuses"].values()) == t["poses"]
+    (cam,) = report["per_camera"]
+    assert abs(cam["frame_rate_hz"] - FPS) < 0.25 * FPS
+
+    (worker,) = report["workers"]
+    assert worker["worker"] == "gpu0" and worker["reports"] >= 2
+    assert worker["rois_per_s"] > 0 and 0 < worker["mean_batch_rois"] <= worker["max_batch_rois"]
+
+    procs = {p["process"]: p for p in report["processes"]}
+    assert {"gpu", "filter0", camera, "load"} <= set(procs)
+    for p in procs.values():
+        assert p["samples"] >= 2 and 0 <= p["cpu_percent_mean"] <= p["cpu_percent_max"] <= 400
+        assert 20 < p["rss_mib_max"] < 8000
+    s = report["summary"]
+    assert s["measured_rate_hz_min"] == min(t["measured_rate_hz"] for t in tracks)
+    assert s["service_cpu_percent"] > 0 and s["service_cpu_ms_per_pose"] > 0
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--cameras", "0"], "--cameras must be >= 1"),
+        (["--objects", "0"], "--objects must be >= 1"),
+        (["--object-names", "no_such_object"], "unknown object 'no_such_object'"),
+        (["--particles-sweep", "50,abc"], "--particles-sweep"),
+        (["--spawn", "--connect", "tcp/127.0.0.1:1"], "--spawn"),
+    ],
+)
+def test_bad_arguments_give_a_clear_error(args: list[str], message: str) -> None:
+    proc = _rbpose(*args, "--duration", "1", timeout=60)
+    assert proc.returncode == 2
+    assert message in proc.stderr and "Traceback" not in proc.stderr
+    assert proc.stdout == ""
+
+
+def test_objects_cycle_through_the_shipped_models() -> None:
+    assert object_cycle(5, ["a", "b"]) == ("a", "b", "a", "b", "a")
+    with pytest.raises(LoadError, match="unknown object 'x'"):
+        resolve_object_names("a,x", ["a", "b"])
+    assert resolve_object_names(None, ["a", "b"]) == ["a", "b"]
+
+
+def test_sweep_grows_the_track_count() -> None:
+    shapes = sweep_shapes(max_tracks=4, max_cameras=4)
+    assert shapes[:3] == [(1, 1), (1, 2), (2, 1)]
+    counts = [c * o for c, o in shapes]
+    assert counts == sorted(counts) and set(shapes) >= {(2, 2), (1, 4), (4, 1)}
