@@ -296,3 +296,18 @@ class BadInputLog:
     @property
     def total(self) -> int:
         return sum(self.counts.values())
+
+    def decode(self, cls: Any, payload: bytes, key: str | None = None, key_of: Callable[[Any], str] | None = None):
+        """``cls.decode(payload)``, or None (refused, counted, logged) when it is malformed or, given ``key`` and
+        ``key_of``, when the message was published on another key than its own ``key_of(message)``."""
+        from rbpose.proto import ProtocolError
+
+        try:
+            msg = cls.decode(payload)
+        except ProtocolError as exc:
+            self.refuse(cls.KIND, str(exc))
+            return None
+        if key is not None and key_of is not None and key_of(msg) != key:
+            self.refuse(cls.KIND, f"message for {key_of(msg)} published on {key}")
+            return None
+        return msg

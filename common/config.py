@@ -85,6 +85,14 @@ class BusConfig:
         return conf
 
 
+def default_service_id(role: str) -> str:
+    """``<role>-<host>-<pid>``: a unique, valid key chunk for a service that was given no id."""
+    import socket
+
+    host = "".join(c if c.isalnum() or c in "-_." else "-" for c in socket.gethostname())[:40] or "host"
+    return f"{role}-{host}-{os.getpid()}"
+
+
 def _endpoints(value: Any, what: str) -> tuple[str, ...]:
     if value is None:
         return ()

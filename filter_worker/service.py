@@ -160,13 +160,8 @@ class FilterWorker:
 
     # -- inputs --------------------------------------------------------------------------------------------
     def _on_command(self, key: str, payload: bytes) -> None:
-        try:
-            cmd = TrackCommand.decode(payload)
-        except ProtocolError as exc:
-            self.bad.refuse("track_command", str(exc))
-            return
-        if keys.track_command(cmd.track) != key:
-            self.bad.refuse("track_command", f"track {cmd.track!r} sent on {key}")
+        cmd = self.bad.decode(TrackCommand, payload, key, lambda c: keys.track_command(c.track))
+        if cmd is None:
             return
         prev = self.known.get(cmd.track)
         if prev is not None and (prev.stamp_ns, prev.seq, prev.action) == (cmd.stamp_ns, cmd.seq, cmd.action):
@@ -432,14 +427,8 @@ class FilterWorker:
         wins, but only among valid messages, so garbage on a camera's key cannot hide its frames."""
         newest: dict[str, FrameInfo] = {}
         while (item := infos.get(timeout=0)) is not None:
-            key, payload = item
-            try:
-                info = FrameInfo.decode(payload)
-            except ProtocolError as exc:
-                self.bad.refuse("frame_info", str(exc))
-                continue
-            if keys.frame_info(info.camera) != key:
-                self.bad.refuse("frame_info", f"camera {info.camera!r} on {key}")
+            info = self.bad.decode(FrameInfo, item[1], item[0], lambda i: keys.frame_info(i.camera))
+            if info is None:
                 continue
             prev = newest.get(info.camera)
             if prev is None or info.frame_id > prev.frame_id:

@@ -72,14 +72,13 @@ class GpuWorker:
         while (item := frames.get(timeout=0)) is not None:
             items.append(item)
         for key, payload in items:
-            try:
-                f = Frame.decode(payload)
-                image = f.rgb()
-            except ProtocolError as exc:
-                self.bad.refuse("frame", str(exc))
+            f = self.bad.decode(Frame, payload, key, lambda m: keys.frame(m.camera))
+            if f is None:
                 continue
-            if keys.frame(f.camera) != key:
-                self.bad.refuse("frame", f"camera {f.camera!r} published on {key}")
+            try:
+                image = f.rgb()
+            except ProtocolError as exc:  # a JPEG that does not decode to its announced size
+                self.bad.refuse("frame", str(exc))
                 continue
             if self._on_device:
                 import torch
@@ -228,9 +227,21 @@ class GpuWorker:
         )
 
     # -- loop -----------------------------------------------------------------------------------------------
+    def warm_up(self) -> None:
+        """Score one dummy request per object, so the first real request does not pay for kernel selection
+        and allocation (seconds on a CPU); done before the liveliness token says the worker is there."""
+        image = np.zeros((64, 64, 3), np.uint8)
+        K = np.array([[50.0, 0, 32], [0, 50.0, 32], [0, 0, 1]])
+        for name, obj in self.scorer.objects.items():
+            n = getattr(obj, "chunk_rois", 1)
+            job = ScoreJob(name, image, K, np.tile([[0.0, 0.0, 1.0]], (n, 1)).astype(np.float32),
+                           np.arange(min(8, obj.num_codes), dtype=np.int32), 8)
+            self.scorer.score([job])
+
     def run(self, stop: StopFlag | threading.Event) -> None:
         """Serve until ``stop`` is set. Everything (decode, batch, score, reply, status) runs in this thread."""
         wid = self.options.worker_id
+        self.warm_up()
         frames_in = FifoSubscriber(self.session, keys.ALL_FRAMES, maxsize=self.options.frame_queue, wake=self._wake)
         dq = DeferredQueryable(self.session, keys.score(wid), wake=self._wake)
         status_pub = data_publisher(self.session, keys.worker_status(wid))

@@ -3,16 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import os
-import socket
 
 from rbpose.common.bus import StopFlag, session
-from rbpose.common.config import add_bus_arguments, bus_config_from_args, file_section
-
-
-def default_filter_id() -> str:
-    host = "".join(c if c.isalnum() or c in "-_." else "-" for c in socket.gethostname())[:40] or "host"
-    return f"filter-{host}-{os.getpid()}"
+from rbpose.common.config import add_bus_arguments, bus_config_from_args, default_service_id, file_section
 
 
 def parse_params(items: list[str]) -> dict:
@@ -58,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
     if args.param:
         params = params.override(**parse_params(args.param))
     options = FilterOptions(
-        filter_id=args.filter_id or section.get("id") or default_filter_id(),
+        filter_id=args.filter_id or section.get("id") or default_service_id("filter"),
         params=params,
         object_params=section.get("objects", {}),
         reply_timeout_ms=args.reply_timeout_ms or section.get("reply_timeout_ms", 250.0),

@@ -4,19 +4,12 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
-import socket
 
 from rbpose.common.bus import StopFlag, session
-from rbpose.common.config import add_bus_arguments, bus_config_from_args, file_section
+from rbpose.common.config import add_bus_arguments, bus_config_from_args, default_service_id, file_section
 from rbpose.common.paths import model_folder, shipped_model_folders
 
 log = logging.getLogger("rbpose.gpu_worker")
-
-
-def default_worker_id() -> str:
-    host = "".join(c if c.isalnum() or c in "-_." else "-" for c in socket.gethostname())[:40] or "host"
-    return f"gpu-{host}-{os.getpid()}"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -57,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
         frame_wait_ms=args.frame_wait_ms if args.frame_wait_ms is not None else section.get("frame_wait_ms", 150.0),
     )
     options = WorkerOptions(
-        worker_id=args.worker_id or section.get("id") or default_worker_id(),
+        worker_id=args.worker_id or section.get("id") or default_service_id("gpu"),
         keep_frames=args.keep_frames or section.get("keep_frames", 8),
         policy=policy,
     )

@@ -14,7 +14,7 @@ Measured over ``--duration`` s after the tracks' first poses and a ``--warmup``:
 poses by status; per camera its achieved frame rate; per GPU worker its ``WorkerStatus`` (RoIs/s, batch sizes,
 queue depth); per process CPU (% of one core) and resident memory (psutil, 1 Hz).
 
-``--sweep`` runs C×O configurations by growing track count (1×1, 1×2, 2×1, 1×3, 3×1, 2×2, 1×4, ...) until one
+``--sweep`` runs C×O configurations by growing track count (1×1, 1×2, 2×1, 1×3, 3×1, 1×4, 2×2, ...) until one
 fails to hold ``--target-hz`` per track (within ``--rate-tolerance``) with p99 ≤ ``--max-p99-ms``, and reports
 the largest that held. ``--particles-sweep 50,100,200`` repeats one configuration (the largest held after a
 sweep) with each particle count (a per-track filter parameter, so one deployment serves every run).
@@ -156,11 +156,10 @@ def resolve_object_names(requested: str | None, shipped: Sequence[str]) -> list[
 
 def sweep_shapes(max_tracks: int = 16, max_cameras: int = 4) -> list[tuple[int, int]]:
     """(cameras, objects) pairs by growing track count, fewer cameras first within a count:
-    1×1, 1×2, 2×1, 1×3, 3×1, 2×2, 1×4, 4×1, ... up to ``max_tracks`` tracks and ``max_cameras`` cameras."""
+    1×1, 1×2, 2×1, 1×3, 3×1, 1×4, 2×2, 4×1, ... up to ``max_tracks`` tracks and ``max_cameras`` cameras."""
     out = []
     for n in range(1, max_tracks + 1):
         pairs = [(c, n // c) for c in range(1, min(n, max_cameras) + 1) if n % c == 0]
-        # Cameras and objects both grow: keep square-ish and extreme shapes, skip e.g. 2x3 vs 3x2 duplicates
         out += pairs
     return out
 
@@ -405,14 +404,24 @@ def summarise_tracks(
     return rows, cameras
 
 
+#: a GPU worker's status averages over the last 5 s (gpu_worker/service.py)
+STATUS_SPAN_S = 5.0
+
+
 def summarise_workers(statuses: Sequence[tuple[int, object]], window_ns: tuple[int, int]) -> list[dict]:
     """Per GPU worker over the window: device, dtype, mean RoIs/s, requests/s, mean batch size (RoIs), the
-    largest batch, mean / max queue depth (from its 1 Hz ``WorkerStatus``)."""
+    largest batch, mean / max queue depth (from its 1 Hz ``WorkerStatus``). Its figures average over the
+    previous :data:`STATUS_SPAN_S` s, so only reports received that long into the window are used (all
+    reports in the window when it is shorter); ``requests_counted_per_s`` comes from its request counter."""
     t0, t1 = window_ns
+    lo = t0 + int(STATUS_SPAN_S * 1e9) if t1 - t0 > STATUS_SPAN_S * 1e9 + 1.5e9 else t0
     by: dict[str, list] = {}
+    counted: dict[str, list[tuple[int, float]]] = {}
     for t, st in statuses:
-        if t0 <= t <= t1:
+        if lo <= t <= t1:
             by.setdefault(st.worker, []).append(st)
+        if t0 <= t <= t1 and "requests" in st.counters:
+            counted.setdefault(st.worker, []).append((t, st.counters["requests"]))
     out = []
     for worker, items in sorted(by.items()):
         out.append(
@@ -427,9 +436,17 @@ def summarise_workers(statuses: Sequence[tuple[int, object]], window_ns: tuple[i
                 "max_batch_rois": int(max(s.max_batch_rois for s in items)),
                 "queue_depth_mean": round(float(np.mean([s.queue_depth for s in items])), 2),
                 "queue_depth_max": int(max(s.queue_depth for s in items)),
+                "requests_counted_per_s": _counter_rate(counted.get(worker, [])),
             }
         )
     return out
+
+
+def _counter_rate(points: Sequence[tuple[int, float]]) -> float | None:
+    """Rate (per s) of a counter from its (wall ns, value) readings (None with fewer than two)."""
+    if len(points) < 2 or points[-1][0] <= points[0][0]:
+        return None
+    return round((points[-1][1] - points[0][1]) / ((points[-1][0] - points[0][0]) / 1e9), 2)
 
 
 def summarise_processes(samples: dict[str, list[tuple[int, float, float]]], window_ns: tuple[int, int]) -> list[dict]:
@@ -474,15 +491,15 @@ def verdict(rows: Sequence[dict], criteria: Criteria) -> tuple[bool, list[str]]:
 
 @dataclass
 class Deployment:
-    """Where the load goes: the hub session, the child environment, connection flags for the cameras, and
-    the spawned services (None when connected to a running deployment)."""
+    """Where the load goes: the hub session, connection flags for the cameras, the process group the cameras
+    (and, when ``spawned``, the services) run in."""
 
     hub: object
-    env: dict[str, str]
     camera_bus_flags: list[str]
     group: ProcessGroup
     spawned: bool
     services: list[str] = field(default_factory=list)  # names of the spawned services in ``group``
+    where: str = "on a private loopback bus"  # how the hub reaches the deployment (for error messages)
     #: start of every camera and track id of this invocation (ids new to a long-running deployment)
     prefix: str = field(default_factory=lambda: f"load{os.getpid()}")
 
@@ -571,10 +588,13 @@ def run_config(dep: Deployment, cfg: LoadConfig, criteria: Criteria, tag: str, s
         while not (client.workers() and client.filters()):
             _check(group, stop, dep.services)
             if time.monotonic() > end:
-                try:
-                    client.wait_ready(timeout=0.1)
-                except NotReachableError as exc:  # names what is missing and where this client looked
-                    raise LoadError(str(exc)) from None
+                missing = [n for n, ids in (("GPU worker", client.workers()), ("filter worker", client.filters()))
+                           if not ids]
+                raise LoadError(
+                    f"no {' and no '.join(missing)} reachable within {start_timeout_s:g} s ({dep.where}): start the "
+                    "deployment (`rbpose up`, or gpu-worker and filter-worker) or fix the connection flags, or "
+                    "use --spawn"
+                )
             time.sleep(0.1)
         for i in range(cfg.cameras):
             cam = _camera_id(tag, i)
@@ -655,6 +675,7 @@ def run_config(dep: Deployment, cfg: LoadConfig, criteria: Criteria, tag: str, s
         "startup_s": round(t_first - t_begin, 1),
         "held": held,
         "why_not": reasons,
+        "bad_messages": recorder.bad,
         "summary": {
             "measured_rate_hz_min": min(rates) if rates else 0.0,
             "measured_rate_hz_mean": round(float(np.mean(rates)), 2) if rates else 0.0,
@@ -827,7 +848,9 @@ def run(args: argparse.Namespace) -> int:
     status = 0
     try:
         with session(hub_cfg) as hub, ProcessGroup(env, log_dir, echo=not args.quiet) as group:
-            dep = Deployment(hub, env, cam_flags, group, spawn)
+            dep = Deployment(hub, cam_flags, group, spawn)
+            if not spawn:
+                dep.where = f"Zenoh {hub_cfg.mode} connecting to {', '.join(hub_cfg.connect) or 'nothing'}"
             if spawn:
                 folders = shipped_model_folders()
                 models = [a for n in dict.fromkeys(names) for a in ("--model", str(folders[n]))]
@@ -873,7 +896,8 @@ def _emit(report: dict, args: argparse.Namespace) -> None:
 def _brief(r: dict) -> dict:
     keep = ("config", "cameras", "objects_per_camera", "tracks", "particles", "held", "why_not", "summary")
     out = {k: r[k] for k in keep}
-    out["workers"] = [{k: w[k] for k in ("worker", "rois_per_s", "mean_batch_rois", "queue_depth_max")}
+    out["workers"] = [{k: w[k] for k in ("worker", "rois_per_s", "mean_batch_rois", "queue_depth_max",
+                                         "requests_counted_per_s")}
                       for w in r["workers"]]
     out["processes"] = {p["process"]: {"cpu": p["cpu_percent_mean"], "rss_mib": p["rss_mib_max"]}
                         for p in r["processes"]}

@@ -95,6 +95,17 @@ def test_bad_arguments_give_a_clear_error(args: list[str], message: str) -> None
     assert proc.stdout == ""
 
 
+def test_unreachable_deployment_is_named_in_the_error() -> None:
+    from rbpose.services.launcher import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"  # nothing listens there
+    proc = _rbpose("--connect", endpoint, "--start-timeout", "1", "--duration", "1", timeout=60)
+    assert proc.returncode == 2
+    assert "no GPU worker and no filter worker reachable" in proc.stderr and endpoint in proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert json.loads(proc.stdout)["deployment"] == "connected"
+
+
 def test_objects_cycle_through_the_shipped_models() -> None:
     assert object_cycle(5, ["a", "b"]) == ("a", "b", "a", "b", "a")
     with pytest.raises(LoadError, match="unknown object 'x'"):
