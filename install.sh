@@ -32,7 +32,7 @@ if [ ! -x .venv/bin/python ]; then
   "$PY" -m venv .venv
 fi
 echo "==> installing rbpose and its dependencies"
-.venv/bin/python -m pip install -q --disable-pip-version-check -e ".[test]"
+.venv/bin/python -m pip install -q --disable-pip-version-check -e ".[test,ros]"
 # pyrender pins PyOpenGL==3.1.0, which breaks offscreen rendering: install it without its pins
 # (its own dependencies are listed in pyproject.toml).
 .venv/bin/python -m pip install -q --disable-pip-version-check --no-deps pyrender==0.1.45

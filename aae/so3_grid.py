@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rbpose.common.geometry import matrix_to_quaternion, quaternion_to_matrix
+from rbpose.common.geometry import matrix_to_quaternion
 
 __all__ = [
     "RotationGrid",
@@ -182,7 +182,3 @@ def grid_statistics(quaternions: np.ndarray, n_probe: int = 20000, seed: int = 0
         "cover_max_deg": float(cover.max()),
     }
 
-
-def rotations_as_matrices(quaternions: np.ndarray) -> np.ndarray:
-    """(M, 3, 3) matrices of (M, 4) wxyz quaternions (convenience re-export)."""
-    return quaternion_to_matrix(quaternions)
