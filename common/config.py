@@ -20,6 +20,14 @@ Config file layout (all keys optional)::
       shared_memory: true
       max_message_size: 67108864   # bytes; the largest legal frame is 64 MiB
       extra: {}             # any zenoh config path -> JSON value, e.g. {"transport/link/tls": {...}}
+    security:               # optional: mutual TLS (+ the router's access control), see common/security.py
+      ca: certs/ca.pem      # paths relative to this file's folder
+      cert: certs/camera.pem
+      key: certs/camera.key
+      access_control: {camera: [camera], gpu: [gpu], filter: [filter], client: [client], consumer: [consumer]}
+
+With a ``security`` section every connect and listen endpoint must be ``tls/`` (or ``quic/``); the TLS and ACL
+settings go in before ``extra``, so ``extra`` can still override any of them.
 """
 
 from __future__ import annotations
@@ -29,7 +37,10 @@ import json
 import os
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from rbpose.common.security import SecuritySpec
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 MODES = ("peer", "client", "router")
@@ -50,6 +61,7 @@ class BusConfig:
     shared_memory: bool = True
     max_message_size: int = 64 << 20
     extra: dict[str, Any] = field(default_factory=dict)
+    security: SecuritySpec | None = None  # mutual TLS identity (+ ACL on a router); None: plain links
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -80,6 +92,18 @@ class BusConfig:
             # may start before their router); callers that need peers wait for them (liveliness, wait_ready).
             conf.insert_json5("connect/exit_on_failure", json.dumps({"peer": False, "client": False}))
             conf.insert_json5("connect/timeout_ms", json.dumps({"peer": -1, "client": -1}))
+        if self.security is not None:
+            from rbpose.common.security import insecure_endpoints, zenoh_settings
+
+            plain = insecure_endpoints((*self.connect, *self.listen))
+            if plain:
+                raise ConfigError(
+                    f"security is configured but endpoints {plain} are not tls/ (or quic/): they would bypass "
+                    "authentication; use tls/HOST:PORT (clients: zenoh.listen: [])"
+                )
+            self.security.check_files()
+            for path, value in zenoh_settings(self.security, self.mode).items():
+                conf.insert_json5(path, json.dumps(value))
         for path, value in self.extra.items():
             conf.insert_json5(path, json.dumps(value))
         return conf
@@ -141,8 +165,13 @@ def bus_config_from(
     listen: list[str] | None = None,
     multicast: bool | None = None,
     shared_memory: bool | None = None,
+    base_dir: str | os.PathLike | None = None,
 ) -> BusConfig:
-    """Merge defaults, file, environment and explicit values (in that order) into a BusConfig."""
+    """Merge defaults, file, environment and explicit values (in that order) into a BusConfig.
+
+    ``base_dir``: folder that relative paths of the file's ``security`` section are resolved against (the
+    config file's folder; default the working directory).
+    """
     env = dict(os.environ) if env is None else env
     cfg = BusConfig()
     z = (file_data or {}).get("zenoh", {}) or {}
@@ -160,6 +189,13 @@ def bus_config_from(
         max_message_size=z.get("max_message_size"),
         extra=z.get("extra"),
     )
+    if (file_data or {}).get("security") is not None:
+        from rbpose.common.security import SecurityConfigError, security_spec_from
+
+        try:
+            cfg = replace(cfg, security=security_spec_from(file_data["security"], base_dir))
+        except SecurityConfigError as exc:
+            raise ConfigError(str(exc)) from None
     if "RBPOSE_ZENOH_JSON5" in env:
         try:
             extra = json.loads(env["RBPOSE_ZENOH_JSON5"])
@@ -216,6 +252,7 @@ def bus_config_from_args(args: argparse.Namespace) -> BusConfig:
         listen=getattr(args, "listen", None),
         multicast=getattr(args, "multicast", None),
         shared_memory=getattr(args, "shared_memory", None),
+        base_dir=Path(path).resolve().parent if path else None,
     )
 
 

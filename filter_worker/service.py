@@ -214,6 +214,8 @@ class FilterWorker:
 
     def _on_frame(self, track: str, tr: _Track, info: FrameInfo) -> None:
         if tr.last_frame_id is not None and info.frame_id <= tr.last_frame_id:
+            key = "duplicate_frames" if info.frame_id == tr.last_frame_id else "old_frames"
+            tr.counters[key] = tr.counters.get(key, 0) + 1  # a camera replaying or reordering: ignored, counted
             return
         if tr.outstanding is not None:
             o = tr.outstanding

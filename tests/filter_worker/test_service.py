@@ -131,3 +131,34 @@ def test_re_announced_command_does_not_reset_a_running_track(services, frames):
         assert filt.tracks["t2"].tracker is tracker, "an identical re-announcement must not re-initialise"
         client.reset("t2", "006_mustard_bottle", "cam1", pose=frames[4].objects[0].T_cam_obj)
         assert wait_until(lambda: filt.tracks.get("t2") is not None and filt.tracks["t2"].tracker is not tracker, 5)
+
+
+def test_duplicate_old_and_skipped_frames(services, frames):
+    """Duplicated and out-of-order frame ids are ignored and counted; a gap (camera stall, dropped frames)
+    scales the motion noise by the real interval instead of breaking the track."""
+    hub, client, _, filt, _ = services
+    with CameraClient("cam2", session=hub) as cam, client.poses(track="t3") as poses:
+        client.start("t3", "006_mustard_bottle", "cam2", pose=frames[0].objects[0].T_cam_obj)
+        assert wait_until(lambda: "t3" in filt.tracks, 10)
+        assert cam.wait_for_subscribers(10)
+        time.sleep(0.3)
+        t0 = 1_000_000_000
+        seen: list[int] = []
+        # ids 0, 1, 2, then 2 again (duplicate), 1 (out of order), then a 1 s stall and id 33 (frames dropped)
+        for fid, idx, stamp_s in ((0, 0, 0.0), (1, 1, 1 / 30), (2, 2, 2 / 30), (2, 2, 2 / 30), (1, 1, 1 / 30),
+                                  (33, 5, 1.1)):
+            cam.publish(frames[idx].rgb, frames[idx].K, frame_id=fid, stamp_ns=t0 + int(stamp_s * 1e9))
+            end = time.monotonic() + 10
+            while time.monotonic() < end:  # wait for this frame's pose (or give up quickly for ignored ones)
+                p = poses.get(0.1)
+                if p is not None:
+                    seen.append(p.frame_id)
+                if (seen and seen[-1] == fid) or (fid in seen[:-1]) or (fid < max(seen, default=-1)):
+                    break
+        time.sleep(0.5)
+        while (p := poses.get(0.05)) is not None:
+            seen.append(p.frame_id)
+        counters = filt.tracks["t3"].counters
+    assert seen == sorted(set(seen)), seen  # one pose per frame id, in order
+    assert 33 in seen and seen.count(2) == 1
+    assert counters.get("duplicate_frames", 0) + counters.get("old_frames", 0) >= 2, counters

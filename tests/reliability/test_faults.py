@@ -175,3 +175,69 @@ def test_restarted_filter_recreates_its_tracks(frames, mustard_model, monkeypatc
         if filt.poll() is None:
             filt.kill()
             filt.wait()
+
+
+def _router(ep: str) -> subprocess.Popen:
+    p = subprocess.Popen([sys.executable, "-m", "rbpose.services.cli", "router", "--listen", ep],
+                         stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    assert "listening" in p.stdout.readline()
+    return p
+
+
+def test_router_restart_clients_reconnect(frames, mustard_model, monkeypatch):
+    from busutil import client_config
+
+    from rbpose.gpu_worker.scorer import Scorer
+    from rbpose.gpu_worker.service import GpuWorker, WorkerOptions
+
+    monkeypatch.setenv("RBPOSE_MODELS", str(mustard_model.parent))
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    router = _router(ep)
+    stop = threading.Event()
+    try:
+        with session(client_config(ep)) as g, session(client_config(ep)) as f, session(client_config(ep)) as c:
+            gpu = GpuWorker(g, Scorer.from_model_folders([mustard_model]), WorkerOptions("gpu0"))
+            filt = FilterWorker(f, FilterOptions("filter0", seed=0))
+            threads = [threading.Thread(target=w.run, args=(stop,), daemon=True) for w in (gpu, filt)]
+            for t in threads:
+                t.start()
+            with TrackerClient(session=c) as client, CameraClient("cam0", session=c) as cam:
+                client.wait_ready(60)
+                last = {"t": 0.0}
+                sub = client.on_pose(lambda p: last.__setitem__("t", time.monotonic()))
+                client.start("r", "006_mustard_bottle", "cam0", pose=frames[0].objects[0].T_cam_obj)
+
+                def publish() -> None:
+                    i = 0
+                    while not stop.is_set():
+                        f_ = frames[i % len(frames)]
+                        try:
+                            cam.publish(f_.rgb, f_.K)
+                        except Exception:
+                            pass
+                        i += 1
+                        time.sleep(1 / 10)
+
+                pt = threading.Thread(target=publish, daemon=True)
+                pt.start()
+                assert wait_until(lambda: last["t"] > 0, 60)
+                router.kill()
+                router.wait()
+                time.sleep(1.0)
+                t_down = time.monotonic()
+                assert not wait_until(lambda: last["t"] > t_down + 0.2, 1.0), "poses flowed without the router"
+                router = _router(ep)
+                t_up = time.monotonic()
+                # Clients reconnect by themselves and tracking continues.
+                assert wait_until(lambda: last["t"] > t_up, 30), "tracking did not resume after the restart"
+                assert all(t.is_alive() for t in threads)
+                sub.close()
+                stop.set()
+                pt.join(5)
+            for t in threads:
+                t.join(10)
+    finally:
+        stop.set()
+        if router.poll() is None:
+            router.kill()
+            router.wait()
