@@ -1,8 +1,9 @@
 """Dynamic batching of scoring requests (after Triton's dynamic batcher), pure logic without a bus.
 
 Requests arrive (any object, any camera); each is *ready* once its frame is in the :class:`FrameStore`.
-A batch is released when the ready particle count reaches ``max_batch_rois`` or the oldest ready request has
-waited ``max_wait_ms``. A request whose frame has not arrived yet waits up to ``frame_wait_ms`` (the filter may
+A batch is released when the ready particle count reaches ``max_batch_rois``, the oldest ready request has
+waited ``max_wait_ms``, or every track heard from in the last second already has a request ready (waiting
+longer could not add company: each track has at most one request outstanding). A request whose frame has not arrived yet waits up to ``frame_wait_ms`` (the filter may
 have heard the frame notice before the worker got the pixels); one whose frame was evicted, or that waited too
 long, is failed with a clear reason.
 """
@@ -56,6 +57,7 @@ class Batcher:
         self.policy = policy or BatchPolicy()
         self.waiting: list[Pending] = []  # frame not yet arrived
         self.ready: list[Pending] = []
+        self._recent: dict[str, float] = {}  # track -> arrival of its last request (monotonic s)
 
     def __len__(self) -> int:
         return len(self.waiting) + len(self.ready)
@@ -63,6 +65,7 @@ class Batcher:
     def add(self, p: Pending) -> str | None:
         """Queue a request; returns an error string (request refused at once) or None."""
         r = p.request
+        self._recent[r.track] = p.arrival_s
         frame = self.frames.get(r.camera, r.frame_id)
         if frame is not None:
             p.frame = frame
@@ -122,7 +125,9 @@ class Batcher:
         total = sum(p.rois for p in self.ready)
         oldest_wait_ms = (now_s - self.ready[0].arrival_s) * 1e3
         if not force and total < self.policy.max_batch_rois and oldest_wait_ms < self.policy.max_wait_ms:
-            return []
+            self._recent = {t: a for t, a in self._recent.items() if now_s - a <= 1.0}
+            if not set(self._recent) <= {p.request.track for p in self.ready}:
+                return []  # a track that sends regularly may still join this batch
         batch, n = [], 0
         while self.ready and (not batch or n + self.ready[0].rois <= self.policy.max_batch_rois):
             p = self.ready.pop(0)

@@ -33,16 +33,21 @@ def test_batch_released_by_size_or_age():
     fs = FrameStore()
     fs.put(_frame(1))
     b = Batcher(fs, BatchPolicy(max_batch_rois=250, max_wait_ms=5.0))
-    assert b.add(Pending(_req(1, 100), 0.0, print)) is None
-    assert b.take_batch(0.001) == []  # neither full nor old
-    assert b.add(Pending(_req(2, 100), 0.0005, print)) is None
-    assert b.take_batch(0.002) == []
-    assert b.take_batch(0.006) != []  # the oldest waited 6 ms
-    for i in range(3):
-        b.add(Pending(_req(10 + i, 100), 0.0, print))
-    batch = b.take_batch(0.0)
-    assert [p.request.request_id for p in batch] == [10, 11]  # full at 200 (+100 would exceed 250)
-    assert b.take_batch(0.0, force=True)[0].request.request_id == 12
+    # Two tracks that send every frame.
+    b.add(Pending(_req(1, 100), 0.0, print))
+    b.add(Pending(_req(2, 100), 0.0, print))
+    assert len(b.take_batch(0.001)) == 2  # every recently seen track is in: no reason to wait
+    # Next frame: only track 1 so far; track 2 may still join, so the batch waits ...
+    b.add(Pending(_req(1, 100), 0.1, print))
+    assert b.take_batch(0.101) == []
+    # ... until the oldest request waited max_wait_ms.
+    assert [p.request.track for p in b.take_batch(0.106)] == ["t1"]
+    # Size: 3 x 100 with a 250 cap releases two at once, the third on its own.
+    for i in (1, 2, 3):
+        b.add(Pending(_req(i, 100), 0.2, print))
+    batch = b.take_batch(0.2)
+    assert [p.request.request_id for p in batch] == [1, 2]  # full at 200 (+100 would exceed 250)
+    assert b.take_batch(0.2, force=True)[0].request.request_id == 3
 
 
 def test_requests_wait_for_their_frame_then_expire():

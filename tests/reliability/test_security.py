@@ -1,0 +1,326 @@
+"""Mutual TLS and the router's access control, with real zenoh sessions on loopback (no mocks).
+
+Certificates are made by ``examples/secure/make_certs.sh`` (the openssl CLI) in a temporary folder; the router
+and the services are opened from the example config files in ``examples/secure/``, on a free port, so the
+examples cannot rot. Every "refused" or "denied" check sits next to the same action by an authorised session
+succeeding, so a broken setup cannot pass by delivering nothing at all.
+"""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import zenoh
+from busutil import wait_until
+from conftest import REPO, free_port
+
+from rbpose.common.bus import LivelinessWatcher, data_publisher, frame_publisher, open_session
+from rbpose.common.config import BusConfig, ConfigError, bus_config_from, load_file
+from rbpose.common.security import (
+    ROLE_GRANTS,
+    CertificateFileError,
+    SecurityConfigError,
+    SecuritySpec,
+    access_control,
+    security_spec_from,
+    zenoh_settings,
+)
+from rbpose.proto import keys
+
+pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="needs the openssl CLI")
+
+EXAMPLES = REPO / "examples" / "secure"
+ROLES = ("camera", "gpu", "filter", "client", "consumer", "monitor")
+REFUSE_MS = 1000  # how long a refused session keeps trying before zenoh.open gives up
+
+
+def make_certs(out: Path, *names: str) -> None:
+    subprocess.run(["bash", str(EXAMPLES / "make_certs.sh"), str(out), *names], check=True, capture_output=True)
+
+
+@pytest.fixture(scope="module")
+def deployment(tmp_path_factory) -> Path:
+    """A copy of examples/secure/*.yaml with its certs/ made; plus rogue/: a second CA and its certificates."""
+    d = tmp_path_factory.mktemp("secure")
+    for f in EXAMPLES.glob("*.yaml"):
+        shutil.copy(f, d / f.name)
+    make_certs(d / "certs", *ROLES)
+    make_certs(d / "rogue", "camera")
+    return d
+
+
+def config_of(deployment: Path, name: str, endpoint: str, **extra) -> BusConfig:
+    """The example config ``name``.yaml, moved onto ``endpoint``; a client gives up after REFUSE_MS."""
+    cfg = bus_config_from(load_file(deployment / f"{name}.yaml"), env={}, base_dir=deployment)
+    if cfg.mode == "router":
+        return cfg.with_overrides(listen=(endpoint,))
+    fail_fast = {"connect/timeout_ms": {"client": REFUSE_MS}, "connect/exit_on_failure": {"client": True}}
+    return cfg.with_overrides(connect=(endpoint,), extra={**cfg.extra, **fail_fast, **extra})
+
+
+@pytest.fixture(scope="module")
+def router(deployment) -> Iterator[str]:
+    """A router from examples/secure/router.yaml on a free ``tls/localhost`` port; yields the endpoint."""
+    endpoint = f"tls/localhost:{free_port()}"
+    s = open_session(config_of(deployment, "router", endpoint))
+    try:
+        yield endpoint
+    finally:
+        s.close()
+
+
+@pytest.fixture
+def as_role(deployment, router) -> Iterator:
+    """``as_role("camera")``: a session with that role's certificate, client of the router; closed after."""
+    opened: list[zenoh.Session] = []
+
+    def open_as(role: str) -> zenoh.Session:
+        s = open_session(config_of(deployment, role, router))
+        opened.append(s)
+        return s
+
+    yield open_as
+    for s in opened:
+        s.close()
+
+
+class Inbox:
+    """Payloads received by a subscriber, thread-safe."""
+
+    def __init__(self, s: zenoh.Session, key_expr: str) -> None:
+        self._lock = threading.Lock()
+        self.items: list[bytes] = []
+        self.sub = s.declare_subscriber(key_expr, self._on)
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        with self._lock:
+            self.items.append(sample.payload.to_bytes())
+
+    def has(self, payload: bytes) -> bool:
+        with self._lock:
+            return payload in self.items
+
+
+def put_until_received(pub: zenoh.Publisher, inbox: Inbox, payload: bytes, timeout: float = 5.0) -> bool:
+    """Publish ``payload`` every 50 ms until ``inbox`` has it (declarations take a moment to propagate)."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        pub.put(payload)
+        if wait_until(lambda: inbox.has(payload), timeout=0.05, step=0.01):
+            return True
+    return inbox.has(payload)
+
+
+def serve_scores(s: zenoh.Session, worker: str) -> list[bytes]:
+    """A stand-in GPU worker queryable on ``gpu/<worker>/score`` answering b"ok"; returns the queries seen."""
+    seen: list[bytes] = []
+
+    def on_query(q: zenoh.Query) -> None:
+        seen.append(b"" if q.payload is None else q.payload.to_bytes())
+        q.reply(q.key_expr, b"ok")
+
+    s._rbpose_keep = s.declare_queryable(keys.score(worker), on_query)  # keep the queryable alive
+    return seen
+
+
+def ask(s: zenoh.Session, key: str, payload: bytes, timeout: float = 1.0) -> list[bytes]:
+    return [r.ok.payload.to_bytes() for r in s.get(key, payload=payload, timeout=timeout) if r.ok is not None]
+
+
+# --------------------------------------------------------------------------------------------- authorised flow
+
+
+def test_authorised_roles_work_end_to_end_through_the_router(as_role):
+    camera, gpu, filt, client, consumer = (as_role(r) for r in ("camera", "gpu", "filter", "client", "consumer"))
+    gpu_token = gpu.liveliness().declare_token(keys.alive("gpu", "g0"))
+    frames = Inbox(gpu, keys.ALL_FRAMES)
+    queries = serve_scores(gpu, "g0")
+    assert put_until_received(frame_publisher(camera, keys.frame("cam0")), frames, b"frame-1"), "frame not routed"
+
+    infos, commands = Inbox(filt, keys.ALL_FRAME_INFOS), Inbox(filt, keys.ALL_TRACK_COMMANDS)
+    assert put_until_received(data_publisher(camera, keys.frame_info("cam0")), infos, b"info-1")
+    assert put_until_received(data_publisher(client, keys.track_command("t1"), reliable_block=True), commands, b"go")
+
+    # the filter finds the worker by liveliness (with history) and queries it
+    watcher = LivelinessWatcher(filt, "gpu")
+    assert watcher.wait_for(1, timeout=5.0) == ["g0"]
+    assert wait_until(lambda: ask(filt, keys.score("g0"), b"q-filter") == [b"ok"], timeout=5.0)
+    assert b"q-filter" in queries
+
+    poses = Inbox(consumer, keys.ALL_POSES)
+    assert put_until_received(data_publisher(filt, keys.pose("t1")), poses, b"pose-1")
+    watcher.close()
+    gpu_token.undeclare()
+
+
+# ---------------------------------------------------------------------------------------------- access control
+
+
+def test_consumer_certificate_cannot_publish_frames(as_role):
+    camera, gpu, consumer = as_role("camera"), as_role("gpu"), as_role("consumer")
+    frames = Inbox(gpu, keys.ALL_FRAMES)
+    forged = frame_publisher(consumer, keys.frame("cam0"))
+    for _ in range(10):
+        forged.put(b"forged")
+        time.sleep(0.02)
+    # an authorised frame on the same key arrives, published after the forged ones
+    assert put_until_received(frame_publisher(camera, keys.frame("cam0")), frames, b"real")
+    time.sleep(0.2)
+    assert not frames.has(b"forged"), "a consumer's frame reached the GPU worker"
+
+
+def test_consumer_certificate_cannot_query_gpu_workers(as_role):
+    gpu, filt, consumer = as_role("gpu"), as_role("filter"), as_role("consumer")
+    queries = serve_scores(gpu, "g1")
+    assert wait_until(lambda: ask(filt, keys.score("g1"), b"from-filter") == [b"ok"], timeout=5.0)
+    assert ask(consumer, keys.score("g1"), b"from-consumer") == []
+    assert ask(consumer, f"{keys.PREFIX}/gpu/*/score", b"from-consumer-wild") == []
+    assert ask(consumer, f"{keys.PREFIX}/**", b"from-consumer-all") == []
+    assert not any(q.startswith(b"from-consumer") for q in queries), "a consumer's query reached the worker"
+
+
+def test_consumer_receives_poses_but_no_frames_even_with_a_wildcard(as_role):
+    camera, filt, consumer = as_role("camera"), as_role("filter"), as_role("consumer")
+    everything = Inbox(consumer, f"{keys.PREFIX}/**")
+    only_frames = Inbox(consumer, keys.ALL_FRAMES)
+    poses = Inbox(consumer, keys.ALL_POSES)
+    monitor_frames = Inbox(as_role("monitor"), keys.ALL_FRAMES)  # control: a monitor may see frames
+    assert put_until_received(frame_publisher(camera, keys.frame("cam0")), monitor_frames, b"frame-x")
+    assert put_until_received(data_publisher(filt, keys.pose("t9")), poses, b"pose-x")
+    time.sleep(0.2)
+    assert not only_frames.has(b"frame-x") and not everything.has(b"frame-x")
+    assert not everything.has(b"pose-x"), "rbpose/@v1/** is wider than the consumer's grant: declaration denied"
+
+
+def test_gpu_certificate_cannot_publish_poses_or_track_commands(as_role):
+    gpu, filt, client, consumer = as_role("gpu"), as_role("filter"), as_role("client"), as_role("consumer")
+    poses, commands = Inbox(consumer, keys.ALL_POSES), Inbox(filt, keys.ALL_TRACK_COMMANDS)
+    forged_pose, forged_cmd = data_publisher(gpu, keys.pose("t2")), data_publisher(gpu, keys.track_command("t2"))
+    for _ in range(5):
+        forged_pose.put(b"forged-pose")
+        forged_cmd.put(b"forged-cmd")
+        time.sleep(0.02)
+    assert put_until_received(data_publisher(filt, keys.pose("t2")), poses, b"pose")
+    assert put_until_received(data_publisher(client, keys.track_command("t2")), commands, b"cmd")
+    time.sleep(0.2)
+    assert not poses.has(b"forged-pose") and not commands.has(b"forged-cmd")
+
+
+def test_a_role_cannot_declare_another_roles_liveliness_token(as_role):
+    gpu, filt, consumer = as_role("gpu"), as_role("filter"), as_role("consumer")
+    fake = consumer.liveliness().declare_token(keys.alive("gpu", "impostor"))
+    real = gpu.liveliness().declare_token(keys.alive("gpu", "g2"))
+    watcher = LivelinessWatcher(filt, "gpu")
+    assert "g2" in watcher.wait_for(1, timeout=5.0)
+    time.sleep(0.3)
+    assert "impostor" not in watcher.alive(), "a consumer posed as a GPU worker"
+    watcher.close()
+    fake.undeclare()
+    real.undeclare()
+
+
+# ------------------------------------------------------------------------------------------------------ TLS
+
+
+def test_certificate_of_another_ca_is_refused(deployment, router, as_role):
+    as_role("camera")  # control: the genuine camera certificate connects
+    rogue = deployment / "rogue"
+    cfg = config_of(deployment, "camera", router)
+    forged = cfg.with_overrides(
+        security=SecuritySpec(ca=cfg.security.ca, cert=str(rogue / "camera.pem"), key=str(rogue / "camera.key"))
+    )
+    t0 = time.monotonic()
+    with pytest.raises(zenoh.ZError, match="Unable to connect"):
+        open_session(forged).close()
+    assert time.monotonic() - t0 < 5.0
+
+
+def test_router_with_a_certificate_of_another_ca_is_not_trusted(deployment):
+    rogue = deployment / "rogue"
+    endpoint = f"tls/localhost:{free_port()}"
+    impostor = BusConfig(
+        mode="router",
+        listen=(endpoint,),
+        connect=(),
+        security=SecuritySpec(ca=str(rogue / "ca.pem"), cert=str(rogue / "router.pem"), key=str(rogue / "router.key")),
+    )
+    with open_session(impostor):
+        with pytest.raises(zenoh.ZError, match="Unable to connect"):
+            open_session(config_of(deployment, "camera", endpoint)).close()
+
+
+def test_plain_tcp_and_certificate_less_sessions_are_refused(deployment, router, as_role):
+    as_role("consumer")  # control
+    fail_fast = {"connect/timeout_ms": {"client": REFUSE_MS}, "connect/exit_on_failure": {"client": True}}
+    plain = BusConfig(mode="client", connect=(router.replace("tls/", "tcp/"),), listen=(), extra=fail_fast)
+    with pytest.raises(zenoh.ZError, match="Unable to connect"):
+        open_session(plain).close()
+    ca = str(deployment / "certs" / "ca.pem")
+    no_cert = BusConfig(
+        mode="client", connect=(router,), listen=(), extra={**fail_fast, "transport/link/tls/root_ca_certificate": ca}
+    )
+    with pytest.raises(zenoh.ZError, match="Unable to connect"):
+        open_session(no_cert).close()
+
+
+# ------------------------------------------------------------------------------------- settings and config file
+
+
+def test_security_section_expands_into_zenoh_tls_and_acl_settings(deployment):
+    router_cfg = bus_config_from(load_file(deployment / "router.yaml"), env={}, base_dir=deployment)
+    assert router_cfg.security is not None and Path(router_cfg.security.ca) == deployment / "certs" / "ca.pem"
+    conf = router_cfg.to_zenoh()
+    import json
+
+    tls = json.loads(conf.get_json("transport/link/tls"))
+    assert tls["enable_mtls"] is True and tls["listen_certificate"].endswith("certs/router.pem")
+    acl = json.loads(conf.get_json("access_control"))
+    assert acl["enabled"] is True and acl["default_permission"] == "deny"
+    client_cfg = bus_config_from(load_file(deployment / "camera.yaml"), env={}, base_dir=deployment)
+    assert "access_control" not in zenoh_settings(client_cfg.security, client_cfg.mode)
+
+
+def test_consumer_grants_only_subscribe_to_poses():
+    acl = access_control({"consumer": ["c1", "c2"]})
+    ingress = [r for r in acl["rules"] if r["flows"] == ["ingress"]]
+    assert {m for r in ingress for m in r["messages"]} == {"declare_subscriber", "liveliness_token"}
+    subscribe = next(r for r in ingress if "declare_subscriber" in r["messages"])
+    assert subscribe["key_exprs"] == [keys.ALL_POSES]
+    assert acl["subjects"] == [{"id": "consumer", "cert_common_names": ["c1", "c2"]}]
+    assert set(ROLE_GRANTS) == set(ROLES)
+    assert ROLE_GRANTS["camera"].publish[0] == keys.ALL_FRAMES and not ROLE_GRANTS["consumer"].publish
+    assert ROLE_GRANTS["filter"].query == (f"{keys.PREFIX}/gpu/*/score",)
+
+
+@pytest.mark.parametrize(
+    "section, problem",
+    [
+        ({"ca": "ca.pem", "cert": "c.pem"}, "needs key"),
+        ({"ca": "ca.pem", "cert": "c.pem", "key": "c.key", "colour": 1}, "unknown security"),
+        ({"ca": "ca.pem", "cert": "c.pem", "key": "c.key", "access_control": {"admin": ["x"]}}, "unknown role"),
+        ({"ca": "ca.pem", "cert": "c.pem", "key": "c.key", "access_control": {"gpu": []}}, "non-empty"),
+        ({"ca": "a", "cert": "b", "key": "c", "access_control": {"gpu": ["x"], "camera": ["x"]}}, "two roles"),
+    ],
+)
+def test_bad_security_sections_give_clear_errors(section, problem):
+    with pytest.raises(SecurityConfigError, match=problem):
+        security_spec_from(section)
+    with pytest.raises(ConfigError, match=problem):
+        bus_config_from({"security": section}, env={})
+
+
+def test_insecure_endpoints_and_missing_files_are_refused(deployment, tmp_path):
+    data = load_file(deployment / "camera.yaml")
+    cfg = bus_config_from(data, env={}, base_dir=deployment)
+    with pytest.raises(ConfigError, match="not tls"):
+        cfg.with_overrides(connect=("tcp/127.0.0.1:7447",)).to_zenoh()
+    with pytest.raises(ConfigError, match="not tls"):
+        cfg.with_overrides(listen=("tcp/127.0.0.1:0",)).to_zenoh()
+    with pytest.raises(CertificateFileError, match="camera.pem"):
+        bus_config_from(data, env={}, base_dir=tmp_path).to_zenoh()
