@@ -91,9 +91,9 @@ def run(args: argparse.Namespace) -> int:
             time.sleep(0.3)
             support = np.arange(args.support, dtype=np.int32)
 
-            def request(rid: int, n: int) -> ScoreRequest:
+            def request(rid: int, n: int, track: str = "bench") -> ScoreRequest:
                 tr = (t + rng.normal(0, 0.01, (n, 3))).astype(np.float32)
-                return ScoreRequest(rid, f"t{rid % 1000}", args.object, "bench", fid, tr, support=support, top_k=8)
+                return ScoreRequest(rid, track, args.object, "bench", fid, tr, support=support, top_k=8)
 
             for _ in range(5):  # warm up
                 _get(s, request(0, 100))
@@ -113,13 +113,14 @@ def run(args: argparse.Namespace) -> int:
             # Cross-track batching: T concurrent requests vs the same requests one at a time.
             seq, par = [], []
             for _ in range(args.rounds):
+                # one at a time: one track name, so the worker never waits for company (pure unbatched cost)
                 reqs = [request(rid + i, args.particles) for i in range(args.tracks)]
                 rid += args.tracks
                 t0 = time.perf_counter()
                 for r in reqs:
                     _get(s, r)
                 seq.append(time.perf_counter() - t0)
-                reqs = [request(rid + i, args.particles) for i in range(args.tracks)]
+                reqs = [request(rid + i, args.particles, f"t{i}") for i in range(args.tracks)]
                 rid += args.tracks
                 batch_sizes: list[int] = []
 

@@ -117,16 +117,16 @@ def put_until_received(pub: zenoh.Publisher, inbox: Inbox, payload: bytes, timeo
     return inbox.has(payload)
 
 
-def serve_scores(s: zenoh.Session, worker: str) -> list[bytes]:
-    """A stand-in GPU worker queryable on ``gpu/<worker>/score`` answering b"ok"; returns the queries seen."""
-    seen: list[bytes] = []
+class ScoreServer:
+    """A stand-in GPU worker queryable on ``gpu/<worker>/score`` answering b"ok"; ``seen``: query payloads."""
 
-    def on_query(q: zenoh.Query) -> None:
-        seen.append(b"" if q.payload is None else q.payload.to_bytes())
+    def __init__(self, s: zenoh.Session, worker: str) -> None:
+        self.seen: list[bytes] = []
+        self.queryable = s.declare_queryable(keys.score(worker), self._on_query)
+
+    def _on_query(self, q: zenoh.Query) -> None:
+        self.seen.append(b"" if q.payload is None else q.payload.to_bytes())
         q.reply(q.key_expr, b"ok")
-
-    s._rbpose_keep = s.declare_queryable(keys.score(worker), on_query)  # keep the queryable alive
-    return seen
 
 
 def ask(s: zenoh.Session, key: str, payload: bytes, timeout: float = 1.0) -> list[bytes]:
@@ -140,7 +140,7 @@ def test_authorised_roles_work_end_to_end_through_the_router(as_role):
     camera, gpu, filt, client, consumer = (as_role(r) for r in ("camera", "gpu", "filter", "client", "consumer"))
     gpu_token = gpu.liveliness().declare_token(keys.alive("gpu", "g0"))
     frames = Inbox(gpu, keys.ALL_FRAMES)
-    queries = serve_scores(gpu, "g0")
+    scores = ScoreServer(gpu, "g0")
     assert put_until_received(frame_publisher(camera, keys.frame("cam0")), frames, b"frame-1"), "frame not routed"
 
     infos, commands = Inbox(filt, keys.ALL_FRAME_INFOS), Inbox(filt, keys.ALL_TRACK_COMMANDS)
@@ -151,7 +151,7 @@ def test_authorised_roles_work_end_to_end_through_the_router(as_role):
     watcher = LivelinessWatcher(filt, "gpu")
     assert watcher.wait_for(1, timeout=5.0) == ["g0"]
     assert wait_until(lambda: ask(filt, keys.score("g0"), b"q-filter") == [b"ok"], timeout=5.0)
-    assert b"q-filter" in queries
+    assert b"q-filter" in scores.seen
 
     poses = Inbox(consumer, keys.ALL_POSES)
     assert put_until_received(data_publisher(filt, keys.pose("t1")), poses, b"pose-1")
@@ -177,25 +177,30 @@ def test_consumer_certificate_cannot_publish_frames(as_role):
 
 def test_consumer_certificate_cannot_query_gpu_workers(as_role):
     gpu, filt, consumer = as_role("gpu"), as_role("filter"), as_role("consumer")
-    queries = serve_scores(gpu, "g1")
+    scores = ScoreServer(gpu, "g1")
     assert wait_until(lambda: ask(filt, keys.score("g1"), b"from-filter") == [b"ok"], timeout=5.0)
     assert ask(consumer, keys.score("g1"), b"from-consumer") == []
     assert ask(consumer, f"{keys.PREFIX}/gpu/*/score", b"from-consumer-wild") == []
     assert ask(consumer, f"{keys.PREFIX}/**", b"from-consumer-all") == []
-    assert not any(q.startswith(b"from-consumer") for q in queries), "a consumer's query reached the worker"
+    assert not any(q.startswith(b"from-consumer") for q in scores.seen), "a consumer's query reached the worker"
 
 
 def test_consumer_receives_poses_but_no_frames_even_with_a_wildcard(as_role):
-    camera, filt, consumer = as_role("camera"), as_role("filter"), as_role("consumer")
+    camera, filt, consumer, wide = as_role("camera"), as_role("filter"), as_role("consumer"), as_role("consumer")
     everything = Inbox(consumer, f"{keys.PREFIX}/**")
     only_frames = Inbox(consumer, keys.ALL_FRAMES)
     poses = Inbox(consumer, keys.ALL_POSES)
+    # A declaration wider than the grant is refused as a whole (zenoh checks that a rule *includes* it), so a
+    # session that subscribes only to ``**`` gets nothing, not even poses. (In ``consumer`` the ``**``
+    # subscriber does see poses: the session hands the samples that its allowed pose subscriber brings in to
+    # every local subscriber that matches.)
+    wide_only = Inbox(wide, f"{keys.PREFIX}/**")
     monitor_frames = Inbox(as_role("monitor"), keys.ALL_FRAMES)  # control: a monitor may see frames
     assert put_until_received(frame_publisher(camera, keys.frame("cam0")), monitor_frames, b"frame-x")
     assert put_until_received(data_publisher(filt, keys.pose("t9")), poses, b"pose-x")
     time.sleep(0.2)
-    assert not only_frames.has(b"frame-x") and not everything.has(b"frame-x")
-    assert not everything.has(b"pose-x"), "rbpose/@v1/** is wider than the consumer's grant: declaration denied"
+    assert not only_frames.has(b"frame-x") and not everything.has(b"frame-x"), "a consumer received a frame"
+    assert wide_only.items == [], "a subscription to rbpose/@v1/** was let through"
 
 
 def test_gpu_certificate_cannot_publish_poses_or_track_commands(as_role):
@@ -322,5 +327,7 @@ def test_insecure_endpoints_and_missing_files_are_refused(deployment, tmp_path):
         cfg.with_overrides(connect=("tcp/127.0.0.1:7447",)).to_zenoh()
     with pytest.raises(ConfigError, match="not tls"):
         cfg.with_overrides(listen=("tcp/127.0.0.1:0",)).to_zenoh()
-    with pytest.raises(CertificateFileError, match="camera.pem"):
+    (tmp_path / "certs").mkdir()
+    shutil.copy(deployment / "certs" / "ca.pem", tmp_path / "certs" / "ca.pem")
+    with pytest.raises(CertificateFileError, match="security.cert: file .*camera.pem not found"):
         bus_config_from(data, env={}, base_dir=tmp_path).to_zenoh()
