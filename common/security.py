@@ -127,12 +127,13 @@ ROLE_GRANTS: dict[str, Grants] = {
 }
 
 # How each kind of grant becomes zenoh ACL rules: (flow, messages) pairs, seen from the router. A publisher
-# also needs to *receive* subscriber declarations (its session sends only to keys someone subscribes to, and
-# ``matching_status`` reads them); a querier likewise receives queryable declarations.
+# also needs to *receive* subscriber declarations: a client session sends a put only when it knows of a
+# matching subscriber (and ``matching_status`` reads them); without that egress rule nothing is sent (measured,
+# zenoh 1.10.2). A querier needs no queryable declarations: the router routes its queries.
 _GRANT_RULES: dict[str, tuple[tuple[str, tuple[str, ...]], ...]] = {
     "publish": (("ingress", ("put", "delete")), ("egress", ("declare_subscriber",))),
     "subscribe": (("ingress", ("declare_subscriber",)), ("egress", ("put", "delete"))),
-    "query": (("ingress", ("query",)), ("egress", ("reply", "declare_queryable"))),
+    "query": (("ingress", ("query",)), ("egress", ("reply",))),
     "serve": (("ingress", ("declare_queryable", "reply")), ("egress", ("query",))),
     "token": (("ingress", ("liveliness_token",)),),
     "watch": (

@@ -679,15 +679,13 @@ class RBPFTracker:
         p = self.params
         sims, s_max = scores.support_sims, scores.s_max
         c = sims.shape[0]
-        if sims.shape[1] == 0:
-            # Top-k-only reply: the codebook marginal Σ_j L_ij is approximated by its top-k terms (with σ = 0.02
-            # the others' likelihoods are negligible), on the union of the candidates' top-k rotations.
-            support_idx, inverse_k = np.unique(scores.top_idx, return_inverse=True)
-            sims = np.full((c, support_idx.size), -1.0, dtype=np.float32)  # -1: likelihood 0
-            sims[np.arange(c)[:, None], inverse_k.reshape(scores.top_idx.shape)] = scores.top_sims
-        else:
-            support_idx = np.arange(sims.shape[1], dtype=np.int32)
         m = self.n_rotations  # uniform prior over the whole codebook
+        topk_only = sims.shape[1] == 0
+        if topk_only:
+            # Top-k-only reply: the codebook marginal Σ_j L_ij is approximated by its top-k terms (with σ = 0.02
+            # the others' likelihoods are negligible). Only the drawn candidates' posteriors are built, on the
+            # union of their top-k rotations (a dense C × union matrix cost ~0.1-0.2 s per search).
+            sims = scores.top_sims
         log_marg = np.empty(c)
         for lo in range(0, c, _INIT_CHUNK_ROWS):
             rows = slice(lo, min(c, lo + _INIT_CHUNK_ROWS))
@@ -701,7 +699,14 @@ class RBPFTracker:
                 log_marg[lo + dead] = _log_domain_rows(sims[lo + dead], None, s_max, p.likelihood_sigma)[0]
         idx = systematic_resample(normalise_log_weights(log_marg), self.rng, p.n_particles)
         drawn, inverse = np.unique(idx, return_inverse=True)
-        _, post = _log_domain_rows(sims[drawn], None, s_max, p.likelihood_sigma)
+        if topk_only:
+            support_idx, inverse_k = np.unique(scores.top_idx[drawn], return_inverse=True)
+            rows_sims = np.full((drawn.size, support_idx.size), -1.0, dtype=np.float32)  # -1: likelihood 0
+            rows_sims[np.arange(drawn.size)[:, None], inverse_k.reshape(drawn.size, -1)] = scores.top_sims[drawn]
+        else:
+            support_idx = np.arange(sims.shape[1], dtype=np.int32)
+            rows_sims = sims[drawn]
+        _, post = _log_domain_rows(rows_sims, None, s_max, p.likelihood_sigma)
         counts = np.bincount(inverse, minlength=drawn.size) / idx.size
         full = RotationPosterior(support_idx.astype(np.int32), post.T)
         rotations = full.pruned(counts, p.support_max_size, p.support_min_mass).resampled(inverse)
