@@ -10,7 +10,7 @@ import argparse
 import logging
 
 from rbpose.common.bus import StopFlag, open_session
-from rbpose.common.config import add_bus_arguments, bus_config_from_args
+from rbpose.common.config import BusConfig, add_bus_arguments, bus_config_from_args
 
 log = logging.getLogger("rbpose.router")
 
@@ -21,9 +21,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     cfg = bus_config_from_args(args).with_overrides(mode="router")
-    if not args.listen:
+    default = BusConfig()
+    # Without flags or file settings a router listens on the rendezvous port; listen endpoints from the config
+    # file (e.g. tls/ in a secured deployment) are kept.
+    if cfg.listen == default.listen:
         cfg = cfg.with_overrides(listen=("tcp/127.0.0.1:7447",))
-    if not args.connect:
+    if not args.connect:  # routers mesh only where told to (the file's connect is for its clients)
         cfg = cfg.with_overrides(connect=())
     stop = StopFlag()
     s = open_session(cfg)
