@@ -15,7 +15,7 @@ import zenoh
 from busutil import client_config, hub_config, peer_config, wait_until
 from conftest import free_port
 
-from rbpose.common.bus import DeferredQueryable, LatestByKey, LivelinessWatcher, frame_publisher, session
+from rbpose.common.bus import DeferredQueryable, LatestByKey, LivelinessWatcher, session
 from rbpose.proto import Frame, keys
 
 K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
@@ -109,8 +109,9 @@ def test_slow_subscriber_keeps_only_latest(endpoint):
     with session(hub_config(endpoint)) as a, session(peer_config(endpoint)) as b:
         latest = LatestByKey(b, keys.ALL_FRAMES)
         time.sleep(0.5)
-        pub = frame_publisher(a, keys.frame("cam0"))
-        pub1 = frame_publisher(a, keys.frame("cam1"))
+        # Reliable publishers (BLOCK), so every frame of the burst arrives and only the subscriber drops.
+        pub = a.declare_publisher(keys.frame("cam0"), congestion_control=zenoh.CongestionControl.BLOCK)
+        pub1 = a.declare_publisher(keys.frame("cam1"), congestion_control=zenoh.CongestionControl.BLOCK)
         rgb = np.zeros((48, 64, 3), np.uint8)
         # Warm up until both routes are established, then burst.
         assert wait_until(
