@@ -62,7 +62,8 @@ class GpuWorker:
         first = next(iter(scorer.objects.values()), None)
         self.device = str(first.device) if first is not None else "cpu"
         self.dtype = str(getattr(first.encoder, "dtype", "float32")).replace("torch.", "") if first else "-"
-        self._on_device = first is not None and first.device.type == "cuda"
+        # On a GPU each frame is uploaded once, on arrival; every job cropping it then reads the device copy.
+        self._upload_to = first.device if first is not None and first.device.type == "cuda" else None
 
     # -- inputs ---------------------------------------------------------------------------------------------
     def _ingest_frames(self, frames: FifoSubscriber) -> None:
@@ -80,12 +81,10 @@ class GpuWorker:
             except ProtocolError as exc:  # a JPEG that does not decode to its announced size
                 self.bad.refuse("frame", str(exc))
                 continue
-            if self._on_device:
+            if self._upload_to is not None:
                 import torch
 
-                image = torch.from_numpy(np.ascontiguousarray(image)).to(
-                    self.scorer.objects[next(iter(self.scorer.objects))].device, non_blocking=True
-                )
+                image = torch.from_numpy(np.ascontiguousarray(image)).to(self._upload_to, non_blocking=True)
             if self.frames.put(StoredFrame(f.camera, f.frame_id, f.stamp_ns, f.K, image, time.monotonic())):
                 self.counters["frames"] += 1
         if items:
