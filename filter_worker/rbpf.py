@@ -333,11 +333,7 @@ class RBPFTracker:
         similarity reaches ``search_threshold`` (default: ``confidence_threshold``). Returns whether the
         object was found."""
         pending = self._pending_search
-        if pending is None:
-            self.counters["unexpected_replies"] += 1
-            return False
-        if frame_id is not None and pending.plan.frame_id is not None and frame_id != pending.plan.frame_id:
-            self.counters["late_replies"] += 1
+        if not self._reply_matches(pending, frame_id):
             return False
         scores = self._validated(result, pending.plan)
         threshold = self.params.search_threshold
@@ -413,11 +409,7 @@ class RBPFTracker:
         (counted) when there is no pending plan or ``frame_id`` is not the pending plan's frame.
         """
         pending = self._pending
-        if pending is None:
-            self.counters["unexpected_replies"] += 1
-            return False
-        if frame_id is not None and pending.plan.frame_id is not None and frame_id != pending.plan.frame_id:
-            self.counters["late_replies"] += 1
+        if not self._reply_matches(pending, frame_id):
             return False
         scores = self._validated(result, pending.plan)
         if pending.plan.kind == "init":
@@ -628,6 +620,16 @@ class RBPFTracker:
     def _reject(self, message: str) -> None:
         self.counters["rejected_replies"] += 1
         raise ScoreError(message)
+
+    def _reply_matches(self, pending: _Pending | None, frame_id: int | None) -> bool:
+        """Whether a reply for ``frame_id`` answers ``pending``; counts it as unexpected or late if not."""
+        if pending is None:
+            self.counters["unexpected_replies"] += 1
+            return False
+        if frame_id is not None and pending.plan.frame_id is not None and frame_id != pending.plan.frame_id:
+            self.counters["late_replies"] += 1
+            return False
+        return True
 
     def _validated(self, result: object, plan: ScoringPlan) -> _Scores:
         """The reply's arrays after shape / dtype / range checks against ``plan`` (NaNs in the support
