@@ -48,6 +48,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="filter parameter override (repeatable), e.g. likelihood_sigma=0.02",
     )
     parser.add_argument(
+        "--gpu-arg",
+        action="append",
+        default=[],
+        metavar="ARG",
+        help="extra argument for the GPU worker (repeatable), e.g. --gpu-arg=--threads=1",
+    )
+    parser.add_argument(
         "--lockstep",
         action="store_true",
         help="publish each frame only once its pose is out (accuracy independent of speed)",
@@ -97,7 +104,7 @@ def run(args: argparse.Namespace) -> int:
     )
     hub_cfg = BusConfig(mode="peer", listen=(endpoint,), connect=(), multicast=False)
     with session(hub_cfg) as hub, ProcessGroup(env, out / "logs", echo=True) as group:
-        group.start("gpu", ["gpu-worker", "--id", "gpu0", "--model", str(folder)])
+        group.start("gpu", ["gpu-worker", "--id", "gpu0", "--model", str(folder), *args.gpu_arg])
         params = [a for p in args.param for a in ("--param", p)]
         group.start(
             "filter",
