@@ -74,16 +74,17 @@ def _scene_args(args: argparse.Namespace) -> list[str]:
 
 
 def _scene(args: argparse.Namespace):
-    from rbpose.scene.synth import SynthConfig, SyntheticScene
+    """The synthetic scene the camera process plays, built from the very arguments it is given (so the first
+    pose sent to the filter and the overlay video match the published frames)."""
+    from rbpose.scene.synth import SyntheticScene
 
-    occ = args.occlusion_start >= 0 and args.occlusion_duration > 0
-    cfg = SynthConfig(
-        fps=args.fps,
-        jpeg_quality=None,
-        occlusion_start=int(round(args.occlusion_start * args.fps)) if occ else None,
-        occlusion_frames=int(round(args.occlusion_duration * args.fps)) if occ else 0,
-    )
-    return SyntheticScene([args.object], args.frames, seed=args.seed, config=cfg)
+    from . import camera
+
+    parser = argparse.ArgumentParser()
+    camera.add_arguments(parser)
+    cam = parser.parse_args(["--source", "synthetic", *_scene_args(args)])
+    return SyntheticScene(cam.objects.split(","), cam.frames, seed=cam.seed,
+                          config=camera.synthetic_config_from_args(cam))
 
 
 def run(args: argparse.Namespace) -> int:
