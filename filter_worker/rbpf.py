@@ -362,14 +362,8 @@ class RBPFTracker:
         Resamples first when ESS < ess_threshold · N. Returns None (and counts it) for a frame id not newer
         than the last one. A plan still pending (its reply never came) is dropped and counted.
         """
-        self._require_started("plan")
-        interval_ratio(dt, self.params)
-        if not self._newer(frame_id, "track"):
+        if not self._begin_frame("plan", dt, frame_id):
             return None
-        self._frame_id = frame_id
-        if self._pending is not None:
-            self.counters["missed_replies"] += 1
-            self._pending = None
         if self._box_candidates is not None:
             cand = self._box_candidates
             jitter = np.tile(motion_noise_std(self.params.frame_interval_s, self.params), (cand.shape[0], 1))
@@ -389,14 +383,8 @@ class RBPFTracker:
 
     def predict_only(self, dt: float, frame_id: int | None = None) -> bool:
         """Advance a frame that will not be scored (status "stale"). Returns False for an old frame id."""
-        self._require_started("predict_only")
-        interval_ratio(dt, self.params)
-        if not self._newer(frame_id, "track"):
+        if not self._begin_frame("predict_only", dt, frame_id):
             return False
-        self._frame_id = frame_id
-        if self._pending is not None:
-            self.counters["missed_replies"] += 1
-            self._pending = None
         if self._box_candidates is None:
             self._predict(dt)
         return True
@@ -620,6 +608,19 @@ class RBPFTracker:
     def _reject(self, message: str) -> None:
         self.counters["rejected_replies"] += 1
         raise ScoreError(message)
+
+    def _begin_frame(self, what: str, dt: float, frame_id: int | None) -> bool:
+        """Common start of :meth:`plan` and :meth:`predict_only`: checks, the frame-id order (False for an old
+        frame, counted), and dropping a plan whose reply never came (counted)."""
+        self._require_started(what)
+        interval_ratio(dt, self.params)
+        if not self._newer(frame_id, "track"):
+            return False
+        self._frame_id = frame_id
+        if self._pending is not None:
+            self.counters["missed_replies"] += 1
+            self._pending = None
+        return True
 
     def _reply_matches(self, pending: _Pending | None, frame_id: int | None) -> bool:
         """Whether a reply for ``frame_id`` answers ``pending``; counts it as unexpected or late if not."""
