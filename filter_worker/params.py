@@ -57,7 +57,7 @@ class FilterParams:
     max_diffusion_steps: int = 4  # long gaps are diffused in at most this many neighbour steps
 
     # --- sparse rotation support (§4)
-    support_max_size: int = 1000  # rotations kept per track after each update (before dilation)
+    support_max_size: int = 1000  # rotations kept per track after each update and before each prediction's dilation
     support_min_mass: float = 1e-6  # rotations whose weight-summed probability falls below this are dropped
 
     # --- resampling and estimate (§6)

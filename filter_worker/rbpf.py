@@ -16,9 +16,10 @@ frame that is not scored at all. Start a track with :meth:`RBPFTracker.init_from
 a detector-free :meth:`~RBPFTracker.global_search_plan` + :meth:`~RBPFTracker.accept_global_search`.
 
 Loss: a frame whose best similarity is below ``confidence_threshold`` is bad; after ``lost_after_frames``
-bad frames in a row the track is "lost": prediction continues with inflated translation noise and
-:attr:`~RBPFTracker.global_search_due` asks for a global search every ``search_interval_frames`` frames
-until one finds the object again. No ground truth is used anywhere.
+bad frames in a row the track is "lost": its frames are predicted with inflated translation noise but not
+scored (:meth:`~RBPFTracker.plan` returns None), and :attr:`~RBPFTracker.global_search_due` asks for a
+global search every ``search_interval_frames`` frames until one finds the object again. No ground truth is
+used anywhere.
 
 Replies are checked before anything changes: NaN/inf, wrong shapes, empty or out-of-range scores raise
 :class:`ScoreError` and leave the track as it was. Frames whose id is not newer than the last one, replies
@@ -67,6 +68,7 @@ COUNTERS = (
     "updates",
     "predictions",
     "resamples",
+    "support_cuts",
     "duplicate_frames",
     "older_frames",
     "late_replies",
@@ -360,7 +362,9 @@ class RBPFTracker:
         """Predict the state by ``dt`` seconds and say what to score for frame ``frame_id``.
 
         Resamples first when ESS < ess_threshold · N. Returns None (and counts it) for a frame id not newer
-        than the last one. A plan still pending (its reply never came) is dropped and counted.
+        than the last one, and None while the track is lost: the frame is predicted but not scored (only a
+        global search re-initialises a lost track). A plan still pending (its reply never came) is dropped
+        and counted.
         """
         if not self._begin_frame("plan", dt, frame_id):
             return None
@@ -371,6 +375,12 @@ class RBPFTracker:
             self._pending = _Pending(plan, cand, jitter)
             return plan
         self._predict(dt)
+        if self._state == "lost":
+            # ALGORITHM §7. Scoring the drifting particles of a lost track lets the relative likelihood pull
+            # them to whatever looks most like the object, and revive the track there: measured in the demo,
+            # the occluder pushed them to twice the true depth, where a zoomed-in crop of the reappearing
+            # bottle scored 0.85–0.93 (a true crop 0.98), and tracking resumed 40–85 cm off.
+            return None
         plan = ScoringPlan(
             self._translations(self.particles.uvz),
             self.rotations.support.copy(),
@@ -559,7 +569,14 @@ class RBPFTracker:
             particles.uvz, dt, p, self.rng, None if lost else self._velocity, p.lost_noise_factor if lost else 1.0
         )
         steps, sigma = self._diffusion_schedule(ratio)
-        rotations = self.graph.diffuse(rotations, sigma, steps)
+        for _ in range(steps):
+            if rotations.size > p.support_max_size:
+                # Frames without a measurement (stale, lost) and long gaps would dilate the support step after
+                # step until it is the whole codebook (≈ 20 ms per frame at M = 15,000, several times that on
+                # a loaded CPU): cut it back first, as an update would.
+                rotations = rotations.pruned(particles.weights, p.support_max_size, p.support_min_mass)
+                self.counters["support_cuts"] += 1
+            rotations = self.graph.diffuse(rotations, sigma, 1)
         self.particles, self.rotations = particles.moved(uvz), rotations
         self._elapsed_s += dt
         self._measured_last = False
@@ -582,8 +599,6 @@ class RBPFTracker:
         self._measured_last = True
         if confidence >= p.confidence_threshold:
             self._bad_frames = 0
-            if self._state == "lost":
-                self.counters["recoveries"] += 1
             self._state = "tracking"
             return
         self._bad_frames += 1

@@ -136,6 +136,7 @@ class FilterWorker:
             "no_worker": 0,
         }
         self._wake = threading.Event()
+        self._received_ns: dict[tuple[str, int], int] = {}  # (camera, frame id) -> when its notice was taken
         self._replies: queue.Queue[tuple[str, int, bytes | None, str | None]] = queue.Queue()
         self._request_id = 0
         self._rng = np.random.default_rng(self.options.seed)
@@ -263,6 +264,8 @@ class FilterWorker:
         self._mark(tr, info)
         if plan is not None:
             self._send(track, tr, worker, plan, info)
+        elif tracker.status == "lost":  # predicted only, until a global search finds the object
+            self._publish(track, tr, info, status="lost")
 
     def _mark(self, tr: _Track, info: FrameInfo) -> None:
         tr.last_frame_id = info.frame_id
@@ -350,7 +353,11 @@ class FilterWorker:
         else:
             try:
                 if out.plan.kind == "search":
-                    tracker.accept_global_search(reply, info.frame_id)
+                    if tracker.accept_global_search(reply, info.frame_id):
+                        c = tracker.particles.weights @ tracker.particles.uvz
+                        log.info("track %s: global search on frame %d found the object at (u, v) = (%.0f, %.0f) px, "
+                                 "z = %.2f m, similarity %.3f", track, info.frame_id, c[0], c[1], c[2],
+                                 float(np.max(reply.best)))
                 else:
                     tracker.update(reply, info.frame_id)
             except ScoreError as exc:
@@ -384,6 +391,9 @@ class FilterWorker:
         latency = {"filter": (time.perf_counter() - t0) * 1e3}
         if info.publish_ns:
             latency["total"] = (now_ns - info.publish_ns) / 1e6
+            received = self._received_ns.get((info.camera, info.frame_id))
+            if received is not None:
+                latency["frame_in"] = (received - info.publish_ns) / 1e6
         if sent_s is not None and t_reply is not None:
             latency["score_roundtrip"] = (t_reply - sent_s) * 1e3
         if reply is not None:
@@ -435,6 +445,11 @@ class FilterWorker:
             prev = newest.get(info.camera)
             if prev is None or info.frame_id > prev.frame_id:
                 newest[info.camera] = info
+        now_ns = time.time_ns()
+        for info in newest.values():
+            self._received_ns[(info.camera, info.frame_id)] = now_ns
+        while len(self._received_ns) > 1024:  # forget the oldest (insertion order)
+            del self._received_ns[next(iter(self._received_ns))]
         return newest
 
     # -- loop ----------------------------------------------------------------------------------------------

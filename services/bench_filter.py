@@ -62,6 +62,8 @@ def bench_step(codebook, graph, K, params, frames: int, warmup: int, seed: int) 
     for k in range(warmup + frames):
         t0 = time.perf_counter()
         plan = tracker.plan(1.0 / 30.0, k)
+        if plan is None:
+            raise RuntimeError(f"the benchmark track was lost on frame {k}")
         t1 = time.perf_counter()
         result = model.score(plan.translations, plan.support, _true_pose(k, R0), rng, plan.top_k)
         t2 = time.perf_counter()

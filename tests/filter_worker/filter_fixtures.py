@@ -44,7 +44,9 @@ def score(model: SyntheticSimilarity, plan: ScoringPlan, T: np.ndarray | None, r
 
 def step(tracker: RBPFTracker, model: SyntheticSimilarity, T: np.ndarray | None, rng, frame: int,
          dt: float = DT):
-    """One frame of the loop a service runs: plan, score (synthetic), update; returns the estimate."""
+    """One frame of the loop a service runs: plan, score (synthetic), update; returns the estimate (a lost
+    track's frame is only predicted)."""
     plan = tracker.plan(dt, frame)
-    tracker.update(score(model, plan, T, rng), frame)
+    if plan is not None:
+        tracker.update(score(model, plan, T, rng), frame)
     return tracker.estimate()

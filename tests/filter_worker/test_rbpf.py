@@ -15,7 +15,7 @@ from rbpose.common.geometry import (
     rotation_angle_deg,
 )
 from rbpose.filter_worker.params import FilterParams
-from rbpose.filter_worker.rbpf import RBPFTracker, ScoreError, TrackStateError
+from rbpose.filter_worker.rbpf import RBPFTracker, ScoreError, ScoringPlan, TrackStateError
 from rbpose.filter_worker.synthetic import SimilarityScores, SyntheticSimilarity, synthetic_codebook
 from tests.filter_worker.filter_fixtures import (
     DT,
@@ -202,6 +202,50 @@ def test_loss_and_recovery_by_global_search_without_ground_truth():
     spacing = grid_codebook().spacing_deg
     assert rotation_angle_deg(final.T_cam_obj[:3, :3], second.pose(59)[:3, :3]) < 2 * spacing
     assert tracker.counters["recoveries"] >= 1
+
+
+def test_a_lost_track_is_predicted_not_scored_so_a_lookalike_cannot_revive_it():
+    """Between global searches a lost track's frames are predicted only (plan is None): however similar
+    some crop near its drifting particles looks, only a global search re-initialises it."""
+    rng = np.random.default_rng(6)
+    model = SyntheticSimilarity(grid_codebook(), K)
+    obj = MovingObject(seed=3)
+    tracker = _tracker(FilterParams(lost_after_frames=3, search_interval_frames=5))
+    tracker.init_from_pose(obj.pose(0))
+    k = 0
+    while tracker.status != "lost":
+        k += 1
+        assert k < 20, "the track never went lost without its object"
+        step(tracker, model, None, rng, k)
+    assert tracker.global_search_due  # at once on loss; the object is still away: a miss
+    k += 1
+    tracker.predict_only(DT, k)
+    assert not tracker.accept_global_search(score(model, tracker.global_search_plan(WIDTH, HEIGHT, k), None, rng), k)
+    before = dict(tracker.counters)
+    for j in range(k + 1, k + 5):  # the object is back where the particles are, but nothing is scored
+        assert not tracker.global_search_due
+        assert tracker.plan(DT, j) is None
+        assert tracker.status == "lost"
+    assert tracker.counters["predictions"] == before["predictions"] + 4
+    # A reply nobody asked for (e.g. a track plan of a frame before the loss) changes nothing.
+    unasked = ScoringPlan(tracker.particles.translations(K), tracker.rotations.support.copy(), 8, "track", k + 4)
+    assert not tracker.update(score(model, unasked, obj.pose(k + 4), rng), k + 4)
+    assert tracker.status == "lost" and tracker.counters["updates"] == before["updates"]
+
+
+def test_frames_without_measurements_keep_the_rotation_support_bounded():
+    """Stale or lost frames dilate the rotation support; it is cut back to support_max_size before each
+    diffusion step, so it never spreads over the whole codebook, and every distribution stays normalised."""
+    params = FilterParams(support_max_size=200)
+    tracker = _tracker(params)
+    tracker.init_from_pose(MovingObject(seed=2).pose(0))
+    degree = grid_graph().neighbours.shape[1]
+    for k in range(1, 40):
+        assert tracker.predict_only(0.15 if k % 3 else DT, k)  # long gaps: several diffusion steps
+        assert tracker.rotations.size <= params.support_max_size * degree
+        np.testing.assert_allclose(tracker.rotations.prob.sum(axis=0), 1.0, atol=1e-9)
+    assert tracker.counters["support_cuts"] > 0
+    assert tracker.rotations.size < grid_codebook().quaternions.shape[0] / 2
 
 
 def test_detector_free_start_by_global_search():

@@ -85,6 +85,7 @@ def test_track_publishes_poses_then_goes_stale_without_worker(services, frames):
         ok = [p for p in got if p.status == "ok"]
         assert ok, [p.status for p in got]
         assert "total" in ok[-1].latency_ms and "score_roundtrip" in ok[-1].latency_ms
+        assert 0 <= ok[-1].latency_ms["frame_in"] <= ok[-1].latency_ms["total"]
         assert np.allclose(ok[-1].covariance, ok[-1].covariance.T)
         listed = client.tracks()
         assert [t["track"] for t in listed] == ["t1"] and listed[0]["filter"] == "filter0"
