@@ -24,6 +24,8 @@ Config file layout (all keys optional)::
       ca: certs/ca.pem      # paths relative to this file's folder
       cert: certs/camera.pem
       key: certs/camera.key
+      identities:           # optional: a certificate per role (one deployment file for all; rbpose up)
+        gpu: {cert: certs/gpu.pem, key: certs/gpu.key}
       access_control: {camera: [camera], gpu: [gpu], filter: [filter], client: [client], consumer: [consumer]}
 
 With a ``security`` section every connect and listen endpoint must be ``tls/`` (or ``quic/``); the TLS and ACL
@@ -166,11 +168,13 @@ def bus_config_from(
     multicast: bool | None = None,
     shared_memory: bool | None = None,
     base_dir: str | os.PathLike | None = None,
+    role: str | None = None,
 ) -> BusConfig:
     """Merge defaults, file, environment and explicit values (in that order) into a BusConfig.
 
     ``base_dir``: folder that relative paths of the file's ``security`` section are resolved against (the
-    config file's folder; default the working directory).
+    config file's folder; default the working directory). ``role``: the process's security role, which picks
+    its certificate from ``security.identities`` (see :func:`rbpose.common.security.security_spec_from`).
     """
     env = dict(os.environ) if env is None else env
     cfg = BusConfig()
@@ -193,7 +197,7 @@ def bus_config_from(
         from rbpose.common.security import SecurityConfigError, security_spec_from
 
         try:
-            cfg = replace(cfg, security=security_spec_from(file_data["security"], base_dir))
+            cfg = replace(cfg, security=security_spec_from(file_data["security"], base_dir, role))
         except SecurityConfigError as exc:
             raise ConfigError(str(exc)) from None
     if "RBPOSE_ZENOH_JSON5" in env:
@@ -241,8 +245,9 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def bus_config_from_args(args: argparse.Namespace) -> BusConfig:
-    """BusConfig from parsed flags (see :func:`add_bus_arguments`), the environment and the config file."""
+def bus_config_from_args(args: argparse.Namespace, role: str | None = None) -> BusConfig:
+    """BusConfig from parsed flags (see :func:`add_bus_arguments`), the environment and the config file;
+    ``role`` picks the process's certificate from the file's ``security.identities``."""
     path = getattr(args, "config", None) or os.environ.get("RBPOSE_CONFIG")
     data = load_file(path) if path else None
     return bus_config_from(
@@ -253,6 +258,7 @@ def bus_config_from_args(args: argparse.Namespace) -> BusConfig:
         multicast=getattr(args, "multicast", None),
         shared_memory=getattr(args, "shared_memory", None),
         base_dir=Path(path).resolve().parent if path else None,
+        role=role,
     )
 
 

@@ -202,16 +202,43 @@ class SecuritySpec:
                 raise CertificateFileError(f"security.{what}: file {path} not found")
 
 
-def security_spec_from(section: Mapping[str, Any], base_dir: str | Path | None = None) -> SecuritySpec:
-    """A :class:`SecuritySpec` from a config file's ``security`` section; relative paths join ``base_dir``."""
+IDENTITY_NAMES = ("router", *ROLE_GRANTS)  # who may have an entry in a security section's ``identities``
+
+
+def security_spec_from(
+    section: Mapping[str, Any], base_dir: str | Path | None = None, role: str | None = None
+) -> SecuritySpec:
+    """A :class:`SecuritySpec` from a config file's ``security`` section; relative paths join ``base_dir``.
+
+    ``role``: who is asking (``router``, ``camera``, ``gpu``, ``filter``, ``client``, ``consumer``,
+    ``monitor``; None for tools without one). One deployment file can give every role its own certificate
+    under ``identities: {gpu: {cert: ..., key: ...}, ...}`` (what ``rbpose up`` uses); a role without an entry
+    falls back to the top-level ``cert`` / ``key``.
+    """
     if not isinstance(section, Mapping):
         raise SecurityConfigError("'security' section must be a mapping")
-    unknown = set(section) - {"ca", "cert", "key", "access_control", "verify_name_on_connect"}
+    unknown = set(section) - {"ca", "cert", "key", "identities", "access_control", "verify_name_on_connect"}
     if unknown:
         raise SecurityConfigError(f"unknown security settings: {sorted(unknown)}")
-    missing = [k for k in ("ca", "cert", "key") if not section.get(k)]
+    identities = section.get("identities") or {}
+    if not isinstance(identities, Mapping):
+        raise SecurityConfigError("security.identities must map a role to {cert, key}")
+    for name, ident in identities.items():
+        if name not in IDENTITY_NAMES:
+            raise SecurityConfigError(
+                f"security.identities: unknown role {name!r}; use one of {', '.join(IDENTITY_NAMES)}"
+            )
+        if not isinstance(ident, Mapping) or set(ident) != {"cert", "key"}:
+            raise SecurityConfigError(f"security.identities.{name} must have exactly cert and key")
+    if role is not None and role not in IDENTITY_NAMES:
+        raise SecurityConfigError(f"unknown role {role!r}; use one of {', '.join(IDENTITY_NAMES)}")
+    chosen = identities.get(role) if role is not None else None
+    prefix = f"identities.{role}." if chosen is not None else ""
+    ident = dict(chosen) if chosen is not None else {k: section.get(k) for k in ("cert", "key")}
+    missing = [k for k in ("ca",) if not section.get(k)] + [k for k in ("cert", "key") if not ident.get(k)]
     if missing:
-        raise SecurityConfigError(f"security section needs {', '.join(missing)} (PEM file paths)")
+        who = f" (for role {role}: add identities.{role} or a top-level cert and key)" if role else ""
+        raise SecurityConfigError(f"security section needs {', '.join(missing)} (PEM file paths){who}")
     base = Path(base_dir) if base_dir is not None else None
 
     def path(value: Any, what: str) -> str:
@@ -225,8 +252,8 @@ def security_spec_from(section: Mapping[str, Any], base_dir: str | Path | None =
         raise SecurityConfigError("security.verify_name_on_connect must be true or false")
     return SecuritySpec(
         ca=path(section["ca"], "ca"),
-        cert=path(section["cert"], "cert"),
-        key=path(section["key"], "key"),
+        cert=path(ident["cert"], prefix + "cert"),
+        key=path(ident["key"], prefix + "key"),
         roles=section.get("access_control") or {},
         verify_name_on_connect=verify,
     )

@@ -537,7 +537,8 @@ class PoseEstimate(Message):
     ``quaternion_wxyz`` (4,) unit, ``translation_m`` (3,) metres (camera frame, OpenCV axes),
     ``covariance`` (6, 6) over (x, y, z, rx, ry, rz), ``confidence`` = best similarity in [-1, 1],
     ``status`` one of ``TRACK_STATUSES``; ``latency_ms``: breakdown (``total`` from the frame's publication to this
-    estimate's, ``frame_in``, ``score_roundtrip``, ``worker_*``, ``filter``; see the README's schema table); ``modes`` (K, 4) alternative rotation modes (symmetric objects).
+    estimate's, ``frame_in``, ``score_roundtrip``, ``worker_*``, ``filter``; see the README's schema table);
+    ``modes`` (K, 4) alternative rotation modes (symmetric objects).
     """
 
     KIND: ClassVar[str] = "pose_estimate"

@@ -198,7 +198,8 @@ def run(args: argparse.Namespace) -> int:
     frames = frames_for(args)
     first = next(frames)  # renders / opens the source before connecting
     period = 1.0 / args.fps if args.fps > 0 else 0.0
-    with session(bus_config_from_args(args)) as s, CameraClient(args.camera, session=s, jpeg_quality=args.jpeg) as cam:
+    bus = bus_config_from_args(args, role="camera")
+    with session(bus) as s, CameraClient(args.camera, session=s, jpeg_quality=args.jpeg) as cam:
         if args.wait_roles:
             from rbpose.common.bus import LivelinessWatcher
 

@@ -58,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed if args.seed is not None else section.get("seed"),
     )
     stop = StopFlag()
-    with session(bus_config_from_args(args)) as s:
+    with session(bus_config_from_args(args, role="filter")) as s:
         print(f"rbpose filter-worker {options.filter_id} up", flush=True)
         FilterWorker(s, options).run(stop)
     return 0

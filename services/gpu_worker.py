@@ -55,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
         policy=policy,
     )
     stop = StopFlag()
-    with session(bus_config_from_args(args)) as s:
+    with session(bus_config_from_args(args, role="gpu")) as s:
         worker = GpuWorker(s, scorer, options)
         served = ", ".join(scorer.object_names)
         print(f"rbpose gpu-worker {options.worker_id}: {served} on {worker.device} ({worker.dtype})", flush=True)

@@ -20,7 +20,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    cfg = bus_config_from_args(args).with_overrides(mode="router")
+    cfg = bus_config_from_args(args, role="router").with_overrides(mode="router")
     default = BusConfig()
     # Without flags or file settings a router listens on the rendezvous port; listen endpoints from the config
     # file (e.g. tls/ in a secured deployment) are kept.

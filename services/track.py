@@ -35,7 +35,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from rbpose.client import TrackerClient
 
-    with session(bus_config_from_args(args)) as s, TrackerClient(session=s) as client:
+    with session(bus_config_from_args(args, role="client")) as s, TrackerClient(session=s) as client:
         if args.action == "list":
             import time
 

@@ -8,6 +8,12 @@ Sections of the file (all optional except what you use; see ``examples/deploy.ya
     filter: {workers: 2, params: {n_particles: 100}, objects: {005_tomato_soup_can: {...}}}
     cameras: [{id: cam0, source: video, path: clip.mp4, fps: 30, loop: true}]
     tracks: [{track: t1, object: 006_mustard_bottle, camera: cam0, bbox: [200, 120, 90, 160]}]
+    security: {ca: ..., identities: {router: {cert, key}, gpu: ..., filter: ..., camera: ..., client: ...},
+               access_control: {...}}                  # optional: mutual TLS, one certificate per role
+
+Every process gets the same file (``RBPOSE_CONFIG``) and takes its own certificate from
+``security.identities`` by its role (router, gpu, filter, camera; the track starter is a client), so a
+secured deployment starts with one command (``examples/secure/deploy.yaml``, ``docs/security.md``).
 
 Ctrl-C (or SIGTERM) stops every process it started.
 """
@@ -80,7 +86,8 @@ def run(args: argparse.Namespace) -> int:
                 time.sleep(0.5)
         tracks = config.get("tracks") or []
         if tracks:
-            with session(bus_config_from(config)) as s, TrackerClient(session=s) as client:
+            starter = bus_config_from(config, base_dir=Path(path).parent, role="client")
+            with session(starter) as s, TrackerClient(session=s) as client:
                 client.wait_ready(timeout=120)
                 for t in tracks:
                     client.start(t["track"], t["object"], t["camera"], bbox=t.get("bbox"), pose=None)

@@ -345,7 +345,7 @@ def run(args: argparse.Namespace) -> int:
     start = time.monotonic()
     end = start + args.duration if args.duration else None
     try:
-        with session(bus_config_from_args(args)) as s:
+        with session(bus_config_from_args(args, role="monitor")) as s:
             wake = threading.Event()
             frames = FifoSubscriber(s, keys.frame(args.camera), maxsize=2 * args.keep_frames + 2, wake=wake)
             poses = FifoSubscriber(s, keys.pose(args.track) if args.track else keys.ALL_POSES, maxsize=10_000,

@@ -105,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
     stats = _Stats()
     end = time.monotonic() + args.duration if args.duration else None
     try:
-        with session(bus_config_from_args(args)) as s:
+        with session(bus_config_from_args(args, role="monitor" if out_dir else "consumer")) as s:
             poses = FifoSubscriber(s, keys.pose(args.track) if args.track else keys.ALL_POSES, maxsize=100_000)
             gts = FifoSubscriber(s, keys.ALL_GROUND_TRUTH, maxsize=100_000) if out_dir else None
             infos = FifoSubscriber(s, keys.ALL_FRAME_INFOS, maxsize=100_000) if out_dir else None

@@ -331,3 +331,76 @@ def test_insecure_endpoints_and_missing_files_are_refused(deployment, tmp_path):
     shutil.copy(deployment / "certs" / "ca.pem", tmp_path / "certs" / "ca.pem")
     with pytest.raises(CertificateFileError, match="security.cert: file .*camera.pem not found"):
         bus_config_from(data, env={}, base_dir=tmp_path).to_zenoh()
+
+
+# ------------------------------------------------------------------------------ one file, a certificate per role
+
+
+def test_identities_give_each_role_its_own_certificate(deployment):
+    data = load_file(deployment / "deploy.yaml")
+    for role in ("router", "gpu", "filter", "camera", "client", "consumer", "monitor"):
+        cfg = bus_config_from(data, env={}, base_dir=deployment, role=role)
+        assert Path(cfg.security.cert) == deployment / "certs" / f"{role}.pem"
+        assert Path(cfg.security.key) == deployment / "certs" / f"{role}.key"
+    section = {"ca": "ca.pem", "cert": "any.pem", "key": "any.key",
+               "identities": {"gpu": {"cert": "gpu.pem", "key": "gpu.key"}}}
+    assert security_spec_from(section, role="camera").cert == "any.pem"  # no entry: the top-level identity
+    assert security_spec_from(section, role="gpu").cert == "gpu.pem"
+    assert security_spec_from(section).cert == "any.pem"  # a tool without a role
+    del section["cert"], section["key"]
+    with pytest.raises(SecurityConfigError, match="for role camera: add identities.camera"):
+        security_spec_from(section, role="camera")
+    with pytest.raises(SecurityConfigError, match="unknown role 'admin'"):
+        security_spec_from({**section, "identities": {"admin": {"cert": "a", "key": "b"}}}, role="gpu")
+    with pytest.raises(SecurityConfigError, match="exactly cert and key"):
+        security_spec_from({**section, "identities": {"gpu": {"cert": "a"}}}, role="gpu")
+
+
+def test_up_runs_a_secured_deployment_from_one_file(deployment, mustard_model, tmp_path):
+    """``rbpose up`` with examples/secure/deploy.yaml: router, GPU worker, filter and camera each join with
+    their own certificate, and poses reach a consumer. The router's ACL would silence any process holding the
+    wrong role's certificate (the denials are tested above), so poses arriving show every identity right."""
+    import os
+    import signal
+    import sys
+
+    import psutil
+    import yaml
+
+    from rbpose.client import TrackerClient
+    from rbpose.common.bus import session
+
+    endpoint = f"tls/localhost:{free_port()}"
+    cfg = yaml.safe_load((deployment / "deploy.yaml").read_text())
+    cfg["zenoh"]["connect"] = [endpoint]
+    cfg["router"]["listen"] = [endpoint]
+    cfg["gpu_worker"].update(models=[str(mustard_model)], threads=1)
+    cfg["cameras"][0].update(frames=30, fps=15)
+    cfg["tracks"] = [{"track": "s0", "object": "006_mustard_bottle", "camera": "cam0", "bbox": [250, 150, 120, 180]}]
+    path = deployment / "deploy-test.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    env = dict(os.environ, RBPOSE_MODELS=str(mustard_model.parent))
+    proc = subprocess.Popen([sys.executable, "-m", "rbpose.services.cli", "up", "--config", str(path),
+                             "--logs", str(tmp_path / "logs")], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    children: list[psutil.Process] = []
+    try:
+        consumer = bus_config_from(load_file(path), env={}, base_dir=deployment, role="consumer")
+        with session(consumer) as s, TrackerClient(session=s) as client:
+            assert wait_until(lambda: len(psutil.Process(proc.pid).children(recursive=True)) >= 4, 30)
+            children = psutil.Process(proc.pid).children(recursive=True)
+            with client.poses(track="s0") as poses:
+                got = None
+                end = time.monotonic() + 120
+                while got is None and time.monotonic() < end and proc.poll() is None:
+                    got = poses.get(0.2)
+            logs = {f.name: f.read_text()[-800:] for f in (tmp_path / "logs").glob("*.log")}
+            assert got is not None and got.object == "006_mustard_bottle", logs
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    _, alive = psutil.wait_procs(children, timeout=15)
+    assert not alive, [c.cmdline() for c in alive]
