@@ -14,6 +14,11 @@ Measured over ``--duration`` s after the tracks' first poses and a ``--warmup``:
 poses by status; per camera its achieved frame rate; per GPU worker its ``WorkerStatus`` (RoIs/s, batch sizes,
 queue depth); per process CPU (% of one core) and resident memory (psutil, 1 Hz).
 
+Soak: a run of two or more ``--stability-period`` s (default 60; e.g. ``--duration 600``) also reports a
+timeline per period and whether it was stable from the first period to the last (``stability``: resident
+memory growth < 10 % per process, latency p99 not risen, GPU worker queue not grown; see
+:func:`summarise_stability`).
+
 ``--sweep`` runs C×O configurations by growing track count (1×1, 1×2, 2×1, 1×3, 3×1, 1×4, 2×2, ...) until one
 fails to hold ``--target-hz`` per track (within ``--rate-tolerance``) with p99 ≤ ``--max-p99-ms``, and reports
 the largest that held. ``--particles-sweep 50,100,200`` repeats one configuration (the largest held after a
@@ -78,6 +83,7 @@ class LoadConfig:
     frames: int = 60
     translation_speed: float = 0.0
     rotation_speed_deg: float = 0.0
+    stability_period_s: float = 60.0  # a soak's timeline period (reported when the run lasts two or more)
 
     def __post_init__(self) -> None:
         if self.cameras < 1:
@@ -86,6 +92,8 @@ class LoadConfig:
             raise LoadError("--objects must be >= 1")
         if not self.fps > 0:
             raise LoadError(f"--fps must be > 0, got {self.fps}")
+        if not self.stability_period_s > 0:
+            raise LoadError(f"--stability-period must be > 0 s, got {self.stability_period_s}")
         if not self.duration_s > 0:
             raise LoadError(f"--duration must be > 0 s, got {self.duration_s}")
         if self.warmup_s < 0:
@@ -473,6 +481,82 @@ def summarise_processes(samples: dict[str, list[tuple[int, float, float]]], wind
     return out
 
 
+#: soak limits (issue 8): resident memory may grow less than this from the first to the last period
+SOAK_MAX_RSS_GROWTH = 0.10
+#: latency p99 of the last period may exceed the first period's by this factor, or by SOAK_P99_SLACK_MS
+SOAK_MAX_P99_RATIO = 1.25
+SOAK_P99_SLACK_MS = 10.0
+#: the GPU worker's mean queue depth may grow by at most this many requests from the first to the last period
+SOAK_MAX_QUEUE_GROWTH = 1.0
+
+
+def summarise_stability(
+    poses: Sequence[PoseRecord],
+    statuses: Sequence[tuple[int, object]],
+    samples: dict[str, list[tuple[int, float, float]]],
+    tracks: Sequence[str],
+    window_ns: tuple[int, int],
+    period_s: float = 60.0,
+) -> dict | None:
+    """A soak's timeline: the window cut into whole ``period_s`` periods, each with the latency p50 / p99 of
+    all ``tracks``' poses, the pose rate per track, the GPU workers' mean / max queue depth and every
+    process's median resident memory (MiB); and whether the run was stable, comparing the first period with
+    the last: resident memory growth < :data:`SOAK_MAX_RSS_GROWTH` per process, p99 no more than
+    :data:`SOAK_MAX_P99_RATIO` × the first (or :data:`SOAK_P99_SLACK_MS` above it), mean queue depth grown by
+    ≤ :data:`SOAK_MAX_QUEUE_GROWTH`. None when the window holds fewer than two periods."""
+    t0, t1 = window_ns
+    n = int((t1 - t0) // int(period_s * 1e9))
+    if n < 2:
+        return None
+    step = int(period_s * 1e9)
+    wanted = set(tracks)
+    periods = []
+    for k in range(n):
+        a, b = t0 + k * step, t0 + (k + 1) * step
+        lat = [p.latency_ms for p in poses if a <= p.publish_ns < b and p.track in wanted]
+        queue = [st.queue_depth for t, st in statuses if a <= t < b]
+        rss = {}
+        for name, items in samples.items():
+            inside = [x[2] for x in items if a <= x[0] < b]
+            if inside:
+                rss[name] = round(float(np.median(inside)), 1)
+        periods.append({
+            "start_s": round(k * period_s, 1),
+            "latency_ms": _percentiles(lat),
+            "pose_rate_hz_per_track": round(len(lat) / period_s / max(1, len(wanted)), 2),
+            "queue_depth_mean": round(float(np.mean(queue)), 2) if queue else None,
+            "queue_depth_max": int(max(queue)) if queue else None,
+            "rss_mib": dict(sorted(rss.items())),
+        })
+    first, last = periods[0], periods[-1]
+    reasons = []
+    growth = {}
+    for name, r0 in first["rss_mib"].items():
+        r1 = last["rss_mib"].get(name)
+        if r1 is None or r0 <= 0:
+            continue
+        growth[name] = round(100.0 * (r1 / r0 - 1.0), 1)
+        if r1 / r0 - 1.0 >= SOAK_MAX_RSS_GROWTH:
+            reasons.append(f"{name}: resident memory grew {growth[name]} % ({r0} -> {r1} MiB)")
+    p0, p1 = first["latency_ms"]["p99"], last["latency_ms"]["p99"]
+    if p0 is None or p1 is None:
+        reasons.append("no poses in the first or the last period")
+    elif p1 > max(SOAK_MAX_P99_RATIO * p0, p0 + SOAK_P99_SLACK_MS):
+        reasons.append(f"latency p99 rose from {p0} to {p1} ms")
+    q0, q1 = first["queue_depth_mean"], last["queue_depth_mean"]
+    if q0 is not None and q1 is not None and q1 - q0 > SOAK_MAX_QUEUE_GROWTH:
+        reasons.append(f"GPU worker queue depth grew from {q0} to {q1}")
+    return {
+        "period_s": period_s,
+        "stable": not reasons,
+        "why_not": reasons,
+        "rss_growth_percent": dict(sorted(growth.items())),
+        "latency_p99_first_last_ms": [p0, p1],
+        "queue_depth_mean_first_last": [q0, q1],
+        "periods": periods,
+    }
+
+
 def verdict(rows: Sequence[dict], criteria: Criteria) -> tuple[bool, list[str]]:
     """Whether every track held the criteria, and why not (one reason per failing track)."""
     reasons = []
@@ -696,6 +780,8 @@ def run_config(dep: Deployment, cfg: LoadConfig, criteria: Criteria, tag: str, s
         "per_camera": cams,
         "workers": summarise_workers(statuses, window),
         "processes": procs,
+        "stability": summarise_stability(poses, statuses, sampler.samples, list(track_info), window,
+                                         cfg.stability_period_s),
     }
 
 
@@ -730,6 +816,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--object-names", help="comma-separated shipped objects to cycle through (default: all)")
     parser.add_argument("--fps", type=float, default=15.0, help="camera frame rate (default 15)")
     parser.add_argument("--duration", type=float, default=10.0, help="measured seconds per run (default 10)")
+    parser.add_argument("--stability-period", type=float, default=60.0,
+                        help="soak timeline period in s: runs lasting two or more get a first-vs-last "
+                             "comparison of memory, latency p99 and queue depth (default 60)")
     parser.add_argument("--warmup", type=float, default=3.0, help="seconds after the first poses (default 3)")
     parser.add_argument("--particles", type=int, help="particles per track (default: the filters' default, 100)")
     parser.add_argument("--width", type=int, default=640)
@@ -818,6 +907,7 @@ def run(args: argparse.Namespace) -> int:
         frames=args.frames,
         translation_speed=args.translation_speed,
         rotation_speed_deg=args.rotation_speed,
+        stability_period_s=args.stability_period,
     )
     particle_counts = _particle_counts(args.particles_sweep)
     criteria = Criteria(args.target_hz, args.rate_tolerance, args.max_p99_ms)

@@ -15,7 +15,15 @@ from pathlib import Path
 import pytest
 
 from rbpose.common.paths import REPO, shipped_model_folders
-from rbpose.services.load import LoadError, object_cycle, resolve_object_names, sweep_shapes
+from rbpose.proto.messages import WorkerStatus
+from rbpose.services.load import (
+    LoadError,
+    PoseRecord,
+    object_cycle,
+    resolve_object_names,
+    summarise_stability,
+    sweep_shapes,
+)
 
 FPS, DURATION = 10.0, 4.0
 
@@ -38,7 +46,7 @@ def test_spawned_load_run_reports_every_track(tmp_path: Path) -> None:
     proc = _rbpose(
         "--spawn", "--cameras", "1", "--objects", "2", "--duration", str(DURATION), "--warmup", "1",
         "--fps", str(FPS), "--width", "320", "--height", "240", "--frames", "20", "--quiet",
-        "--json-out", str(out_file),
+        "--stability-period", str(DURATION / 2), "--json-out", str(out_file),
         timeout=150,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -76,6 +84,10 @@ def test_spawned_load_run_reports_every_track(tmp_path: Path) -> None:
     s = report["summary"]
     assert s["measured_rate_hz_min"] == min(t["measured_rate_hz"] for t in tracks)
     assert s["service_cpu_percent"] > 0 and s["service_cpu_ms_per_pose"] > 0
+    soak = report["stability"]  # two periods of DURATION / 2
+    assert len(soak["periods"]) == 2 and isinstance(soak["stable"], bool)
+    assert {"gpu", "filter0"} <= set(soak["rss_growth_percent"]) and all(p["latency_ms"]["p99"] for p in
+                                                                         soak["periods"])
 
 
 @pytest.mark.parametrize(
@@ -118,3 +130,42 @@ def test_sweep_grows_the_track_count() -> None:
     assert shapes[:3] == [(1, 1), (1, 2), (2, 1)]
     counts = [c * o for c, o in shapes]
     assert counts == sorted(counts) and set(shapes) >= {(2, 2), (1, 4), (4, 1)}
+
+
+def _soak_records(period_ns: int, n_periods: int, latency, rss, queue):
+    """Poses (10 per period per track), GPU status reports and memory samples (1 per s) whose latency, resident
+    memory and queue depth per period are given by the callables ``latency(k)``, ``rss(k)``, ``queue(k)``."""
+    poses, statuses, samples = [], [], {"gpu": [], "filter0": []}
+    for k in range(n_periods):
+        for i in range(10):
+            t = k * period_ns + i * period_ns // 10 + 1
+            for track in ("a", "b"):
+                poses.append(PoseRecord(track, "cam", k * 10 + i, t, latency(k) + i, "ok"))
+            statuses.append((t, WorkerStatus("gpu0", "cpu", "bfloat16", ["o"], ["cam"], queue(k), 1.0, 1.0, 1, 1.0,
+                                             1.0, t)))
+            for name in samples:
+                samples[name].append((t, 50.0, rss(k)))
+    return poses, statuses, samples, (0, n_periods * period_ns)
+
+
+def test_soak_stability_compares_the_first_and_the_last_period() -> None:
+    period = 60_000_000_000
+    flat = _soak_records(period, 10, lambda k: 40.0, lambda k: 500.0, lambda k: 1)
+    out = summarise_stability(*flat[:3], ["a", "b"], flat[3], 60.0)
+    assert out["stable"] and out["why_not"] == [] and len(out["periods"]) == 10
+    assert out["rss_growth_percent"] == {"filter0": 0.0, "gpu": 0.0}
+    assert out["periods"][0]["pose_rate_hz_per_track"] == round(10 / 60, 2)
+    assert out["latency_p99_first_last_ms"] == [49.0, 49.0]  # 40..49 ms, each twice (two tracks)
+
+    leak = _soak_records(period, 10, lambda k: 40.0, lambda k: 500.0 + 8.0 * k, lambda k: 1)
+    out = summarise_stability(*leak[:3], ["a", "b"], leak[3], 60.0)
+    assert not out["stable"] and out["rss_growth_percent"]["gpu"] == 14.4
+    assert any("gpu: resident memory grew 14.4 %" in r for r in out["why_not"])
+
+    slower = _soak_records(period, 10, lambda k: 40.0 + 10.0 * k, lambda k: 500.0, lambda k: 1 + k)
+    out = summarise_stability(*slower[:3], ["a", "b"], slower[3], 60.0)
+    assert not out["stable"]
+    assert any("latency p99 rose" in r for r in out["why_not"]) and any("queue depth grew" in r for r in out["why_not"])
+
+    short = _soak_records(period, 1, lambda k: 40.0, lambda k: 500.0, lambda k: 1)
+    assert summarise_stability(*short[:3], ["a", "b"], short[3], 60.0) is None  # one period: nothing to compare
