@@ -225,6 +225,17 @@ class GpuWorker:
             },
         )
 
+    def _publish_status_if_due(self, publisher, due: float) -> float:
+        """Publish :meth:`status` when monotonic time ``due`` has come; returns the next due time."""
+        now = time.monotonic()
+        if now < due:
+            return due
+        try:
+            publisher.put(self.status().encode())
+        except Exception as exc:  # session closing under us: the loop ends with it
+            log.debug("status not published: %s", exc)
+        return now + self.options.status_period_s
+
     # -- loop -----------------------------------------------------------------------------------------------
     def warm_up(self) -> None:
         """Score one dummy request per object, so the first real request does not pay for kernel selection
@@ -267,12 +278,8 @@ class GpuWorker:
                     # Frames and queries that arrived while scoring join the next batch.
                     self._ingest_frames(frames_in)
                     self._ingest_queries(dq)
-                if now >= next_status:
-                    next_status = now + self.options.status_period_s
-                    try:
-                        status_pub.put(self.status().encode())
-                    except Exception as exc:  # session closing under us: the loop ends with it
-                        log.debug("status not published: %s", exc)
+                    next_status = self._publish_status_if_due(status_pub, next_status)  # also when overloaded
+                next_status = self._publish_status_if_due(status_pub, next_status)
         finally:
             for p in self.batcher.ready + self.batcher.waiting:
                 self._fail(p.reply, p.request.request_id, p.request.track, p.request.frame_id, "worker stopping")

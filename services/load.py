@@ -178,7 +178,9 @@ def sweep_shapes(max_tracks: int = 16, max_cameras: int = 4) -> list[tuple[int, 
 
 @dataclass
 class PoseRecord:
-    """One pose as received: track, camera, frame_id, publish_ns (wall ns), latency_ms total, status."""
+    """One pose as received: track, camera, frame_id, publish_ns (wall ns), latency_ms total, status, and the
+    GPU worker's encode time for the batch it was part of (ms; NaN for a pose without a reply): the same work
+    taking longer means a slower machine, not a slower pipeline."""
 
     track: str
     camera: str
@@ -186,6 +188,7 @@ class PoseRecord:
     publish_ns: int
     latency_ms: float
     status: str
+    encode_ms: float = float("nan")
 
 
 @dataclass
@@ -209,7 +212,7 @@ class Recorder:
                 self.bad += 1
                 return
             rec = PoseRecord(p.track, p.camera, p.frame_id, p.publish_ns, p.latency_ms.get("total", float("nan")),
-                             p.status)
+                             p.status, p.latency_ms.get("worker_encode", float("nan")))
             with self.lock:
                 self.poses.append(rec)
 
@@ -264,13 +267,15 @@ class Recorder:
 
 class ProcessSampler:
     """Samples CPU (% of one core) and resident memory (MiB) of named processes once per ``period_s`` in a
-    thread: ``samples[name] = [(wall ns, cpu %, rss MiB)]``; also the whole machine's CPU % (of all cores)."""
+    thread: ``samples[name] = [(wall ns, cpu %, rss MiB)]``; also the whole machine's CPU % (of all cores) and
+    the CPU time stolen by the hypervisor (%; 0 where the kernel does not report it):
+    ``machine = [(wall ns, cpu %, steal %)]``."""
 
     def __init__(self, period_s: float = 1.0) -> None:
         self.period_s = period_s
         self._procs: dict[str, object] = {}
         self.samples: dict[str, list[tuple[int, float, float]]] = {}
-        self.machine: list[tuple[int, float]] = []
+        self.machine: list[tuple[int, float, float]] = []
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="load-sampler", daemon=True)
@@ -295,6 +300,7 @@ class ProcessSampler:
         import psutil
 
         psutil.cpu_percent(None)
+        psutil.cpu_times_percent(None)
         self._thread.start()
         return self
 
@@ -312,7 +318,8 @@ class ProcessSampler:
                 except psutil.Error:
                     continue
                 self.samples.setdefault(name, []).append((now, cpu, rss))
-            self.machine.append((now, psutil.cpu_percent(None)))
+            steal = getattr(psutil.cpu_times_percent(None), "steal", 0.0)
+            self.machine.append((now, psutil.cpu_percent(None), float(steal)))
 
     def close(self) -> None:
         self._stop.set()
@@ -497,11 +504,15 @@ def summarise_stability(
     tracks: Sequence[str],
     window_ns: tuple[int, int],
     period_s: float = 60.0,
+    machine: Sequence[tuple[int, float, float]] = (),
+    memory_exempt: Sequence[str] = ("load",),
 ) -> dict | None:
     """A soak's timeline: the window cut into whole ``period_s`` periods, each with the latency p50 / p99 of
-    all ``tracks``' poses, the pose rate per track, the GPU workers' mean / max queue depth and every
-    process's median resident memory (MiB); and whether the run was stable, comparing the first period with
-    the last: resident memory growth < :data:`SOAK_MAX_RSS_GROWTH` per process, p99 no more than
+    all ``tracks``' poses, the pose rate per track, the GPU workers' mean / max queue depth, every process's
+    median resident memory (MiB) and mean CPU (% of one core), and the machine's CPU and stolen CPU (%, from
+    ``machine`` samples ``(wall ns, cpu %, steal %)``); and whether the run was stable, comparing the first
+    period with the last: resident memory growth < :data:`SOAK_MAX_RSS_GROWTH` per process (except
+    ``memory_exempt``: the load command itself keeps every pose for its report), p99 no more than
     :data:`SOAK_MAX_P99_RATIO` × the first (or :data:`SOAK_P99_SLACK_MS` above it), mean queue depth grown by
     ≤ :data:`SOAK_MAX_QUEUE_GROWTH`. None when the window holds fewer than two periods."""
     t0, t1 = window_ns
@@ -513,20 +524,28 @@ def summarise_stability(
     periods = []
     for k in range(n):
         a, b = t0 + k * step, t0 + (k + 1) * step
-        lat = [p.latency_ms for p in poses if a <= p.publish_ns < b and p.track in wanted]
+        inside_poses = [p for p in poses if a <= p.publish_ns < b and p.track in wanted]
+        lat = [p.latency_ms for p in inside_poses]
+        encode = [p.encode_ms for p in inside_poses if np.isfinite(p.encode_ms)]
         queue = [st.queue_depth for t, st in statuses if a <= t < b]
-        rss = {}
+        rss, cpu = {}, {}
         for name, items in samples.items():
-            inside = [x[2] for x in items if a <= x[0] < b]
+            inside = [x for x in items if a <= x[0] < b]
             if inside:
-                rss[name] = round(float(np.median(inside)), 1)
+                rss[name] = round(float(np.median([x[2] for x in inside])), 1)
+                cpu[name] = round(float(np.mean([x[1] for x in inside])), 1)
+        mach = [m for m in machine if a <= m[0] < b]
         periods.append({
             "start_s": round(k * period_s, 1),
             "latency_ms": _percentiles(lat),
+            "worker_encode_ms_median": round(float(np.median(encode)), 2) if encode else None,
             "pose_rate_hz_per_track": round(len(lat) / period_s / max(1, len(wanted)), 2),
             "queue_depth_mean": round(float(np.mean(queue)), 2) if queue else None,
             "queue_depth_max": int(max(queue)) if queue else None,
             "rss_mib": dict(sorted(rss.items())),
+            "cpu_percent": dict(sorted(cpu.items())),
+            "machine_cpu_percent": round(float(np.mean([m[1] for m in mach])), 1) if mach else None,
+            "machine_steal_percent": round(float(np.mean([m[2] for m in mach])), 1) if mach else None,
         })
     first, last = periods[0], periods[-1]
     reasons = []
@@ -536,13 +555,15 @@ def summarise_stability(
         if r1 is None or r0 <= 0:
             continue
         growth[name] = round(100.0 * (r1 / r0 - 1.0), 1)
-        if r1 / r0 - 1.0 >= SOAK_MAX_RSS_GROWTH:
+        if r1 / r0 - 1.0 >= SOAK_MAX_RSS_GROWTH and name not in memory_exempt:
             reasons.append(f"{name}: resident memory grew {growth[name]} % ({r0} -> {r1} MiB)")
     p0, p1 = first["latency_ms"]["p99"], last["latency_ms"]["p99"]
     if p0 is None or p1 is None:
         reasons.append("no poses in the first or the last period")
     elif p1 > max(SOAK_MAX_P99_RATIO * p0, p0 + SOAK_P99_SLACK_MS):
-        reasons.append(f"latency p99 rose from {p0} to {p1} ms")
+        e0, e1 = first["worker_encode_ms_median"], last["worker_encode_ms_median"]
+        hint = f" (the worker's encode time went from {e0} to {e1} ms for the same work)" if e0 and e1 else ""
+        reasons.append(f"latency p99 rose from {p0} to {p1} ms{hint}")
     q0, q1 = first["queue_depth_mean"], last["queue_depth_mean"]
     if q0 is not None and q1 is not None and q1 - q0 > SOAK_MAX_QUEUE_GROWTH:
         reasons.append(f"GPU worker queue depth grew from {q0} to {q1}")
@@ -552,6 +573,7 @@ def summarise_stability(
         "why_not": reasons,
         "rss_growth_percent": dict(sorted(growth.items())),
         "latency_p99_first_last_ms": [p0, p1],
+        "worker_encode_ms_first_last": [first["worker_encode_ms_median"], last["worker_encode_ms_median"]],
         "queue_depth_mean_first_last": [q0, q1],
         "periods": periods,
     }
@@ -744,7 +766,7 @@ def run_config(dep: Deployment, cfg: LoadConfig, criteria: Criteria, tag: str, s
     total_poses = sum(r["poses"] for r in rows)
     rates = [r["measured_rate_hz"] for r in rows]
     p99s = [r["latency_ms"]["p99"] for r in rows if r["latency_ms"]["p99"] is not None]
-    machine = [c for t, c in sampler.machine if t0 <= t <= t1]
+    machine = [c for t, c, _ in sampler.machine if t0 <= t <= t1]
     return {
         "config": cfg.label(),
         "cameras": cfg.cameras,
@@ -781,7 +803,7 @@ def run_config(dep: Deployment, cfg: LoadConfig, criteria: Criteria, tag: str, s
         "workers": summarise_workers(statuses, window),
         "processes": procs,
         "stability": summarise_stability(poses, statuses, sampler.samples, list(track_info), window,
-                                         cfg.stability_period_s),
+                                         cfg.stability_period_s, sampler.machine),
     }
 
 

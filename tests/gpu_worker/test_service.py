@@ -24,8 +24,11 @@ K = np.array([[600.0, 0, 319.5], [0, 600.0, 239.5], [0, 0, 1]])
 
 
 def score(s, req: ScoreRequest, worker: str = "gpu0", timeout: float = 10.0) -> ScoreReply:
+    t0 = time.monotonic()
     replies = list(s.get(keys.score(worker), payload=req.encode(), timeout=timeout))
-    assert replies and replies[0].ok is not None, "no reply from the worker"
+    why = replies[0].err.payload.to_string() if replies and replies[0].err is not None else "nothing"
+    assert replies and replies[0].ok is not None, (
+        f"no reply from the worker to request {req.request_id} after {time.monotonic() - t0:.1f} s: {why}")
     return ScoreReply.decode(replies[0].ok.payload.to_bytes())
 
 
@@ -179,3 +182,42 @@ def test_killed_client_does_not_disturb_others(worker, rendered):
         for i in range(3):
             rep = score(c, ScoreRequest(200 + i, "other", info.name, "camE", fid, tr))
             assert rep.ok, rep.error
+
+
+def test_status_keeps_coming_while_the_worker_is_saturated(worker, rendered):
+    """Operators need WorkerStatus most when the worker is overloaded: requests queued back to back from
+    several tracks must not starve the 1 Hz status (it once went silent for the whole overload)."""
+    from rbpose.common.bus import FifoSubscriber
+    from rbpose.proto import WorkerStatus
+
+    _, c, _ = worker
+    rgb, T, info = rendered
+    statuses = FifoSubscriber(c, keys.worker_status("gpu0"), maxsize=1000)
+    stop = threading.Event()
+    with CameraClient("camF", session=c) as cam:
+        fid = _publish(cam, rgb)
+
+        def flood(i: int) -> None:
+            tr = np.tile(T[:3, 3], (400, 1)).astype(np.float32)
+            k = 0
+            while not stop.is_set():
+                k += 1
+                score(c, ScoreRequest(10_000 * (i + 1) + k, f"flood{i}", info.name, "camF", fid, tr,
+                                      support=np.arange(300, dtype=np.int32), top_k=8))
+
+        threads = [threading.Thread(target=flood, args=(i,), daemon=True) for i in range(3)]
+        [t.start() for t in threads]
+        time.sleep(1.0)  # saturated by now
+        while statuses.get(timeout=0) is not None:
+            pass
+        t0 = time.monotonic()
+        seen = []
+        while time.monotonic() - t0 < 4.0:
+            item = statuses.get(timeout=0.1)
+            if item is not None:
+                seen.append(WorkerStatus.decode(item[1]))
+        stop.set()
+        [t.join(30) for t in threads]
+    statuses.close()
+    assert len(seen) >= 3, f"{len(seen)} status reports in 4 s of saturation"
+    assert max(s.queue_depth for s in seen) >= 1  # it really was saturated

@@ -135,12 +135,12 @@ def test_sweep_grows_the_track_count() -> None:
 def _soak_records(period_ns: int, n_periods: int, latency, rss, queue):
     """Poses (10 per period per track), GPU status reports and memory samples (1 per s) whose latency, resident
     memory and queue depth per period are given by the callables ``latency(k)``, ``rss(k)``, ``queue(k)``."""
-    poses, statuses, samples = [], [], {"gpu": [], "filter0": []}
+    poses, statuses, samples = [], [], {"gpu": [], "filter0": [], "load": []}
     for k in range(n_periods):
         for i in range(10):
             t = k * period_ns + i * period_ns // 10 + 1
             for track in ("a", "b"):
-                poses.append(PoseRecord(track, "cam", k * 10 + i, t, latency(k) + i, "ok"))
+                poses.append(PoseRecord(track, "cam", k * 10 + i, t, latency(k) + i, "ok", 10.0 + k))
             statuses.append((t, WorkerStatus("gpu0", "cpu", "bfloat16", ["o"], ["cam"], queue(k), 1.0, 1.0, 1, 1.0,
                                              1.0, t)))
             for name in samples:
@@ -151,9 +151,11 @@ def _soak_records(period_ns: int, n_periods: int, latency, rss, queue):
 def test_soak_stability_compares_the_first_and_the_last_period() -> None:
     period = 60_000_000_000
     flat = _soak_records(period, 10, lambda k: 40.0, lambda k: 500.0, lambda k: 1)
-    out = summarise_stability(*flat[:3], ["a", "b"], flat[3], 60.0)
+    machine = [(k * period // 10 + 1, 60.0, 2.0) for k in range(100)]
+    out = summarise_stability(*flat[:3], ["a", "b"], flat[3], 60.0, machine)
     assert out["stable"] and out["why_not"] == [] and len(out["periods"]) == 10
-    assert out["rss_growth_percent"] == {"filter0": 0.0, "gpu": 0.0}
+    assert out["rss_growth_percent"] == {"filter0": 0.0, "gpu": 0.0, "load": 0.0}
+    assert out["periods"][3]["machine_steal_percent"] == 2.0 and out["periods"][3]["cpu_percent"]["gpu"] == 50.0
     assert out["periods"][0]["pose_rate_hz_per_track"] == round(10 / 60, 2)
     assert out["latency_p99_first_last_ms"] == [49.0, 49.0]  # 40..49 ms, each twice (two tracks)
 
@@ -161,11 +163,13 @@ def test_soak_stability_compares_the_first_and_the_last_period() -> None:
     out = summarise_stability(*leak[:3], ["a", "b"], leak[3], 60.0)
     assert not out["stable"] and out["rss_growth_percent"]["gpu"] == 14.4
     assert any("gpu: resident memory grew 14.4 %" in r for r in out["why_not"])
+    assert out["rss_growth_percent"]["load"] == 14.4 and not any(r.startswith("load:") for r in out["why_not"])
 
     slower = _soak_records(period, 10, lambda k: 40.0 + 10.0 * k, lambda k: 500.0, lambda k: 1 + k)
     out = summarise_stability(*slower[:3], ["a", "b"], slower[3], 60.0)
     assert not out["stable"]
-    assert any("latency p99 rose" in r for r in out["why_not"]) and any("queue depth grew" in r for r in out["why_not"])
+    assert any("latency p99 rose from 49.0 to 139.0 ms (the worker's encode time went from 10.0 to 19.0 ms" in r
+               for r in out["why_not"]) and any("queue depth grew" in r for r in out["why_not"])
 
     short = _soak_records(period, 1, lambda k: 40.0, lambda k: 500.0, lambda k: 1)
     assert summarise_stability(*short[:3], ["a", "b"], short[3], 60.0) is None  # one period: nothing to compare
