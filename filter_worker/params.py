@@ -89,7 +89,16 @@ class FilterParams:
     search_interval_frames: int = 5  # frames between global searches while lost (5 re-acquired sooner than 10)
     # best similarity a global search needs to (re)start the track; None = confidence_threshold. A coarse grid
     # peaks lower than a tracked crop (its centres and scales are off by up to half a step).
-    search_threshold: float | None = 0.8  # our encoder: crops of a fully occluded object score 0.6-0.7
+    # our encoder: crops of a fully occluded object score 0.6-0.7; 0.8 missed many true finds (grid peaks
+    # 0.73-0.79 with the object in view) and let lookalikes in anyway; the probation below now catches those.
+    search_threshold: float | None = 0.75
+    # A global search also "finds" background that looks like the object (measured: 0.82-0.89 on far, small crops
+    # while the object was hidden, then tracked at 0.89-0.94 a metre off). A find of a track that had been
+    # tracked must score its old level, the running mean of its confident frames minus confirm_margin, within
+    # confirm_frames tracked frames; otherwise the track is lost again and the spot is ignored by the next
+    # searches (until a find is confirmed). 0 frames = accept every find.
+    confirm_frames: int = 5
+    confirm_margin: float = 0.03
 
     # ------------------------------------------------------------------------------------------------
     def __post_init__(self) -> None:
@@ -103,6 +112,8 @@ class FilterParams:
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise ParamsError(f"{name} must be a positive integer, got {v!r}")
+        if not isinstance(self.confirm_frames, int) or isinstance(self.confirm_frames, bool) or self.confirm_frames < 0:
+            raise ParamsError(f"confirm_frames must be a non-negative integer, got {self.confirm_frames!r}")
         if not isinstance(self.global_top_k, int) or isinstance(self.global_top_k, bool) or not (
             0 <= self.global_top_k <= 64
         ):
@@ -113,7 +124,8 @@ class FilterParams:
             v = getattr(self, name)
             if not _is_real(v) or v <= 0:
                 raise ParamsError(f"{name} must be a positive number, got {v!r}")
-        floats_nonneg = ("sigma_uv_px", "sigma_z_m", "rotation_diffusion_deg", "box_uv_spread_px", "search_refine_frac")
+        floats_nonneg = ("sigma_uv_px", "sigma_z_m", "rotation_diffusion_deg", "box_uv_spread_px", "search_refine_frac",
+                         "confirm_margin")
         for name in floats_nonneg:
             v = getattr(self, name)
             if not _is_real(v) or v < 0:

@@ -18,8 +18,11 @@ a detector-free :meth:`~RBPFTracker.global_search_plan` + :meth:`~RBPFTracker.ac
 Loss: a frame whose best similarity is below ``confidence_threshold`` is bad; after ``lost_after_frames``
 bad frames in a row the track is "lost": its frames are predicted with inflated translation noise but not
 scored (:meth:`~RBPFTracker.plan` returns None), and :attr:`~RBPFTracker.global_search_due` asks for a
-global search every ``search_interval_frames`` frames until one finds the object again. No ground truth is
-used anywhere.
+global search every ``search_interval_frames`` frames until one finds the object again. A find is on
+probation (status "initialising") until it scores the track's old level (the running mean of its confident
+frames minus ``confirm_margin``) within ``confirm_frames`` frames; a find that does not is background that
+looks like the object: the track is lost again and the spot is hidden from the next searches. No ground
+truth is used anywhere.
 
 Replies are checked before anything changes: NaN/inf, wrong shapes, empty or out-of-range scores raise
 :class:`ScoreError` and leave the track as it was. Frames whose id is not newer than the last one, replies
@@ -80,7 +83,10 @@ COUNTERS = (
     "recoveries",
     "global_searches",
     "search_misses",
+    "confirmed_finds",
+    "rejected_finds",
 )
+_SUPPRESS_SEARCHES = 10  # a rejected find's image region is hidden from this many global searches
 
 
 class ScoreError(ValueError):
@@ -196,6 +202,10 @@ class RBPFTracker:
         self._box_candidates: np.ndarray | None = None
         self._measured_last = False
         self._confidence = 0.0
+        self._confidence_ref: float | None = None  # running mean of confident frames' similarity (tracking)
+        self._probation_left = 0  # tracked frames a global-search find has left to reach _confirm_level
+        self._confirm_level = 0.0
+        self._suppressed: list[tuple[np.ndarray, int]] = []  # rejected finds' (u, v, z), searches left hidden
         self._bad_frames = 0
         self._frames_since_search = 0
         self._velocity = np.zeros(3)
@@ -212,8 +222,8 @@ class RBPFTracker:
     @property
     def status(self) -> str:
         """ "initialising" | "ok" | "stale" | "lost" (see module docstring)."""
-        if self._state in ("empty", "initialising"):
-            return "initialising"
+        if self._state in ("empty", "initialising") or self._probation_left > 0:
+            return "initialising"  # a global-search find on probation is not a track yet
         if self._state == "lost":
             return "lost"
         return "ok" if self._measured_last else "stale"
@@ -251,6 +261,7 @@ class RBPFTracker:
         nearest = int(self.graph.nearest(q_allo))
         self._reset(TranslationParticles.uniform(uvz), RotationPosterior.concentrated(n, nearest))
         self._state = "initialising"
+        self._forget_appearance()
 
     def init_from_box(self, x: float, y: float, w: float, h: float) -> None:
         """Start from a 2D box (pixels, top-left x, y, size w × h) (ALGORITHM §7).
@@ -269,6 +280,13 @@ class RBPFTracker:
         side = max(w, h) * p.box_to_crop_ratio
         z0 = cb.d_render_m * cb.crop_side_px * self.K[0, 0] / (cb.f_ref_px * side)
         self._init_candidates(x + 0.5 * w, y + 0.5 * h, z0, p.box_uv_spread_px, p.box_depth_spread)
+        self._forget_appearance()
+
+    def _forget_appearance(self) -> None:
+        """A start from outside (pose, box): no reference similarity, no find on probation, nothing hidden."""
+        self._confidence_ref = None
+        self._probation_left = 0
+        self._suppressed = []
 
     def _init_candidates(self, u: float, v: float, z: float, uv_spread_px: float, depth_spread: float) -> None:
         """``n_init`` candidates (u, v) ± U(uv_spread_px), z · U(1 ± depth_spread), scored by the next plan
@@ -337,7 +355,7 @@ class RBPFTracker:
         pending = self._pending_search
         if not self._reply_matches(pending, frame_id):
             return False
-        scores = self._validated(result, pending.plan)
+        scores = self._suppress(pending.uvz, self._validated(result, pending.plan))
         threshold = self.params.search_threshold
         if scores.s_max < (self.params.confidence_threshold if threshold is None else threshold):
             self._pending_search = None
@@ -346,6 +364,9 @@ class RBPFTracker:
         was_lost = self._state == "lost"
         self._initialise_from_scores(pending.uvz, pending.jitter, scores, pending.plan.frame_id)
         self._pending_search = None
+        if self._confidence_ref is not None and self.params.confirm_frames > 0:
+            self._probation_left = self.params.confirm_frames
+            self._confirm_level = self._confidence_ref - self.params.confirm_margin
         if was_lost and self._state == "tracking":
             self.counters["recoveries"] += 1
         if self.params.search_refine_frac > 0:
@@ -597,6 +618,23 @@ class RBPFTracker:
         p = self.params
         self._confidence = float(confidence)
         self._measured_last = True
+        if self._probation_left > 0:
+            if confidence >= self._confirm_level:
+                self._probation_left = 0
+                self._suppressed.clear()
+                self.counters["confirmed_finds"] += 1
+            else:
+                self._probation_left -= 1
+                if self._probation_left == 0:  # never looked like the object it was: not it
+                    self._suppressed.append((self.particles.weights @ self.particles.uvz, _SUPPRESS_SEARCHES))
+                    self.counters["rejected_finds"] += 1
+                    self._state = "lost"
+                    self._velocity = np.zeros(3)
+                    self._frames_since_search = p.search_interval_frames  # search again at once
+                    return
+        elif self._state == "tracking" and confidence >= p.confidence_threshold:
+            ref = self._confidence_ref
+            self._confidence_ref = float(confidence) if ref is None else 0.9 * ref + 0.1 * float(confidence)
         if confidence >= p.confidence_threshold:
             self._bad_frames = 0
             self._state = "tracking"
@@ -687,6 +725,30 @@ class RBPFTracker:
         if top_sims.size:
             s_max = max(s_max, float(top_sims.max()))
         return _Scores(sims, top_idx.astype(np.int64, copy=False), top_sims, best, s_max)
+
+    def _suppress(self, uvz: np.ndarray, scores: _Scores) -> _Scores:
+        """``scores`` with the candidates ``uvz`` (C, 3) near a rejected find (at any depth, centres closer than
+        half the smaller of the two crops' sides) set to similarity -1; each rejected find is hidden from
+        :data:`_SUPPRESS_SEARCHES` searches (the object may move there later)."""
+        if not self._suppressed:
+            return scores
+        hide = np.zeros(uvz.shape[0], dtype=bool)
+        cb = self.codebook
+        spots = [spot for spot, _ in self._suppressed]
+        self._suppressed = [(spot, n - 1) for spot, n in self._suppressed if n > 1]
+        sides = cb.crop_side_px * (cb.d_render_m / uvz[:, 2]) * (self.K[0, 0] / cb.f_ref_px)
+        for u, v, z in spots:
+            side = cb.crop_side_px * (cb.d_render_m / z) * (self.K[0, 0] / cb.f_ref_px)
+            # Any depth (the same patch at another scale), where the two crops would mostly overlap.
+            hide |= np.hypot(uvz[:, 0] - u, uvz[:, 1] - v) < 0.5 * np.minimum(sides, side)
+        if not hide.any():
+            return scores
+        best, top_sims, sims = scores.best.copy(), scores.top_sims.copy(), scores.support_sims.copy()
+        best[hide] = -1.0
+        top_sims[hide] = -1.0
+        sims[hide] = -1.0
+        s_max = max(float(best.max()), float(top_sims.max()) if top_sims.size else -1.0)
+        return _Scores(sims, scores.top_idx, top_sims, best, s_max)
 
     def _initialise_from_scores(
         self, uvz: np.ndarray, jitter: np.ndarray, scores: _Scores, frame_id: int | None

@@ -37,7 +37,7 @@ from rbpose.common.geometry import (
     quaternion_multiply,
 )
 
-__all__ = ["SimilarityScores", "SyntheticSimilarity", "synthetic_codebook"]
+__all__ = ["SimilarityScores", "SyntheticSimilarity", "scores_from_similarities", "synthetic_codebook"]
 
 
 def synthetic_codebook(
@@ -149,16 +149,22 @@ class SyntheticSimilarity:
         top_k: int = 8,
     ) -> SimilarityScores:
         """A scoring result for particles ``translations`` (N, 3) on ``support`` (S,) (None = all M)."""
-        full = self.similarities(translations, T_cam_obj, rng)
-        n, m = full.shape
-        k = min(top_k, m)
-        if k > 0:
-            part = np.argpartition(-full, k - 1, axis=1)[:, :k]
-            order = np.argsort(-np.take_along_axis(full, part, 1), axis=1)
-            top_idx = np.take_along_axis(part, order, 1).astype(np.int32)
-        else:
-            top_idx = np.zeros((n, 0), dtype=np.int32)
-        top_sims = np.take_along_axis(full, top_idx, 1).astype(np.float16)
-        sub = full if support is None else full[:, np.asarray(support)]
-        best = full.max(axis=1).astype(np.float32)
-        return SimilarityScores(sub.astype(np.float16), top_idx, top_sims, best)
+        return scores_from_similarities(self.similarities(translations, T_cam_obj, rng), support, top_k)
+
+
+def scores_from_similarities(full: np.ndarray, support: np.ndarray | None, top_k: int = 8) -> SimilarityScores:
+    """The scoring result for a full (N, M) similarity matrix: its columns ``support`` (None = all), the
+    per-row top-``top_k`` entries and best (e.g. the element-wise max of two objects' similarities: a scene
+    with a lookalike)."""
+    n, m = full.shape
+    k = min(top_k, m)
+    if k > 0:
+        part = np.argpartition(-full, k - 1, axis=1)[:, :k]
+        order = np.argsort(-np.take_along_axis(full, part, 1), axis=1)
+        top_idx = np.take_along_axis(part, order, 1).astype(np.int32)
+    else:
+        top_idx = np.zeros((n, 0), dtype=np.int32)
+    top_sims = np.take_along_axis(full, top_idx, 1).astype(np.float16)
+    sub = full if support is None else full[:, np.asarray(support)]
+    best = full.max(axis=1).astype(np.float32)
+    return SimilarityScores(sub.astype(np.float16), top_idx, top_sims, best)

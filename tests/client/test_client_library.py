@@ -262,8 +262,12 @@ def test_camera_client_publishes_valid_frames_and_refuses_bad_input(bus):
         assert cam.wait_for_subscribers(5)
         depth = np.full((48, 64), 0.8, np.float32)
         depth[0, 0] = np.nan
+        # Frames go out with DROP congestion control (latest wins): each is awaited before the next, so that
+        # a burst dropped on a loaded machine cannot fail the test (it once did).
         assert cam.publish(rgb, K, stamp_ns=123, depth=depth) == 0
+        assert wait_until(lambda: len(received) == 1, 5)
         assert cam.publish(rgb, K) == 1
+        assert wait_until(lambda: len(received) == 2, 5)
         assert cam.publish(rgb, K, frame_id=10) == 10 and cam.next_frame_id == 11
         with pytest.raises(ValueError, match="uint8"):
             cam.publish(rgb.astype(np.float32), K)

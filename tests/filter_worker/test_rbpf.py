@@ -16,7 +16,12 @@ from rbpose.common.geometry import (
 )
 from rbpose.filter_worker.params import FilterParams
 from rbpose.filter_worker.rbpf import RBPFTracker, ScoreError, ScoringPlan, TrackStateError
-from rbpose.filter_worker.synthetic import SimilarityScores, SyntheticSimilarity, synthetic_codebook
+from rbpose.filter_worker.synthetic import (
+    SimilarityScores,
+    SyntheticSimilarity,
+    scores_from_similarities,
+    synthetic_codebook,
+)
 from tests.filter_worker.filter_fixtures import (
     DT,
     HEIGHT,
@@ -196,12 +201,64 @@ def test_loss_and_recovery_by_global_search_without_ground_truth():
     assert "lost" in statuses[15:30] and statuses[29] == "lost"
     assert tracker.counters["losses"] == 1 and tracker.counters["search_misses"] >= 2
     assert found_at is not None and 30 <= found_at <= 36
-    assert all(s == "ok" for s in statuses[found_at + 1:])
+    # On probation ("initialising") until it scores the track's old level, within confirm_frames frames.
+    confirmed_at = next(i for i in range(found_at + 1, 60) if statuses[i] == "ok")
+    assert confirmed_at <= found_at + 1 + params.confirm_frames and tracker.counters["confirmed_finds"] == 1
+    assert all(s == "initialising" for s in statuses[found_at:confirmed_at])
+    assert all(s == "ok" for s in statuses[confirmed_at:])
     final = tracker.estimate()
     assert np.linalg.norm(final.translation - second.pose(59)[:3, 3]) < 0.01
     spacing = grid_codebook().spacing_deg
     assert rotation_angle_deg(final.T_cam_obj[:3, :3], second.pose(59)[:3, :3]) < 2 * spacing
     assert tracker.counters["recoveries"] >= 1
+
+
+def test_a_search_find_that_never_looks_like_the_object_is_rejected_and_its_spot_hidden():
+    """While the object is hidden, a global search finds a lookalike (a dimmer copy sitting still elsewhere:
+    background that resembles the object). Tracked, it never reaches the track's old similarity, so after
+    confirm_frames it is rejected, the track is lost again, and the next searches ignore that spot; the object,
+    back elsewhere, is found and confirmed although the lookalike still scores higher on the search grid."""
+    rng = np.random.default_rng(11)
+    params = FilterParams(search_threshold=0.5, confidence_threshold=0.6, lost_after_frames=3,
+                          search_interval_frames=5, confirm_frames=4)
+    real = SyntheticSimilarity(grid_codebook(), K)
+    dim = SyntheticSimilarity(grid_codebook(), K, peak=0.85)  # tracked at ~0.81 < old level ~0.88 - 0.03
+    obj = MovingObject(seed=7)
+    back = MovingObject(seed=7, t0=(-0.12, 0.06, 0.75), v=(0.0, 0.0, 0.0))  # where it reappears
+    cells = _tracker(params).global_search_plan(WIDTH, HEIGHT, 0).translations
+    cell = cells[np.argmin(10 * np.abs(cells[:, 2] - 0.75) + np.abs(cells[:, 0] + 0.15))]  # on the grid: 0.80
+    ghost = MovingObject(seed=9, t0=tuple(cell), v=(0.0, 0.0, 0.0), w=(0.0, 0.0, 0.0))
+
+    def scene(plan, k):
+        full = dim.similarities(plan.translations, ghost.pose(k), rng)
+        if k < 15 or k >= 55:
+            full = np.maximum(full, real.similarities(plan.translations, (obj if k < 15 else back).pose(k), rng))
+        return scores_from_similarities(full, plan.support, plan.top_k)
+
+    tracker = _tracker(params)
+    tracker.init_from_pose(obj.pose(0))
+    log = []  # (frame, "search" | "frame", found, status)
+    for k in range(90):
+        if tracker.global_search_due:
+            tracker.predict_only(DT, k)
+            plan = tracker.global_search_plan(WIDTH, HEIGHT, k)
+            log.append((k, "search", tracker.accept_global_search(scene(plan, k), k), tracker.status))
+            continue
+        plan = tracker.plan(DT, k)
+        if plan is not None:
+            tracker.update(scene(plan, k), k)
+        log.append((k, "frame", None, tracker.status))
+    c = tracker.counters
+    first_find = next(k for k, kind, found, _ in log if kind == "search" and found)
+    assert first_find < 55, log  # the ghost, while the object is hidden
+    rejected_at = next(k for k, _, _, st in log if k > first_find and st == "lost")
+    assert rejected_at <= first_find + 2 + params.confirm_frames  # refine frame + confirm_frames tracked frames
+    assert all(st == "initialising" for k, _, _, st in log if first_find <= k < rejected_at)
+    hidden = [found for k, kind, found, _ in log if kind == "search" and rejected_at < k < 55]
+    assert hidden and not any(hidden)  # the ghost's spot is hidden from the searches that follow
+    assert c["rejected_finds"] >= 1 and c["confirmed_finds"] == 1 and tracker.status == "ok"
+    final = tracker.estimate()
+    assert np.linalg.norm(final.translation - back.pose(89)[:3, 3]) < 0.01
 
 
 def test_a_lost_track_is_predicted_not_scored_so_a_lookalike_cannot_revive_it():
