@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 
 from rbpose.common.config import BusConfig
 
@@ -29,3 +30,56 @@ def wait_until(pred: Callable[[], bool], timeout: float = 10.0, step: float = 0.
             return True
         time.sleep(step)
     return pred()
+
+
+class UpProcess:
+    """An ``rbpose up`` child process (see :func:`rbpose_up`)."""
+
+    def __init__(self, proc) -> None:
+        self.proc = proc
+        self.children: list = []
+
+    def wait_started(self, n: int = 4, timeout: float = 30.0) -> bool:
+        """Wait until it has ``n`` processes below it; remember them for the orphan check."""
+        import psutil
+
+        ok = wait_until(lambda: len(psutil.Process(self.proc.pid).children(recursive=True)) >= n, timeout)
+        self.children = psutil.Process(self.proc.pid).children(recursive=True)
+        return ok
+
+
+def first_pose(poses, proc, timeout: float):
+    """The first pose from the ``client.poses(...)`` stream ``poses`` within ``timeout`` s (None if none, or if
+    ``proc`` ended first)."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end and proc.poll() is None:
+        got = poses.get(0.2)
+        if got is not None:
+            return got
+    return None
+
+
+@contextmanager
+def rbpose_up(config, env: dict, logs=None) -> Iterator[UpProcess]:
+    """``rbpose up --config config`` as a child process; on exit SIGTERM it and assert that none of the
+    processes it had started (:meth:`UpProcess.wait_started`) is left behind."""
+    import signal
+    import subprocess
+    import sys
+
+    import psutil
+
+    cmd = [sys.executable, "-m", "rbpose.services.cli", "up", "--config", str(config)]
+    if logs is not None:
+        cmd += ["--logs", str(logs)]
+    up = UpProcess(subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+    try:
+        yield up
+    finally:
+        up.proc.send_signal(signal.SIGTERM)
+        try:
+            up.proc.wait(30)
+        except subprocess.TimeoutExpired:
+            up.proc.kill()
+    _, alive = psutil.wait_procs(up.children, timeout=15)
+    assert not alive, [c.cmdline() for c in alive]

@@ -361,11 +361,9 @@ def test_up_runs_a_secured_deployment_from_one_file(deployment, mustard_model, t
     their own certificate, and poses reach a consumer. The router's ACL would silence any process holding the
     wrong role's certificate (the denials are tested above), so poses arriving show every identity right."""
     import os
-    import signal
-    import sys
 
-    import psutil
     import yaml
+    from busutil import first_pose, rbpose_up
 
     from rbpose.client import TrackerClient
     from rbpose.common.bus import session
@@ -380,27 +378,10 @@ def test_up_runs_a_secured_deployment_from_one_file(deployment, mustard_model, t
     path = deployment / "deploy-test.yaml"
     path.write_text(yaml.safe_dump(cfg))
     env = dict(os.environ, RBPOSE_MODELS=str(mustard_model.parent))
-    proc = subprocess.Popen([sys.executable, "-m", "rbpose.services.cli", "up", "--config", str(path),
-                             "--logs", str(tmp_path / "logs")], env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    children: list[psutil.Process] = []
-    try:
-        consumer = bus_config_from(load_file(path), env={}, base_dir=deployment, role="consumer")
-        with session(consumer) as s, TrackerClient(session=s) as client:
-            assert wait_until(lambda: len(psutil.Process(proc.pid).children(recursive=True)) >= 4, 30)
-            children = psutil.Process(proc.pid).children(recursive=True)
-            with client.poses(track="s0") as poses:
-                got = None
-                end = time.monotonic() + 120
-                while got is None and time.monotonic() < end and proc.poll() is None:
-                    got = poses.get(0.2)
-            logs = {f.name: f.read_text()[-800:] for f in (tmp_path / "logs").glob("*.log")}
-            assert got is not None and got.object == "006_mustard_bottle", logs
-    finally:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-    _, alive = psutil.wait_procs(children, timeout=15)
-    assert not alive, [c.cmdline() for c in alive]
+    consumer = bus_config_from(load_file(path), env={}, base_dir=deployment, role="consumer")
+    with rbpose_up(path, env, tmp_path / "logs") as up, session(consumer) as s, TrackerClient(session=s) as client:
+        assert up.wait_started(4)
+        with client.poses(track="s0") as poses:
+            got = first_pose(poses, up.proc, 120)
+        logs = {f.name: f.read_text()[-800:] for f in (tmp_path / "logs").glob("*.log")}
+        assert got is not None and got.object == "006_mustard_bottle", logs

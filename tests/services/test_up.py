@@ -4,14 +4,9 @@ poses to a client of its router, and stops every process on SIGTERM."""
 from __future__ import annotations
 
 import os
-import signal
-import subprocess
-import sys
-import time
 
-import psutil
 import yaml
-from busutil import client_config, wait_until
+from busutil import client_config, first_pose, rbpose_up
 from conftest import free_port
 
 from rbpose.client import TrackerClient
@@ -41,25 +36,9 @@ def test_up_serves_a_track_and_stops_cleanly(tmp_path, mustard_model):
     path = tmp_path / "deploy.yaml"
     path.write_text(yaml.safe_dump(cfg))
     env = dict(os.environ, RBPOSE_MODELS=str(mustard_model.parent))
-    proc = subprocess.Popen([sys.executable, "-m", "rbpose.services.cli", "up", "--config", str(path)], env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    children: list[psutil.Process] = []
-    try:
-        with session(client_config(ep)) as s, TrackerClient(session=s) as client:
-            client.wait_ready(120)
-            assert wait_until(lambda: len(psutil.Process(proc.pid).children(recursive=True)) >= 4, 30)
-            children = psutil.Process(proc.pid).children(recursive=True)
-            with client.poses(track="t0") as poses:
-                got = None
-                end = time.monotonic() + 90
-                while got is None and time.monotonic() < end:
-                    got = poses.get(0.2)
-            assert got is not None and got.object == "006_mustard_bottle"
-    finally:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-    _, alive = psutil.wait_procs(children, timeout=15)
-    assert not alive, [c.cmdline() for c in alive]
+    with rbpose_up(path, env) as up, session(client_config(ep)) as s, TrackerClient(session=s) as client:
+        client.wait_ready(120)
+        assert up.wait_started(4)
+        with client.poses(track="t0") as poses:
+            got = first_pose(poses, up.proc, 90)
+        assert got is not None and got.object == "006_mustard_bottle"
