@@ -95,8 +95,8 @@ class FilterParams:
     # A global search also "finds" background that looks like the object (measured: 0.82-0.89 on far, small crops
     # while the object was hidden, then tracked at 0.89-0.94 a metre off). A find of a track that had been
     # tracked must score its old level, the running mean of its confident frames minus confirm_margin, within
-    # confirm_frames tracked frames; otherwise the track is lost again and the spot is ignored by the next
-    # searches (until a find is confirmed). 0 frames = accept every find.
+    # confirm_frames tracked frames; otherwise the track is lost again and the spot is ignored by the next 10
+    # searches (twice as many each time the same spot is rejected again). 0 frames = accept every find.
     confirm_frames: int = 5
     confirm_margin: float = 0.03
 

@@ -86,7 +86,9 @@ COUNTERS = (
     "confirmed_finds",
     "rejected_finds",
 )
-_SUPPRESS_SEARCHES = 10  # a rejected find's image region is hidden from this many global searches
+_SUPPRESS_SEARCHES = 10  # a rejected find's image region is hidden from this many global searches,
+_SUPPRESS_MAX_SEARCHES = 80  # doubled each time the same region is rejected again, up to this
+_SUPPRESS_MEMORY = 16  # rejected regions remembered per track
 
 
 class ScoreError(ValueError):
@@ -205,7 +207,7 @@ class RBPFTracker:
         self._confidence_ref: float | None = None  # running mean of confident frames' similarity (tracking)
         self._probation_left = 0  # tracked frames a global-search find has left to reach _confirm_level
         self._confirm_level = 0.0
-        self._suppressed: list[tuple[np.ndarray, int]] = []  # rejected finds' (u, v, z), searches left hidden
+        self._suppressed: list[list] = []  # rejected finds: [(u, v, z), searches left hidden, rejections]
         self._bad_frames = 0
         self._frames_since_search = 0
         self._velocity = np.zeros(3)
@@ -621,12 +623,11 @@ class RBPFTracker:
         if self._probation_left > 0:
             if confidence >= self._confirm_level:
                 self._probation_left = 0
-                self._suppressed.clear()
                 self.counters["confirmed_finds"] += 1
             else:
                 self._probation_left -= 1
                 if self._probation_left == 0:  # never looked like the object it was: not it
-                    self._suppressed.append((self.particles.weights @ self.particles.uvz, _SUPPRESS_SEARCHES))
+                    self._remember_rejection(self.particles.weights @ self.particles.uvz)
                     self.counters["rejected_finds"] += 1
                     self._state = "lost"
                     self._velocity = np.zeros(3)
@@ -726,21 +727,35 @@ class RBPFTracker:
             s_max = max(s_max, float(top_sims.max()))
         return _Scores(sims, top_idx.astype(np.int64, copy=False), top_sims, best, s_max)
 
-    def _suppress(self, uvz: np.ndarray, scores: _Scores) -> _Scores:
-        """``scores`` with the candidates ``uvz`` (C, 3) near a rejected find (at any depth, centres closer than
-        half the smaller of the two crops' sides) set to similarity -1; each rejected find is hidden from
-        :data:`_SUPPRESS_SEARCHES` searches (the object may move there later)."""
-        if not self._suppressed:
-            return scores
-        hide = np.zeros(uvz.shape[0], dtype=bool)
+    def _near(self, uvz: np.ndarray, spot: np.ndarray) -> np.ndarray:
+        """(C,) whether candidates ``uvz`` (C, 3) look at the same patch as ``spot`` (u, v, z), at any depth:
+        centres closer than the smaller of the two crops' sides (lookalikes are textured regions: finds on one
+        came 30-70 px apart, measured)."""
         cb = self.codebook
-        spots = [spot for spot, _ in self._suppressed]
-        self._suppressed = [(spot, n - 1) for spot, n in self._suppressed if n > 1]
-        sides = cb.crop_side_px * (cb.d_render_m / uvz[:, 2]) * (self.K[0, 0] / cb.f_ref_px)
-        for u, v, z in spots:
-            side = cb.crop_side_px * (cb.d_render_m / z) * (self.K[0, 0] / cb.f_ref_px)
-            # Any depth (the same patch at another scale), where the two crops would mostly overlap.
-            hide |= np.hypot(uvz[:, 0] - u, uvz[:, 1] - v) < 0.5 * np.minimum(sides, side)
+        scale = cb.crop_side_px * cb.d_render_m * self.K[0, 0] / cb.f_ref_px  # crop side (px) × depth (m)
+        limit = scale / np.maximum(uvz[:, 2], spot[2])
+        return np.hypot(uvz[:, 0] - spot[0], uvz[:, 1] - spot[1]) < limit
+
+    def _remember_rejection(self, spot: np.ndarray) -> None:
+        """Hide the region of a rejected find from the next searches: :data:`_SUPPRESS_SEARCHES` of them, twice
+        as many each time the same region is rejected again (a static lookalike), at most
+        :data:`_SUPPRESS_MAX_SEARCHES`."""
+        for rec in self._suppressed:
+            if self._near(spot[None, :], rec[0])[0]:
+                rec[0], rec[2] = spot, rec[2] + 1
+                rec[1] = min(_SUPPRESS_MAX_SEARCHES, _SUPPRESS_SEARCHES * 2 ** (rec[2] - 1))
+                return
+        self._suppressed.append([spot, _SUPPRESS_SEARCHES, 1])
+        del self._suppressed[:-_SUPPRESS_MEMORY]
+
+    def _suppress(self, uvz: np.ndarray, scores: _Scores) -> _Scores:
+        """``scores`` with the candidates ``uvz`` (C, 3) near a hidden rejected find (:meth:`_near`) set to
+        similarity -1; each search uses up one of a region's hidden searches (the object may move there)."""
+        hide = np.zeros(uvz.shape[0], dtype=bool)
+        for rec in self._suppressed:
+            if rec[1] > 0:
+                hide |= self._near(uvz, rec[0])
+                rec[1] -= 1
         if not hide.any():
             return scores
         best, top_sims, sims = scores.best.copy(), scores.top_sims.copy(), scores.support_sims.copy()
