@@ -205,8 +205,7 @@ class RBPFTracker:
         self._measured_last = False
         self._confidence = 0.0
         self._confidence_ref: float | None = None  # running mean of confident frames' similarity (tracking)
-        self._probation_left = 0  # tracked frames a global-search find has left to reach _confirm_level
-        self._confirm_level = 0.0
+        self._probation_left = 0  # tracked frames a global-search find has left to score _confidence_ref - margin
         self._suppressed: list[list] = []  # rejected finds: [(u, v, z), searches left hidden, rejections]
         self._bad_frames = 0
         self._frames_since_search = 0
@@ -317,9 +316,9 @@ class RBPFTracker:
         width, height = int(width), int(height)
         if not self._newer(frame_id, "search"):
             return None
-        p, cb = self.params, self.codebook
+        p = self.params
         depths = np.sort(np.asarray(p.search_depths_m, dtype=np.float64))
-        sides = cb.crop_side_px * (cb.d_render_m / depths) * (self.K[0, 0] / cb.f_ref_px)
+        sides = self._crop_side_px(depths)
         scale = 1.0
         for _ in range(50):
             steps = np.maximum(p.search_stride * sides * scale, 1.0)
@@ -367,16 +366,14 @@ class RBPFTracker:
         self._initialise_from_scores(pending.uvz, pending.jitter, scores, pending.plan.frame_id)
         self._pending_search = None
         if self._confidence_ref is not None and self.params.confirm_frames > 0:
-            self._probation_left = self.params.confirm_frames
-            self._confirm_level = self._confidence_ref - self.params.confirm_margin
+            self._probation_left = self.params.confirm_frames  # _confidence_ref stays fixed meanwhile
         if was_lost and self._state == "tracking":
             self.counters["recoveries"] += 1
         if self.params.search_refine_frac > 0:
             # Coarse to fine: the grid is off by up to half a step in centre and depth; score n_init candidates
             # around the find against the full codebook on the next frame (like a detector box).
             c = self.particles.weights @ self.particles.uvz
-            side = float(self.codebook.crop_side_px * (self.codebook.d_render_m / c[2])
-                         * (self.K[0, 0] / self.codebook.f_ref_px))
+            side = float(self._crop_side_px(c[2]))
             self._init_candidates(c[0], c[1], c[2], self.params.search_refine_frac * side, self.params.box_depth_spread)
         return True
 
@@ -621,7 +618,7 @@ class RBPFTracker:
         self._confidence = float(confidence)
         self._measured_last = True
         if self._probation_left > 0:
-            if confidence >= self._confirm_level:
+            if confidence >= self._confidence_ref - p.confirm_margin:
                 self._probation_left = 0
                 self.counters["confirmed_finds"] += 1
             else:
@@ -731,10 +728,13 @@ class RBPFTracker:
         """(C,) whether candidates ``uvz`` (C, 3) look at the same patch as ``spot`` (u, v, z), at any depth:
         centres closer than the smaller of the two crops' sides (lookalikes are textured regions: finds on one
         came 30-70 px apart, measured)."""
-        cb = self.codebook
-        scale = cb.crop_side_px * cb.d_render_m * self.K[0, 0] / cb.f_ref_px  # crop side (px) × depth (m)
-        limit = scale / np.maximum(uvz[:, 2], spot[2])
+        limit = np.minimum(self._crop_side_px(uvz[:, 2]), self._crop_side_px(spot[2]))
         return np.hypot(uvz[:, 0] - spot[0], uvz[:, 1] - spot[1]) < limit
+
+    def _crop_side_px(self, z):
+        """Side (px) of the crop at depth ``z`` (m; scalar or array) in this camera (ALGORITHM §3)."""
+        cb = self.codebook
+        return cb.crop_side_px * (cb.d_render_m / z) * (self.K[0, 0] / cb.f_ref_px)
 
     def _remember_rejection(self, spot: np.ndarray) -> None:
         """Hide the region of a rejected find from the next searches: :data:`_SUPPRESS_SEARCHES` of them, twice

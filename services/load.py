@@ -205,39 +205,32 @@ class Recorder:
     def attach(self, s) -> Recorder:
         from rbpose.proto import FrameInfo, PoseEstimate, ProtocolError, WorkerStatus
 
-        def on_pose(sample) -> None:
-            try:
-                p = PoseEstimate.decode(sample.payload.to_bytes())
-            except ProtocolError:
-                self.bad += 1
-                return
-            rec = PoseRecord(p.track, p.camera, p.frame_id, p.publish_ns, p.latency_ms.get("total", float("nan")),
-                             p.status, p.latency_ms.get("worker_encode", float("nan")))
-            with self.lock:
-                self.poses.append(rec)
+        def listener(cls, into: list, record):
+            """A callback decoding ``cls`` messages and appending ``record(message)`` to ``into`` (bad ones
+            counted)."""
 
-        def on_info(sample) -> None:
-            try:
-                f = FrameInfo.decode(sample.payload.to_bytes())
-            except ProtocolError:
-                self.bad += 1
-                return
-            with self.lock:
-                self.frames.append((f.camera, f.frame_id, f.publish_ns))
+            def on_sample(sample) -> None:
+                try:
+                    msg = cls.decode(sample.payload.to_bytes())
+                except ProtocolError:
+                    self.bad += 1
+                    return
+                item = record(msg)
+                with self.lock:
+                    into.append(item)
 
-        def on_status(sample) -> None:
-            try:
-                st = WorkerStatus.decode(sample.payload.to_bytes())
-            except ProtocolError:
-                self.bad += 1
-                return
-            with self.lock:
-                self.statuses.append((time.time_ns(), st))
+            return on_sample
+
+        def pose_record(p) -> PoseRecord:
+            return PoseRecord(p.track, p.camera, p.frame_id, p.publish_ns, p.latency_ms.get("total", float("nan")),
+                              p.status, p.latency_ms.get("worker_encode", float("nan")))
 
         self._subs = [
-            s.declare_subscriber(keys.ALL_POSES, on_pose),
-            s.declare_subscriber(keys.ALL_FRAME_INFOS, on_info),
-            s.declare_subscriber(keys.ALL_WORKER_STATUS, on_status),
+            s.declare_subscriber(keys.ALL_POSES, listener(PoseEstimate, self.poses, pose_record)),
+            s.declare_subscriber(keys.ALL_FRAME_INFOS,
+                                 listener(FrameInfo, self.frames, lambda f: (f.camera, f.frame_id, f.publish_ns))),
+            s.declare_subscriber(keys.ALL_WORKER_STATUS,
+                                 listener(WorkerStatus, self.statuses, lambda st: (time.time_ns(), st))),
         ]
         return self
 
