@@ -133,7 +133,7 @@ bench() {  # name, time limit (s), rbpose arguments...
   log "$name: exit $rc"
   return $rc
 }
-MODELS=${RBPOSE_MODELS:-models}
+MODELS=${RBPOSE_MODELS:-src/rbpose/models}
 if [ -f "$MODELS/$OBJECT/model.json" ]; then
   bench bench_gpu 240 bench gpu --object "$OBJECT" --device "$DEVICE" "${GPU_ARGS[@]}"
 else

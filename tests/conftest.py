@@ -50,7 +50,7 @@ def mustard_model(tmp_path_factory) -> Path:
     If the shipped model is missing (a checkout without ``models/``), a small model is trained with the project's
     own ``rbpose train`` (fast; enough for plumbing tests, not for accuracy).
     """
-    shipped = REPO / "models" / "006_mustard_bottle"
+    shipped = REPO / "src" / "rbpose" / "models" / "006_mustard_bottle"
     if (shipped / "codebook.npz").is_file() and (shipped / "encoder.pt").is_file():
         return shipped
     import subprocess

@@ -17,7 +17,7 @@ SECOND_OBJECT = "003_cracker_box"
 def second_model(tmp_path_factory) -> Path:
     """The shipped model of ``003_cracker_box`` if there is one, else a tiny one trained with ``rbpose train``
     (about 10 s; enough for plumbing, not for accuracy)."""
-    shipped = REPO / "models" / SECOND_OBJECT
+    shipped = REPO / "src" / "rbpose" / "models" / SECOND_OBJECT
     if all((shipped / f).is_file() for f in ("model.json", "encoder.pt", "codebook.npz")):
         return shipped
     out = tmp_path_factory.mktemp("models2") / SECOND_OBJECT

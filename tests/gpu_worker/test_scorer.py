@@ -263,7 +263,7 @@ def test_from_model_folders(tmp_path: Path) -> None:
 # ---------------------------------------------------------------------------------------------------------
 # With the trained model and the scene renderer
 
-MODEL = REPO / "models" / "006_mustard_bottle"
+MODEL = REPO / "src" / "rbpose" / "models" / "006_mustard_bottle"
 HAVE_MODEL = (MODEL / "codebook.npz").exists() and (MODEL / "encoder.pt").exists()
 
 

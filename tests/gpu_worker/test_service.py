@@ -80,7 +80,7 @@ def _publish(cam: CameraClient, rgb: np.ndarray, n: int = 1) -> int:
 def test_true_pose_scores_best(worker, rendered, mustard_model):
     from conftest import REPO
 
-    if mustard_model.parent != REPO / "models":
+    if mustard_model.parent != REPO / "src" / "rbpose" / "models":
         pytest.skip("needs the shipped (trained) model")
     _, c, _ = worker
     rgb, T, info = rendered

@@ -59,7 +59,7 @@ def test_offline_download_gives_a_clear_error(tmp_path, monkeypatch):
     monkeypatch.setenv("PIP_CONFIG_FILE", os.devnull)
     monkeypatch.setenv("PIP_NO_INDEX", "1")
     monkeypatch.setenv("PIP_FIND_LINKS", str(empty))
-    monkeypatch.setattr(A, "_REPO_ROOT", tmp_path)  # no .dl_cache to copy from
+    monkeypatch.setattr(A, "checkout_root", lambda: tmp_path)  # no .dl_cache to copy from
     with pytest.raises(A.AssetFetchError, match="offline"):
         A.fetch_assets(tmp_path / "assets", progress=False, backgrounds=False)
     manifest = json.loads((tmp_path / "assets" / "manifest.json").read_text())
@@ -71,4 +71,5 @@ def test_assets_root_resolution(tmp_path, monkeypatch):
     assert A.assets_root() == (tmp_path / "env_assets").resolve()
     assert A.assets_root(tmp_path / "x") == (tmp_path / "x").resolve()
     monkeypatch.delenv("RBPOSE_ASSETS")
-    assert A.assets_root().name == "assets" and (A.assets_root().parent / "scene").is_dir()
+    # From a source checkout the default is <checkout>/assets (beside src/ and pyproject.toml).
+    assert A.assets_root().name == "assets" and (A.assets_root().parent / "src" / "rbpose").is_dir()

@@ -114,9 +114,7 @@ def test_dockerfile_copy_sources_exist(dockerfile):
         assert len(args) >= 2, args
         for src in args[:-1]:
             assert (REPO / src).exists(), f"{dockerfile}: COPY source {src} is not in the repository"
-    for package in ("proto", "common", "scene", "aae", "gpu_worker", "filter_worker", "evaluation", "services",
-                    "client"):
-        assert any(f"{package}/" in a for args in copies for a in args[:-1]), f"{dockerfile}: {package}/ not copied"
+    assert any(a.rstrip("/") == "src" for args in copies for a in args[:-1]), f"{dockerfile}: src/ not copied"
     assert re.search(r'torch==\$\{TORCH_VERSION\}', text) and "ARG TORCH_VERSION=2.13.0" in text
     assert "pyrender==0.1.45" in text and "libegl1" in text
     assert (DOCKER / f"{dockerfile}.dockerignore").is_file()

@@ -43,13 +43,13 @@ from rbpose.aae.views import ViewGeometry
 __all__ = ["LoadedModel", "load_model", "save_model_folder", "load_autoencoder", "git_revision",
            "geometry_from_meta"]
 
-_REPO_ROOT = Path(__file__).resolve().parent.parent
+_PACKAGE = Path(__file__).resolve().parents[1]
 
 
 def git_revision() -> str:
     """``git rev-parse HEAD`` of the rbpose checkout, or "unknown" (no git, no commits yet)."""
     try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=_REPO_ROOT, capture_output=True, text=True,
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=_PACKAGE, capture_output=True, text=True,
                              timeout=5)
     except (OSError, subprocess.SubprocessError):
         return "unknown"

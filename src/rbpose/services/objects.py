@@ -30,7 +30,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p_imp.add_argument("--bop-id", type=int, default=None, help="BOP object id (default: next free >= 100)")
     p_imp.add_argument("--overwrite", action="store_true", help="replace an existing object of that name")
     for p in (p_list, p_show, p_imp):
-        p.add_argument("--assets", default=None, help="assets folder (default: $RBPOSE_ASSETS or <repo>/assets)")
+        p.add_argument("--assets", default=None,
+                       help="assets folder (default: $RBPOSE_ASSETS, <checkout>/assets or ~/.cache/rbpose/assets)")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -22,7 +22,7 @@ import numpy as np
 
 from rbpose.common.bus import StopFlag, session
 from rbpose.common.config import BusConfig
-from rbpose.common.paths import REPO, model_folder
+from rbpose.common.paths import model_folder, runs_dir
 
 from .launcher import ProcessGroup, bus_env, free_port
 
@@ -91,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
     from rbpose.client import TrackerClient
 
     folder = model_folder(args.object)
-    out = Path(args.out) if args.out else REPO / "runs" / datetime.now().strftime("%Y%m%d-%H%M%S")
+    out = Path(args.out) if args.out else runs_dir() / datetime.now().strftime("%Y%m%d-%H%M%S")
     out.mkdir(parents=True, exist_ok=True)
     scene = _scene(args)
     T0 = scene.poses(0)[0]

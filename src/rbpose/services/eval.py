@@ -34,7 +34,7 @@ import numpy as np
 
 from rbpose.common.bus import StopFlag, session
 from rbpose.common.config import BusConfig
-from rbpose.common.paths import REPO, model_folder
+from rbpose.common.paths import model_folder, runs_dir
 from rbpose.evaluation.bop_eval import ObjectSpec, camera_id, track_id
 
 from .launcher import ProcessGroup, bus_env, free_port
@@ -504,7 +504,7 @@ def _table(report: dict) -> str:
 
 def run(args: argparse.Namespace) -> int:
     plan = plan_evaluation(args)
-    out = Path(args.out) if args.out else REPO / "runs" / datetime.now().strftime("eval-%Y%m%d-%H%M%S")
+    out = Path(args.out) if args.out else runs_dir() / datetime.now().strftime("eval-%Y%m%d-%H%M%S")
     out.mkdir(parents=True, exist_ok=True)
     n_tracks = sum(len(sp.tracks) for sp in plan.scenes)
     print(f"rbpose eval: {plan.dataset_path} ({plan.split}), {len(plan.scenes)} scene(s), {n_tracks} track(s), "

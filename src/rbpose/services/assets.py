@@ -16,7 +16,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("action", choices=("fetch", "path", "status"), nargs="?", default="fetch",
                         help="fetch (default): download/extract; path: print the assets folder; status: manifest")
     parser.add_argument("--dest", default=None,
-                        help="assets folder (default: $RBPOSE_ASSETS or <repo>/assets)")
+                        help="assets folder (default: $RBPOSE_ASSETS, <checkout>/assets or ~/.cache/rbpose/assets)")
     parser.add_argument("--no-backgrounds", action="store_true", help="fetch only the object models")
     parser.add_argument("--quiet", action="store_true", help="no progress output")
 
