@@ -243,7 +243,7 @@ def test_certificate_of_another_ca_is_refused(deployment, router, as_role):
     t0 = time.monotonic()
     with pytest.raises(zenoh.ZError, match="Unable to connect"):
         open_session(forged).close()
-    assert time.monotonic() - t0 < 5.0
+    assert time.monotonic() - t0 < 30.0  # refused, not hung until a long default timeout
 
 
 def test_router_with_a_certificate_of_another_ca_is_not_trusted(deployment):

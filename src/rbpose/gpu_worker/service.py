@@ -4,8 +4,10 @@ A thin loop around :class:`rbpose.gpu_worker.scorer.Scorer`: it keeps the latest
 (a bounded queue decoded in order into a short history by frame id, uploaded to the device once), takes scoring queries
 from a queryable that only enqueues, forms one batch from all pending requests (any objects, any cameras,
 :class:`rbpose.gpu_worker.batcher.Batcher`), scores it and replies to each query from this same thread.
-It declares a liveliness token and publishes a ``WorkerStatus`` once a second. Bad input is answered with an
-error reply and counted; nothing a client sends can stop the loop.
+It declares a liveliness token and publishes a ``WorkerStatus`` once a second from a timer thread of its own, so
+the report keeps its period however long a batch takes (a saturated worker on a slow CPU spends seconds per
+batch, and operators need the status most then). Bad input is answered with an error reply and counted; nothing
+a client sends can stop the loop.
 """
 
 from __future__ import annotations
@@ -59,6 +61,8 @@ class GpuWorker:
         self._batch_sizes: deque[tuple[float, int, int]] = deque(maxlen=4096)  # (time, rois, requests)
         self._started = time.monotonic()
         self._wake = threading.Event()
+        self._scoring = 0  # requests in the batch being scored now
+        self._arrived: DeferredQueryable | None = None  # queries received, not yet taken in (set by run)
         first = next(iter(scorer.objects.values()), None)
         self.device = str(first.device) if first is not None else "cpu"
         self.dtype = str(getattr(first.encoder, "dtype", "float32")).replace("torch.", "") if first else "-"
@@ -143,6 +147,13 @@ class GpuWorker:
         reply(ScoreReply.failure(request_id, track, frame_id, error, self.options.worker_id).encode())
 
     def _score(self, batch: list[Pending]) -> None:
+        self._scoring = len(batch)
+        try:
+            self._score_batch(batch)
+        finally:
+            self._scoring = 0
+
+    def _score_batch(self, batch: list[Pending]) -> None:
         t0 = time.monotonic()
         jobs = []
         for p in batch:
@@ -210,7 +221,8 @@ class GpuWorker:
             dtype=self.dtype,
             objects=self.scorer.object_names,
             cameras=self.frames.cameras,
-            queue_depth=len(self.batcher),
+            # every request not yet answered: waiting in the batcher, being scored, or received and not taken in
+            queue_depth=len(self.batcher) + self._scoring + (self._arrived.queue.qsize() if self._arrived else 0),
             rois_per_s=rois / span,
             mean_batch_rois=(rois / len(recent)) if recent else 0.0,
             max_batch_rois=max((n for _, n, _ in recent), default=0),
@@ -225,16 +237,25 @@ class GpuWorker:
             },
         )
 
-    def _publish_status_if_due(self, publisher, due: float) -> float:
-        """Publish :meth:`status` when monotonic time ``due`` has come; returns the next due time."""
-        now = time.monotonic()
-        if now < due:
-            return due
-        try:
-            publisher.put(self.status().encode())
-        except Exception as exc:  # session closing under us: the loop ends with it
-            log.debug("status not published: %s", exc)
-        return now + self.options.status_period_s
+    def _status_snapshot(self) -> WorkerStatus:
+        """:meth:`status` read from the timer thread while the serving thread runs: a dict or deque that grew
+        during the read raises RuntimeError; read again (the serving thread only appends and counts)."""
+        for _ in range(10):
+            try:
+                return self.status()
+            except RuntimeError:
+                time.sleep(0.001)
+        return self.status()
+
+    def _publish_status(self, publisher, stop: threading.Event) -> None:
+        """Timer thread: publish :meth:`status` every ``status_period_s`` until ``stop`` is set."""
+        while True:
+            try:
+                publisher.put(self._status_snapshot().encode())
+            except Exception as exc:  # session closing under us: the loop ends with it
+                log.debug("status not published: %s", exc)
+            if stop.wait(self.options.status_period_s):
+                return
 
     # -- loop -----------------------------------------------------------------------------------------------
     def warm_up(self) -> None:
@@ -249,15 +270,19 @@ class GpuWorker:
             self.scorer.score([job])
 
     def run(self, stop: StopFlag | threading.Event) -> None:
-        """Serve until ``stop`` is set. Everything (decode, batch, score, reply, status) runs in this thread."""
+        """Serve until ``stop`` is set. Decode, batch, score and reply run in this thread; the status has a
+        timer thread of its own."""
         wid = self.options.worker_id
         self.warm_up()
         frames_in = FifoSubscriber(self.session, keys.ALL_FRAMES, maxsize=self.options.frame_queue, wake=self._wake)
-        dq = DeferredQueryable(self.session, keys.score(wid), wake=self._wake)
+        dq = self._arrived = DeferredQueryable(self.session, keys.score(wid), wake=self._wake)
         status_pub = data_publisher(self.session, keys.worker_status(wid))
         token = self.session.liveliness().declare_token(keys.alive("gpu", wid))
         log.info("gpu worker %s serving %s on %s (%s)", wid, self.scorer.object_names, self.device, self.dtype)
-        next_status = time.monotonic()
+        status_stop = threading.Event()
+        status_thread = threading.Thread(target=self._publish_status, args=(status_pub, status_stop),
+                                         name=f"{wid}-status", daemon=True)
+        status_thread.start()
         try:
             while not stop.is_set():
                 deadline = self.batcher.next_deadline()
@@ -278,9 +303,9 @@ class GpuWorker:
                     # Frames and queries that arrived while scoring join the next batch.
                     self._ingest_frames(frames_in)
                     self._ingest_queries(dq)
-                    next_status = self._publish_status_if_due(status_pub, next_status)  # also when overloaded
-                next_status = self._publish_status_if_due(status_pub, next_status)
         finally:
+            status_stop.set()
+            status_thread.join(5.0)
             for p in self.batcher.ready + self.batcher.waiting:
                 self._fail(p.reply, p.request.request_id, p.request.track, p.request.frame_id, "worker stopping")
             token.undeclare()

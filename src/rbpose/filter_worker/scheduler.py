@@ -1,0 +1,488 @@
+"""What a filter worker does with each event, decided without a bus: the filter worker's scheduler.
+
+:class:`FilterScheduler` is pure in the way :class:`rbpose.gpu_worker.batcher.Batcher` is: it is given
+decoded messages and the time (an injected monotonic clock), and answers with *actions* — score this plan on
+that GPU worker (:class:`SendScore`), publish this pose (:class:`PublishPose`). The service
+(:mod:`rbpose.filter_worker.service`) is the thin loop around it that decodes messages from the bus, feeds
+them in and carries the actions out. Everything a filter worker decides lives here, once:
+
+- **ownership**: which filter hosts a track and which GPU worker scores it, by one consistent hash over the
+  live ids (:func:`owner_of`), so every process agrees without talking and a track moves when its host dies;
+- **what is outstanding**: at most one scoring request per track; frames arriving meanwhile are latest-wins
+  (the newest is planned when the reply is in, the ones it replaced are counted as skipped);
+- **reply time limits** (:func:`reply_limits`, one rule): a reply later than ``late_s`` is given up when the
+  next frame comes, and that frame is predicted and published ``stale``; without new frames it is given up
+  after ``abandon_s``; the bus query itself times out after ``query_s``. Full-codebook requests (box
+  initialisation, global search) get ``search_timeout_factor`` times longer;
+- **the frame's path through the tracker**: duplicate / older frames are ignored and counted, a lost track
+  is predicted and searched, a track waiting for its first search result is not planned, stale frames are
+  predicted (the track's life itself is the tracker's: :class:`rbpose.filter_worker.rbpf.RBPFTracker`).
+
+Tests drive it with a fake clock and a real scorer or the synthetic measurement model, deterministically
+(``tests/filter_worker/test_scheduler.py``).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+import zlib
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from rbpose.common.geometry import pose_matrix, quaternion_to_matrix
+from rbpose.proto import FrameInfo, PoseEstimate, ScoreReply, ScoreRequest, TrackCommand, TrackList
+from rbpose.proto.messages import MAX_TOP_K
+
+from .params import FilterParams
+from .rbpf import RBPFTracker, ScoreError, ScoringPlan
+from .rotation import RotationGraph
+
+log = logging.getLogger("rbpose.filter_worker")
+
+Clock = Callable[[], float]
+"""Monotonic seconds (``time.monotonic`` in the service, a fake in tests)."""
+
+WallClock = Callable[[], int]
+"""Wall-clock nanoseconds since the epoch (``time.time_ns``), for stamps and latencies on the wire."""
+
+Refuse = Callable[[str, str], None]
+"""``refuse(kind, reason)``: a bad input, counted and logged by the caller (:class:`rbpose.common.bus.BadInputLog`)."""
+
+
+def owner_of(key: str, live: Iterable[str]) -> str | None:
+    """The live id that owns ``key`` (a track): ``sorted(live)[crc32(key) % len(live)]``, None if none is live.
+
+    The one consistent hash of the project: the filter that hosts a track and the GPU worker that scores it
+    are both chosen by it, so every process agrees without talking and nothing moves while membership holds.
+    """
+    ids = sorted(live)
+    if not ids:
+        return None
+    return ids[zlib.crc32(key.encode()) % len(ids)]
+
+
+@dataclass
+class FilterOptions:
+    """Settings of one filter process. ``params``: defaults for all tracks; ``object_params``: per-object
+    overrides (dicts for :meth:`FilterParams.from_dict`); ``reply_timeout_ms``: a reply later than this is
+    given up and the frame published as stale (see :func:`reply_limits`)."""
+
+    filter_id: str = "filter0"
+    params: FilterParams = field(default_factory=FilterParams)
+    object_params: dict[str, dict] = field(default_factory=dict)
+    reply_timeout_ms: float = 250.0
+    search_timeout_factor: float = 8.0  # global searches and box initialisations may take this much longer
+    seed: int | None = None
+
+    def __post_init__(self) -> None:
+        from rbpose.proto import keys
+
+        keys.check_id(self.filter_id, "filter id")
+
+
+@dataclass(frozen=True)
+class ReplyLimits:
+    """How long a scoring reply may take, in seconds (:func:`reply_limits`)."""
+
+    late_s: float  # given up when the next frame of the track comes (that frame goes out stale)
+    abandon_s: float  # given up anyway, without new frames
+    query_s: float  # the bus query's own timeout
+
+
+def reply_limits(options: FilterOptions, kind: str) -> ReplyLimits:
+    """The one rule for reply time limits of a plan of ``kind`` ("track" | "init" | "search"):
+    ``late = reply_timeout × (search_timeout_factor for full-codebook plans, else 1)``, ``abandon = 4 × late``,
+    ``query = max(1 s, abandon)``."""
+    factor = 1.0 if kind == "track" else options.search_timeout_factor
+    late = options.reply_timeout_ms / 1e3 * factor
+    return ReplyLimits(late, 4.0 * late, max(1.0, 4.0 * late))
+
+
+@dataclass(frozen=True)
+class SendScore:
+    """Action: send ``request`` to GPU worker ``worker`` as a bus query with timeout ``query_timeout_s``."""
+
+    track: str
+    worker: str
+    request: ScoreRequest
+    query_timeout_s: float
+
+
+@dataclass(frozen=True)
+class PublishPose:
+    """Action: publish ``estimate`` on the track's pose key."""
+
+    estimate: PoseEstimate
+
+
+Action = SendScore | PublishPose
+
+
+@dataclass
+class Outstanding:
+    """The one scoring request of a track in flight (``sent_s`` on the scheduler's clock)."""
+
+    request_id: int
+    worker: str
+    plan: ScoringPlan
+    info: FrameInfo
+    sent_s: float
+    lost_search: bool = False  # a global search sent while the track is lost / not yet found
+
+
+@dataclass
+class HostedTrack:
+    """A track hosted by this filter: its command, tracker (made on its first frame) and bookkeeping."""
+
+    cmd: TrackCommand
+    tracker: RBPFTracker | None = None
+    last_stamp_ns: int | None = None
+    last_frame_id: int | None = None
+    outstanding: Outstanding | None = None
+    next_info: FrameInfo | None = None
+    status: str = "initialising"
+    published: int = 0
+    last_published_fid: int = -1
+    counters: dict[str, int] = field(default_factory=lambda: {"skipped_frames": 0, "stale": 0, "errors": 0})
+
+
+class ModelCatalog:
+    """Codebooks and rotation graphs per object, loaded once per process (numpy only, no torch)."""
+
+    def __init__(self) -> None:
+        self._cache: dict[str, tuple[object, RotationGraph]] = {}
+
+    def add(self, name: str, codebook, params: FilterParams | None = None) -> None:
+        """Serve ``codebook`` (a :class:`rbpose.aae.codebook.RotationCodebook`) for object ``name`` instead of a
+        model folder's (a codebook built in memory, e.g. :func:`rbpose.filter_worker.synthetic.synthetic_codebook`)."""
+        p = params or FilterParams()
+        self._cache[name] = (codebook, RotationGraph.from_codebook(codebook, p.rotation_diffusion_deg))
+
+    def get(self, name: str, params: FilterParams):
+        from rbpose.aae.codebook import RotationCodebook
+        from rbpose.common.paths import model_folder
+
+        if name not in self._cache:
+            cb = RotationCodebook.load(model_folder(name))
+            self._cache[name] = (cb, RotationGraph.from_codebook(cb, params.rotation_diffusion_deg))
+        return self._cache[name]
+
+
+def _log_refusal(kind: str, reason: str) -> None:
+    log.warning("refused %s: %s", kind, reason)
+
+
+class FilterScheduler:
+    """The decisions of one filter worker (module docstring); no bus, time from ``clock`` and ``wall_ns``."""
+
+    def __init__(
+        self,
+        options: FilterOptions | None = None,
+        catalog: ModelCatalog | None = None,
+        clock: Clock = time.monotonic,
+        wall_ns: WallClock = time.time_ns,
+        refuse: Refuse = _log_refusal,
+    ) -> None:
+        self.options = options or FilterOptions()
+        self.catalog = catalog or ModelCatalog()
+        self.clock = clock
+        self.wall_ns = wall_ns
+        self.refuse = refuse
+        self.known: dict[str, TrackCommand] = {}  # last start/reset command of every track on the bus
+        self.tracks: dict[str, HostedTrack] = {}  # tracks hosted here
+        self.counters = {"commands": 0, "requests": 0, "replies": 0, "reply_errors": 0, "timeouts": 0, "poses": 0,
+                         "no_worker": 0}
+        self.filters: list[str] = [self.options.filter_id]
+        self.gpus: list[str] = []
+        self._received_ns: dict[tuple[str, int], int] = {}  # (camera, frame id) -> when its notice was taken
+        self._request_id = 0
+        self._rng = np.random.default_rng(self.options.seed)
+
+    # -- membership and commands ---------------------------------------------------------------------------
+    def set_live(self, filters: Iterable[str], gpus: Iterable[str]) -> None:
+        """The live filter and GPU worker ids (this filter counts as live); tracks move to their owners."""
+        self.filters = sorted(set(filters) | {self.options.filter_id})
+        self.gpus = sorted(set(gpus))
+        me = self.options.filter_id
+        for track, cmd in self.known.items():
+            if owner_of(track, self.filters) == me and track not in self.tracks:
+                log.info("hosting track %s (%s on %s)", track, cmd.object, cmd.camera)
+                self.tracks[track] = HostedTrack(cmd)
+        for track in [t for t in self.tracks if owner_of(t, self.filters) != me or t not in self.known]:
+            log.info("track %s leaves this filter", track)
+            del self.tracks[track]
+
+    def on_command(self, cmd: TrackCommand) -> None:
+        """A decoded track command (start / reset / stop); hosting follows at the next :meth:`set_live`."""
+        prev = self.known.get(cmd.track)
+        if prev is not None and (prev.stamp_ns, prev.seq, prev.action) == (cmd.stamp_ns, cmd.seq, cmd.action):
+            return  # the same command announced again (a client re-announcing its tracks to a new filter)
+        self.counters["commands"] += 1
+        if cmd.action == "stop":
+            self.known.pop(cmd.track, None)
+            self.tracks.pop(cmd.track, None)
+            return
+        if cmd.action == "reset" and prev is not None:
+            cmd.object = cmd.object or prev.object
+            cmd.camera = cmd.camera or prev.camera
+        if cmd.object is None or cmd.camera is None:
+            self.refuse("track_command", f"reset of unknown track {cmd.track!r} without object and camera")
+            return
+        try:
+            self._params_for(cmd)
+            self.catalog.get(cmd.object, self.options.params)
+        except (ValueError, FileNotFoundError) as exc:
+            self.refuse("track_command", f"track {cmd.track!r}: {exc}")
+            return
+        self.known[cmd.track] = cmd
+        self.tracks.pop(cmd.track, None)  # (re)initialise on the next frame
+
+    def _params_for(self, cmd: TrackCommand) -> FilterParams:
+        params = FilterParams.from_dict(self.options.object_params.get(cmd.object), self.options.params)
+        return FilterParams.from_dict(cmd.params, params) if cmd.params else params
+
+    # -- frames --------------------------------------------------------------------------------------------
+    def on_frame(self, info: FrameInfo, received_ns: int | None = None) -> list[Action]:
+        """A decoded frame notice (the newest of its camera): what every hosted track of that camera does."""
+        if received_ns is not None:
+            self._received_ns[(info.camera, info.frame_id)] = received_ns
+            while len(self._received_ns) > 1024:  # forget the oldest (insertion order)
+                del self._received_ns[next(iter(self._received_ns))]
+        actions: list[Action] = []
+        for track, tr in list(self.tracks.items()):
+            if tr.cmd.camera != info.camera:
+                continue
+            try:
+                self._track_frame(track, tr, info, actions)
+            except (ValueError, FileNotFoundError) as exc:
+                self.refuse("track", f"track {track}: {exc}")
+        return actions
+
+    def _track_frame(self, track: str, tr: HostedTrack, info: FrameInfo, actions: list[Action]) -> None:
+        if tr.last_frame_id is not None and info.frame_id <= tr.last_frame_id:
+            key = "duplicate_frames" if info.frame_id == tr.last_frame_id else "old_frames"
+            tr.counters[key] = tr.counters.get(key, 0) + 1  # a camera replaying or reordering: ignored, counted
+            return
+        if tr.outstanding is not None and not self._give_up(tr.outstanding):
+            if tr.outstanding.plan.kind == "search" and tr.tracker.particles is not None:
+                self._advance_stale(track, tr, info, actions)  # lost: keep predicting while the search runs
+                return
+            if tr.next_info is not None:
+                tr.counters["skipped_frames"] += 1
+            tr.next_info = info  # latest wins; planned when the reply is in
+            return
+        if tr.outstanding is not None:  # late, or its worker is gone
+            self.counters["timeouts"] += 1
+            tr.outstanding = None
+            if tr.tracker is not None and tr.tracker.particles is not None:
+                self._advance_stale(track, tr, info, actions)
+                return
+        if tr.tracker is None:
+            self._start_tracker(tr, info)
+        tracker = tr.tracker
+        dt = self._dt(tr, info)
+        worker = owner_of(track, self.gpus)
+        if worker is None:
+            self.counters["no_worker"] += 1
+            if tracker.particles is not None:
+                self._advance_stale(track, tr, info, actions)
+            return
+        if tracker.global_search_due:
+            if tracker.particles is not None:  # lost: predicted and published while searching
+                tracker.predict_only(dt, info.frame_id)
+                actions.append(self._pose(track, tr, info, status="lost"))
+            plan = tracker.global_search_plan(info.width, info.height, info.frame_id)
+            if plan is not None:
+                actions.append(self._send(track, tr, worker, plan, info, lost_search=True))
+            self._mark(tr, info)
+            return
+        if tracker.particles is None:  # waiting for a search result
+            self._mark(tr, info)
+            return
+        plan = tracker.plan(dt, info.frame_id)
+        self._mark(tr, info)
+        if plan is not None:
+            actions.append(self._send(track, tr, worker, plan, info))
+        elif tracker.status == "lost":  # predicted only, until a global search finds the object
+            actions.append(self._pose(track, tr, info, status="lost"))
+
+    def _give_up(self, o: Outstanding) -> bool:
+        """Whether the request in flight is given up when a new frame comes: late, or its worker gone."""
+        late = self.clock() - o.sent_s > reply_limits(self.options, o.plan.kind).late_s
+        return late or o.worker not in self.gpus
+
+    def _start_tracker(self, tr: HostedTrack, info: FrameInfo) -> None:
+        cmd = tr.cmd
+        params = self._params_for(cmd)
+        codebook, graph = self.catalog.get(cmd.object, params)
+        tr.tracker = RBPFTracker(codebook, info.K, params, np.random.default_rng(self._rng.integers(1 << 63)), graph)
+        if cmd.quaternion_wxyz is not None:
+            tr.tracker.init_from_pose(pose_matrix(quaternion_to_matrix(cmd.quaternion_wxyz), cmd.translation_m))
+        elif cmd.bbox is not None:
+            tr.tracker.init_from_box(*cmd.bbox)
+
+    @staticmethod
+    def _mark(tr: HostedTrack, info: FrameInfo) -> None:
+        tr.last_frame_id = info.frame_id
+        tr.last_stamp_ns = info.stamp_ns
+
+    @staticmethod
+    def _dt(tr: HostedTrack, info: FrameInfo) -> float:
+        """Seconds since the track's previous frame by the camera's stamps (its nominal interval when the stamps
+        do not advance), at most 5 s."""
+        if tr.last_stamp_ns is None or info.stamp_ns <= tr.last_stamp_ns:
+            return tr.tracker.params.frame_interval_s if tr.tracker else 1 / 30
+        return min((info.stamp_ns - tr.last_stamp_ns) / 1e9, 5.0)
+
+    def _advance_stale(self, track: str, tr: HostedTrack, info: FrameInfo, actions: list[Action]) -> None:
+        tr.tracker.predict_only(self._dt(tr, info), info.frame_id)
+        self._mark(tr, info)
+        tr.counters["stale"] += 1
+        status = "lost" if tr.tracker.status == "lost" else "stale"
+        actions.append(self._pose(track, tr, info, status=status))
+
+    def _send(
+        self, track: str, tr: HostedTrack, worker: str, plan: ScoringPlan, info: FrameInfo, lost_search: bool = False
+    ) -> SendScore:
+        self._request_id += 1
+        rid = self._request_id
+        # Full-codebook plans (box initialisation, global search) ask for the global top-k only: the (N, M)
+        # similarity matrix of a 2048-RoI search would be a 60 MB reply.
+        full = plan.support is None
+        req = ScoreRequest(
+            rid,
+            track,
+            tr.cmd.object,
+            info.camera,
+            info.frame_id,
+            plan.translations.astype(np.float32),
+            support=plan.support,
+            all_rotations=False,
+            top_k=MAX_TOP_K if full else plan.top_k,
+            sent_ns=self.wall_ns(),
+        )
+        tr.outstanding = Outstanding(rid, worker, plan, info, self.clock(), lost_search or plan.kind == "search")
+        self.counters["requests"] += 1
+        return SendScore(track, worker, req, reply_limits(self.options, plan.kind).query_s)
+
+    # -- replies -------------------------------------------------------------------------------------------
+    def on_reply(
+        self, track: str, request_id: int, reply: ScoreReply | None, error: str | None = None
+    ) -> list[Action]:
+        """The answer to request ``request_id`` of ``track``: a decoded reply, or None with the bus's ``error``
+        (a reply that did not decode is refused by the caller and given here as None)."""
+        tr = self.tracks.get(track)
+        if tr is None or tr.outstanding is None or tr.outstanding.request_id != request_id:
+            return []  # abandoned, or for a stopped track
+        out = tr.outstanding
+        tr.outstanding = None
+        info = out.info
+        tracker = tr.tracker
+        t_reply = self.clock()
+        if reply is None and error:
+            self.refuse("score_reply", f"worker {out.worker}: {error}")
+        if reply is not None and not reply.ok:
+            self.counters["reply_errors"] += 1
+            log.debug("track %s: worker error: %s", track, reply.error)
+            reply = None
+        self.counters["replies"] += 1
+        status = None
+        if reply is None:
+            tr.counters["errors"] += 1
+            status = "stale"
+        else:
+            try:
+                if out.plan.kind == "search":
+                    if tracker.accept_global_search(reply, info.frame_id):
+                        c = tracker.particles.weights @ tracker.particles.uvz
+                        log.info("track %s: global search on frame %d found the object at (u, v) = (%.0f, %.0f) px, "
+                                 "z = %.2f m, similarity %.3f", track, info.frame_id, c[0], c[1], c[2],
+                                 float(np.max(reply.best)))
+                else:
+                    tracker.update(reply, info.frame_id)
+            except ScoreError as exc:
+                self.refuse("score_reply", f"track {track}: {exc}")
+                tr.counters["errors"] += 1
+                status = "stale"
+        actions: list[Action] = []
+        # A search reply may come after predicted poses of later frames went out: never publish backwards.
+        if tracker.particles is not None and info.frame_id > tr.last_published_fid:
+            actions.append(self._pose(track, tr, info, status=status, t_reply=t_reply, reply=reply,
+                                      sent_s=out.sent_s))
+        nxt, tr.next_info = tr.next_info, None
+        if nxt is not None and track in self.tracks:
+            self._track_frame(track, tr, nxt, actions)
+        return actions
+
+    def expire(self) -> None:
+        """Give up requests older than their ``abandon_s`` (called every loop turn, new frames or not)."""
+        now = self.clock()
+        for tr in self.tracks.values():
+            o = tr.outstanding
+            if o is not None and now - o.sent_s > reply_limits(self.options, o.plan.kind).abandon_s:
+                tr.outstanding = None
+                self.counters["timeouts"] += 1
+
+    # -- outputs -------------------------------------------------------------------------------------------
+    def _pose(
+        self,
+        track: str,
+        tr: HostedTrack,
+        info: FrameInfo,
+        status: str | None = None,
+        t_reply: float | None = None,
+        reply: ScoreReply | None = None,
+        sent_s: float | None = None,
+    ) -> PublishPose:
+        t0 = time.perf_counter()  # the filter's own compute time, a measurement (not a decision)
+        est = tr.tracker.estimate()
+        status = status or est.status
+        if est.status == "lost":
+            status = "lost"
+        now_ns = self.wall_ns()
+        latency = {"filter": (time.perf_counter() - t0) * 1e3}
+        if info.publish_ns:
+            latency["total"] = (now_ns - info.publish_ns) / 1e6
+            received = self._received_ns.get((info.camera, info.frame_id))
+            if received is not None:
+                latency["frame_in"] = (received - info.publish_ns) / 1e6
+        if sent_s is not None and t_reply is not None:
+            latency["score_roundtrip"] = (t_reply - sent_s) * 1e3
+        if reply is not None:
+            for k in ("queue", "crop", "encode", "compare"):
+                if k in reply.timings_ms:
+                    latency[f"worker_{k}"] = reply.timings_ms[k]
+        msg = PoseEstimate(
+            track,
+            tr.cmd.object,
+            info.camera,
+            info.frame_id,
+            info.stamp_ns,
+            est.quaternion,
+            est.translation,
+            est.covariance,
+            float(np.clip(est.confidence, -1, 1)),
+            status,
+            publish_ns=now_ns,
+            latency_ms=latency,
+            modes=est.modes[:8] if len(est.modes) else None,
+            filter_id=self.options.filter_id,
+        )
+        tr.status = status
+        tr.published += 1
+        tr.last_published_fid = max(tr.last_published_fid, info.frame_id)
+        self.counters["poses"] += 1
+        return PublishPose(msg)
+
+    def track_list(self) -> TrackList:
+        """The tracks hosted here, for ``rbpose/@v1/filter/<id>/tracks``."""
+        return TrackList(
+            self.options.filter_id,
+            [
+                {"track": t, "object": tr.cmd.object or "", "camera": tr.cmd.camera or "", "status": tr.status}
+                for t, tr in sorted(self.tracks.items())
+            ],
+        )

@@ -1,0 +1,296 @@
+"""The filter worker's decisions, without a bus and without the wall clock: a fake monotonic clock, the
+synthetic measurement model in the GPU worker's place (``rbpose.filter_worker.synthetic``), real trackers.
+
+Every timing here is exact: the clock moves only when a test moves it, so these tests pass on any machine.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from filter_fixtures import HEIGHT, WIDTH, K, MovingObject, grid_codebook
+
+from rbpose.filter_worker.params import FilterParams
+from rbpose.filter_worker.scheduler import (
+    FilterOptions,
+    FilterScheduler,
+    ModelCatalog,
+    PublishPose,
+    SendScore,
+    owner_of,
+    reply_limits,
+)
+from rbpose.filter_worker.synthetic import SyntheticSimilarity
+from rbpose.proto import FrameInfo, ScoreReply, TrackCommand
+from rbpose.proto.messages import MAX_TOP_K
+
+OBJ = "synthetic_obj"
+DT_NS = 33_333_333
+
+
+class Rig:
+    """A scheduler with a fake clock, one object served from a synthetic codebook, and a scorer that answers
+    requests with the synthetic measurement model for a known true pose."""
+
+    def __init__(self, filter_id: str = "f0", gpus=("gpuA",), reply_timeout_ms: float = 250.0, seed: int = 0):
+        self.t = 100.0
+        self.refused: list[tuple[str, str]] = []
+        catalog = ModelCatalog()
+        catalog.add(OBJ, grid_codebook())
+        self.sched = FilterScheduler(
+            FilterOptions(filter_id, reply_timeout_ms=reply_timeout_ms, seed=seed),
+            catalog,
+            clock=lambda: self.t,
+            wall_ns=lambda: int(self.t * 1e9),
+            refuse=lambda kind, why: self.refused.append((kind, why)),
+        )
+        self.gpus = list(gpus)
+        self.filters = [filter_id]
+        self.sched.set_live(self.filters, self.gpus)
+        self.model = SyntheticSimilarity(grid_codebook(), K)
+        self.rng = np.random.default_rng(seed)
+        self.obj = MovingObject(seed)
+
+    def live(self, filters=None, gpus=None) -> None:
+        self.filters = self.filters if filters is None else list(filters)
+        self.gpus = self.gpus if gpus is None else list(gpus)
+        self.sched.set_live(self.filters, self.gpus)
+
+    def start(self, track: str = "t1", stamp_ns: int = 1, **kw) -> None:
+        T = self.obj.pose(0)
+        cmd = TrackCommand("start", track, kw.pop("object", OBJ), "cam0",
+                           quaternion_wxyz=kw.pop("q", None), translation_m=kw.pop("t", None), stamp_ns=stamp_ns, **kw)
+        if cmd.quaternion_wxyz is None and cmd.bbox is None:
+            from rbpose.common.geometry import matrix_to_quaternion
+
+            cmd.quaternion_wxyz, cmd.translation_m = matrix_to_quaternion(T[:3, :3]), T[:3, 3].copy()
+        self.sched.on_command(cmd)
+        self.sched.set_live(self.filters, self.gpus)
+
+    def frame(self, fid: int, stamp_ns: int | None = None) -> list:
+        info = FrameInfo("cam0", fid, DT_NS * fid + 1 if stamp_ns is None else stamp_ns, K, WIDTH, HEIGHT,
+                         publish_ns=int(self.t * 1e9))
+        return self.sched.on_frame(info, received_ns=int(self.t * 1e9))
+
+    def answer(self, send: SendScore, present: bool = True) -> ScoreReply:
+        req = send.request
+        T = self.obj.pose(req.frame_id) if present else None
+        full = self.model.similarities(req.translations, T, self.rng)
+        support = np.arange(full.shape[1]) if req.support is None else req.support
+        k = min(req.top_k, full.shape[1])
+        top = np.argsort(-full, axis=1)[:, :k].astype(np.int32)
+        sims = np.zeros((full.shape[0], 0), np.float16) if req.support is None else full[:, support]
+        return ScoreReply(req.request_id, req.track, req.frame_id, ok=True, support_sims=sims.astype(np.float16),
+                          top_idx=top, top_sims=np.take_along_axis(full, top, 1).astype(np.float16),
+                          best=full.max(axis=1).astype(np.float32), worker=send.worker)
+
+    def reply(self, send: SendScore, present: bool = True) -> list:
+        return self.sched.on_reply(send.track, send.request.request_id, self.answer(send, present))
+
+
+def sends(actions) -> list[SendScore]:
+    return [a for a in actions if isinstance(a, SendScore)]
+
+
+def poses(actions) -> list:
+    return [a.estimate for a in actions if isinstance(a, PublishPose)]
+
+
+def test_owner_is_one_consistent_hash_for_filters_and_workers():
+    live = ["f1", "f0", "f2"]
+    owners = [owner_of(f"track{i}", live) for i in range(60)]
+    assert owners == [owner_of(f"track{i}", sorted(live)) for i in range(60)]
+    assert set(owners) == set(live)
+    assert owner_of("x", []) is None
+
+
+def test_reply_limits_are_one_rule():
+    o = FilterOptions(reply_timeout_ms=200, search_timeout_factor=8)
+    track, search = reply_limits(o, "track"), reply_limits(o, "search")
+    assert track.late_s == pytest.approx(0.2) and track.abandon_s == pytest.approx(0.8) and track.query_s == 1.0
+    assert search.late_s == pytest.approx(1.6) and search.abandon_s == pytest.approx(6.4)
+    assert reply_limits(o, "init") == search
+
+
+def test_frame_reply_pose_and_latest_wins_while_outstanding():
+    rig = Rig()
+    rig.start()
+    (send,) = sends(rig.frame(0))
+    assert send.worker == "gpuA" and send.request.frame_id == 0 and send.request.translations.shape == (100, 3)
+    assert send.query_timeout_s == reply_limits(rig.sched.options, "track").query_s
+    # Frames 1..3 arrive while frame 0 is being scored: nothing is sent, only the newest is kept.
+    rig.t += 0.05
+    for fid in (1, 2, 3):
+        assert rig.frame(fid) == []
+    assert rig.sched.tracks["t1"].counters["skipped_frames"] == 2
+    rig.t += 0.01
+    actions = rig.reply(send)
+    (pose,) = poses(actions)
+    (nxt,) = sends(actions)  # the newest waiting frame is planned as soon as the reply is in
+    assert pose.frame_id == 0 and pose.status in ("ok", "initialising")
+    assert pose.latency_ms["score_roundtrip"] == pytest.approx(60.0)
+    assert nxt.request.frame_id == 3
+    pose3 = poses(rig.reply(nxt))[0]
+    assert pose3.frame_id == 3 and pose3.status == "ok"
+    T = rig.obj.pose(3)
+    assert np.linalg.norm(pose3.translation_m - T[:3, 3]) < 0.02
+
+
+def test_late_reply_is_given_up_and_the_frame_published_stale():
+    rig = Rig(reply_timeout_ms=250)
+    rig.start()
+    for fid in range(3):  # a few good frames
+        (send,) = sends(rig.frame(fid))
+        rig.t += 0.03
+        rig.reply(send)
+    (send,) = sends(rig.frame(3))
+    rig.t += 0.2  # not late yet: the next frame waits
+    assert rig.frame(4) == []
+    rig.t += 0.1  # 0.3 s > 0.25 s: late; the next frame gives it up and goes out stale
+    actions = rig.frame(5)
+    (stale,) = poses(actions)
+    assert stale.frame_id == 5 and stale.status == "stale" and sends(actions) == []
+    assert rig.sched.counters["timeouts"] == 1 and rig.sched.tracks["t1"].counters["stale"] == 1
+    assert rig.reply(send) == []  # the abandoned reply, arriving after all, is ignored
+    (send6,) = sends(rig.frame(6))  # and the track is scored again
+    assert poses(rig.reply(send6))[0].status == "ok"
+
+
+def test_reply_that_never_comes_is_abandoned_without_new_frames():
+    rig = Rig(reply_timeout_ms=250)
+    rig.start()
+    sends(rig.frame(0))
+    rig.t += 0.99
+    rig.sched.expire()
+    assert rig.sched.tracks["t1"].outstanding is not None
+    rig.t += 0.02  # > 4 × 0.25 s
+    rig.sched.expire()
+    assert rig.sched.tracks["t1"].outstanding is None and rig.sched.counters["timeouts"] == 1
+
+
+def test_worker_failover_and_no_worker():
+    rig = Rig(gpus=("gpuA", "gpuB"))
+    rig.start("tA")
+    (send,) = sends(rig.frame(0))
+    first = send.worker
+    rig.reply(send)
+    (send,) = sends(rig.frame(1))
+    other = ({"gpuA", "gpuB"} - {first}).pop()
+    rig.live(gpus=[other])  # the worker dies with a request outstanding
+    actions = rig.frame(2)  # given up at once (not late: gone), predicted, published stale
+    assert [p.status for p in poses(actions)] == ["stale"]
+    (send3,) = sends(rig.frame(3))
+    assert send3.worker == other
+    rig.reply(send3)
+    rig.live(gpus=[])
+    actions = rig.frame(4)
+    assert [p.status for p in poses(actions)] == ["stale"] and rig.sched.counters["no_worker"] == 1
+
+
+def test_duplicate_and_older_frames_are_ignored_and_a_gap_uses_the_real_interval():
+    rig = Rig()
+    rig.start()
+    for fid in (0, 1, 2):
+        (send,) = sends(rig.frame(fid))
+        rig.reply(send)
+    assert rig.frame(2) == [] and rig.frame(1) == []
+    c = rig.sched.tracks["t1"].counters
+    assert c["duplicate_frames"] == 1 and c["old_frames"] == 1
+    tracker = rig.sched.tracks["t1"].tracker
+    spread_before = np.std(tracker.particles.uvz[:, 0])
+    (send,) = sends(rig.frame(33))  # a 1 s stall: 31 frames dropped
+    spread_after = np.std(send.request.translations[:, 0] / send.request.translations[:, 2] * K[0, 0])
+    assert spread_after > 3 * spread_before  # motion noise grew with the real interval
+    assert poses(rig.reply(send))[0].frame_id == 33
+
+
+def test_commands_re_announcement_reset_stop_and_refusals():
+    rig = Rig()
+    rig.start("t2", stamp_ns=5)
+    (send,) = sends(rig.frame(0))
+    rig.reply(send)
+    tracker = rig.sched.tracks["t2"].tracker
+    rig.start("t2", stamp_ns=5)  # the same command again (a client re-announcing): nothing changes
+    assert rig.sched.tracks["t2"].tracker is tracker and rig.sched.counters["commands"] == 1
+    rig.sched.on_command(TrackCommand("reset", "t2", bbox=(300.0, 200.0, 60.0, 80.0), stamp_ns=6))
+    rig.live()
+    assert rig.sched.tracks["t2"].tracker is None  # re-initialised on the next frame, object and camera kept
+    (send,) = sends(rig.frame(1))
+    assert send.request.top_k == MAX_TOP_K and send.request.support is None  # a box start scores the codebook
+    rig.sched.on_command(TrackCommand("start", "t3", "no_such_object", "cam0", stamp_ns=7))
+    rig.sched.on_command(TrackCommand("reset", "t4", stamp_ns=8))
+    assert [k for k, _ in rig.refused] == ["track_command", "track_command"]
+    assert "no_such_object" in rig.refused[0][1] and "without object and camera" in rig.refused[1][1]
+    assert set(rig.sched.known) == {"t2"}
+    rig.sched.on_command(TrackCommand("stop", "t2", stamp_ns=9))
+    assert rig.sched.tracks == {} and rig.sched.known == {}
+
+
+def test_tracks_move_between_filters_by_ownership():
+    rig = Rig(filter_id="f0")
+    names = [f"t{i}" for i in range(12)]
+    for i, t in enumerate(names):
+        rig.start(t, stamp_ns=i + 1)
+    assert set(rig.sched.tracks) == set(names)
+    rig.live(filters=["f0", "f1"])
+    mine = {t for t in names if owner_of(t, ["f0", "f1"]) == "f0"}
+    assert set(rig.sched.tracks) == mine and 0 < len(mine) < len(names)
+    rig.live(filters=["f0"])  # f1 died: its tracks come here
+    assert set(rig.sched.tracks) == set(names)
+
+
+def test_error_and_malformed_replies_leave_the_track_stale_not_broken():
+    rig = Rig()
+    rig.start()
+    (send,) = sends(rig.frame(0))
+    rig.reply(send)
+    (send,) = sends(rig.frame(1))
+    fail = ScoreReply.failure(send.request.request_id, "t1", 1, "scoring failed: boom", "gpuA")
+    (pose,) = poses(rig.sched.on_reply("t1", send.request.request_id, fail))
+    assert pose.status == "stale" and rig.sched.counters["reply_errors"] == 1
+    (send,) = sends(rig.frame(2))
+    bad = rig.answer(send)
+    bad.best[0] = np.nan
+    (pose,) = poses(rig.sched.on_reply("t1", send.request.request_id, bad))
+    assert pose.status == "stale" and rig.refused and rig.refused[-1][0] == "score_reply"
+    (send,) = sends(rig.frame(3))
+    assert poses(rig.reply(send))[0].status == "ok"
+
+
+def test_lost_track_is_searched_and_found_again():
+    params = FilterParams()
+    rig = Rig()
+    # A measurement whose peak is as wide as the coarse search grid's cells (the default synthetic one is
+    # sharper than the grid: it would be missed by every search, which is the grid's business, not this test's).
+    rig.model = SyntheticSimilarity(grid_codebook(), K, centre_sigma=0.4, scale_sigma=0.3)
+    rig.start()
+    fid = 0
+    for _ in range(3):
+        (send,) = sends(rig.frame(fid))
+        rig.reply(send)
+        fid += 1
+    statuses, searches = [], []
+    for _ in range(params.lost_after_frames + 2 * params.search_interval_frames + 2):  # the object is gone
+        actions = rig.frame(fid)
+        for s in sends(actions):
+            if s.request.support is None:
+                searches.append(s)
+                actions += rig.reply(s, present=False)
+            else:
+                actions += rig.reply(s, present=False)
+        statuses += [p.status for p in poses(actions)]
+        fid += 1
+    assert "lost" in statuses and len(searches) >= 2, statuses
+    assert all(s.request.translations.shape[0] > 100 for s in searches)  # a grid over the image
+    # The object is back: a search finds it and the track is scored again (on probation first).
+    after = []
+    for _ in range(3 * params.search_interval_frames):
+        actions = rig.frame(fid)
+        for s in sends(actions):
+            actions += rig.reply(s, present=True)
+        after += [(p.status, p.frame_id) for p in poses(actions)]
+        fid += 1
+    assert rig.sched.tracks["t1"].tracker.counters["recoveries"] >= 1, after
+    assert after[-1][0] in ("initialising", "ok"), after
+    est = rig.sched.tracks["t1"].tracker.estimate()
+    assert np.linalg.norm(est.translation - rig.obj.pose(fid - 1)[:3, 3]) < 0.05
