@@ -1,4 +1,4 @@
-"""RoI crop geometry (ALGORITHM.md §3): pixel-centre convention, scale with depth, cv2 vs grid_sample."""
+"""RoI crop geometry (docs/algorithm.md §5): pixel-centre convention, scale with depth, cv2 vs grid_sample."""
 
 from __future__ import annotations
 

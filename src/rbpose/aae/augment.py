@@ -1,4 +1,4 @@
-"""Training augmentations of the Augmented Auto-Encoder, vectorised in torch over a batch (ALGORITHM.md §8).
+"""Training augmentations of the Augmented Auto-Encoder, vectorised in torch over a batch (docs/algorithm.md §3).
 
 Split by what they must change (the thesis' depth fix):
 

@@ -12,7 +12,7 @@ A codebook lives in a model folder as two files:
   (px, in the reference camera), ``input_size`` (px), ``diameter_m`` (m), ``symmetry``, ``spacing_deg``,
   ``encoder_sha256``, ``training`` (config dict), ``git_revision``, ``format``.
 
-The rendering geometry of entry j (ALGORITHM.md §2, docs/CONTRACTS.md): the object with rotation
+The rendering geometry of entry j (docs/algorithm.md §4, docs/CONTRACTS.md): the object with rotation
 ``quaternions[j]`` and its reference point ``center_m`` at t = (0, 0, d_render_m), a camera of focal
 ``f_ref_px``, a square crop of side ``crop_side_px`` centred on the principal point, resized to
 ``input_size``.
@@ -109,7 +109,7 @@ class RotationCodebook:
         return quaternion_to_matrix(self.quaternions.astype(np.float64))
 
     def crop_side_at(self, z_m: np.ndarray | float, f_cam_px: float) -> np.ndarray:
-        """Crop side (px) for objects at depth ``z_m`` (m) in a camera of focal ``f_cam_px`` (ALGORITHM §3)."""
+        """Crop side (px) for objects at depth ``z_m`` (m) in a camera of focal ``f_cam_px`` (docs/algorithm.md §5)."""
         return self.crop_side_px * (self.d_render_m / np.asarray(z_m, dtype=np.float64)) * (f_cam_px / self.f_ref_px)
 
     def center_translation(self, R_ego: np.ndarray, t_origin: np.ndarray) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""Bootstrapped L2 reconstruction loss of the Augmented Auto-Encoder (ALGORITHM.md §8)."""
+"""Bootstrapped L2 reconstruction loss of the Augmented Auto-Encoder (docs/algorithm.md §3)."""
 
 from __future__ import annotations
 

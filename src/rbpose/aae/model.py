@@ -1,4 +1,4 @@
-"""The Augmented Auto-Encoder network (ALGORITHM.md §8), run-time device choice and the inference encoder.
+"""The Augmented Auto-Encoder network (docs/algorithm.md §3), run-time device choice and the inference encoder.
 
 Two profiles:
 

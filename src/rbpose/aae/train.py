@@ -1,6 +1,6 @@
 """Training an Augmented Auto-Encoder for one object, then building its codebook (``rbpose train``).
 
-Steps (ALGORITHM.md §8):
+Steps (docs/algorithm.md §3):
 
 1. Pick the view geometry from the mesh (:func:`rbpose.aae.views.choose_geometry`) and render (or reuse) the
    cache of clean views at uniformly random viewing directions, ``<out>/cache/views.npz``.

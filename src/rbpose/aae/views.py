@@ -1,6 +1,6 @@
 """Rendered object views in the codebook geometry, the in-plane warp, and the training-view cache.
 
-Codebook geometry (ALGORITHM.md §2, docs/CONTRACTS.md): the object's reference point ``center_m`` (its
+Codebook geometry (docs/algorithm.md §4, docs/CONTRACTS.md): the object's reference point ``center_m`` (its
 bounding-box centre, object frame; YCB meshes have their origin near the bottom, up to 12 cm away) at
 t = (0, 0, d_render), i.e. ``T_cam_obj = [R | (0, 0, d) − R · center_m]``, seen by a camera of focal
 ``f_ref``, a square crop of side ``crop_side_px`` centred on the principal point, resized to ``input_size``.

@@ -1,4 +1,4 @@
-"""The measurement model: similarity → likelihood (ALGORITHM.md §4).
+"""The measurement model: similarity → likelihood (docs/algorithm.md §8).
 
 For particle i and codebook rotation j the scorer returns the cosine similarity S_ij of the particle's RoI
 code and the rotation's code. The likelihood is

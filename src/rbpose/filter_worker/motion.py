@@ -1,4 +1,4 @@
-"""Translation motion models in (u, v, z) (ALGORITHM.md §5).
+"""Translation motion models in (u, v, z) (docs/algorithm.md §7).
 
 A particle's translation is parametrised as its image centre (u, v) in pixels and depth z in metres. The
 noise figures of :class:`~rbpose.filter_worker.params.FilterParams` (σ_uv, σ_z) are per reference frame

@@ -1,4 +1,4 @@
-"""Filter parameters: one documented configuration with the reference defaults (ALGORITHM.md §1–7).
+"""Filter parameters: one documented configuration with the reference defaults (docs/algorithm.md §6–11, §13).
 
 :class:`FilterParams` is a frozen dataclass. Every field has the PoseRBPF reference default (NVlabs/PoseRBPF
 configs for YCB-Video) or, where the reference has none, a value chosen for this implementation; the field
@@ -31,11 +31,11 @@ class ParamsError(ValueError):
 class FilterParams:
     """Configuration of one RBPF track. Units: px (pixels), m (metres), s (seconds), deg (degrees)."""
 
-    # --- particles (ALGORITHM §1, §7)
+    # --- particles (docs/algorithm.md §6, §11.2)
     n_particles: int = 100  # N translation particles while tracking
     n_init: int = 300  # candidates scored against the full codebook when initialising from a 2D box
 
-    # --- measurement (§4)
+    # --- measurement (§8)
     # σ of L = exp(-(S/S_max - 1)² / (2σ²)), in units of S/S_max. The reference 0.05 suits PoseRBPF's encoder;
     # our fast encoder's similarities are compressed near 1, and 0.02 measured best (rbpose demo --lockstep,
     # 300 frames, no occlusion: ADD/ADD-S AUC 58/70 at 0.05, 82/91 at 0.02, 81/91 at 0.01).
@@ -43,7 +43,7 @@ class FilterParams:
     global_top_k: int = 8  # per-particle global top-k codebook entries requested with every scoring plan
     topk_floor: float = 1e-3  # minimum probability given to a particle's global top-k entries (new modes)
 
-    # --- translation motion (§5), per reference frame interval
+    # --- translation motion (§7), per reference frame interval
     motion_model: str = "random_walk"  # "random_walk" | "constant_velocity"
     sigma_uv_px: float = 5.0  # image-centre noise (px) per reference interval
     sigma_z_m: float = 0.015  # depth noise (m) per reference interval
@@ -52,34 +52,34 @@ class FilterParams:
     min_depth_m: float = 0.05  # particle depths are clipped to [min_depth_m, max_depth_m]
     max_depth_m: float = 10.0
 
-    # --- rotation motion (§4): diffusion over codebook neighbours
+    # --- rotation motion (§7): diffusion over codebook neighbours
     rotation_diffusion_deg: float = 10.0  # σ of the neighbour kernel per reference interval (0 = none)
     max_diffusion_steps: int = 4  # long gaps are diffused in at most this many neighbour steps
 
-    # --- sparse rotation support (§4)
+    # --- sparse rotation support (§6)
     support_max_size: int = 1000  # rotations kept per track after each update and before each prediction's dilation
     support_min_mass: float = 1e-6  # rotations whose weight-summed probability falls below this are dropped
 
-    # --- resampling and estimate (§6)
+    # --- resampling and estimate (§9, §10)
     ess_threshold: float = 0.5  # resample when ESS < ess_threshold · N
     estimate_top_k: int = 300  # K most probable rotations averaged for the estimate (capped at |support|)
     mode_separation_deg: float = 30.0  # rotations farther than this from a mode seed start a new mode
     mode_min_mass: float = 0.1  # modes holding less than this fraction of the top-K mass are not reported
     max_modes: int = 8
 
-    # --- confidence and loss (§6, §7)
+    # --- confidence and loss (§10, §11.4)
     # Best similarity below this counts as a bad frame. Encoder-specific: the reference 0.6 never fires with our
     # fast encoder (tracked crops score 0.95-0.99, a fully occluded object 0.6-0.7; rbpose demo, 2026-12).
     confidence_threshold: float = 0.85
     lost_after_frames: int = 5  # consecutive bad frames before the track is "lost"
     lost_noise_factor: float = 3.0  # translation noise multiplier while lost
 
-    # --- initialisation from a 2D box (§7)
+    # --- initialisation from a 2D box (§11.2)
     box_uv_spread_px: float = 20.0  # candidate centres: box centre ± U(box_uv_spread_px)
     box_depth_spread: float = 0.25  # candidate depths: z0 · U(1 - spread, 1 + spread)
     box_to_crop_ratio: float = 1.0  # codebook crop side / detector box side at the same depth
 
-    # --- detector-free global search (§7)
+    # --- detector-free global search (§11.3)
     search_depths_m: tuple[float, ...] = field(default=(0.5, 0.75, 1.1, 1.6))
     search_stride: float = 0.25  # grid step as a fraction of the crop side at each depth
     search_max_rois: int = 512  # the stride grows until the grid fits (2048 took 0.6-0.9 s on 2 CPU cores)

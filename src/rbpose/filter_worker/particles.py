@@ -1,4 +1,4 @@
-"""Translation particles: the sampled half of the filter (ALGORITHM.md §1).
+"""Translation particles: the sampled half of the filter (docs/algorithm.md §6).
 
 Particle i is an image centre and depth ``uvz[i] = (u px, v px, z m)``; its camera-frame translation is
 ``t = z · K⁻¹ [u v 1]ᵀ`` (:func:`rbpose.common.geometry.uvz_to_translation`). Weights are kept as

@@ -1,4 +1,4 @@
-"""The Rao-Blackwellised particle filter of one tracked object (PoseRBPF, ALGORITHM.md §1–7).
+"""The Rao-Blackwellised particle filter of one tracked object (PoseRBPF, docs/algorithm.md §6–11).
 
 One :class:`RBPFTracker` is one track: N translation particles (:mod:`.particles`), each with a rotation
 distribution over the codebook on a shared sparse support (:mod:`.rotation`). The scorer (GPU worker) is
@@ -265,7 +265,7 @@ class RBPFTracker:
         self._forget_appearance()
 
     def init_from_box(self, x: float, y: float, w: float, h: float) -> None:
-        """Start from a 2D box (pixels, top-left x, y, size w × h) (ALGORITHM §7).
+        """Start from a 2D box (pixels, top-left x, y, size w × h) (docs/algorithm.md §11.2).
 
         ``n_init`` candidates: centre ± U(box_uv_spread_px), depth from the box size
         ``z0 = d_render · crop_side · f / (f_ref · ratio · max(w, h))`` times U(1 ± box_depth_spread). The
@@ -396,7 +396,7 @@ class RBPFTracker:
             return plan
         self._predict(dt)
         if self._state == "lost":
-            # ALGORITHM §7. Scoring the drifting particles of a lost track lets the relative likelihood pull
+            # docs/algorithm.md §11.4. Scoring the drifting particles of a lost track lets the relative likelihood pull
             # them to whatever looks most like the object, and revive the track there: measured in the demo,
             # the occluder pushed them to twice the true depth, where a zoomed-in crop of the reappearing
             # bottle scored 0.85–0.93 (a true crop 0.98), and tracking resumed 40–85 cm off.
@@ -732,7 +732,7 @@ class RBPFTracker:
         return np.hypot(uvz[:, 0] - spot[0], uvz[:, 1] - spot[1]) < limit
 
     def _crop_side_px(self, z):
-        """Side (px) of the crop at depth ``z`` (m; scalar or array) in this camera (ALGORITHM §3)."""
+        """Side (px) of the crop at depth ``z`` (m; scalar or array) in this camera (docs/algorithm.md §5)."""
         cb = self.codebook
         return cb.crop_side_px * (cb.d_render_m / z) * (self.K[0, 0] / cb.f_ref_px)
 

@@ -1,4 +1,4 @@
-"""Weights and resampling of a particle set (ALGORITHM.md §6).
+"""Weights and resampling of a particle set (docs/algorithm.md §9).
 
 Weights are carried as log-weights (``log_w`` (N,) float64) and normalised by max-subtraction, so a frame in
 which every likelihood is tiny does not underflow. Resampling is the systematic (low-variance) scheme: one

@@ -1,4 +1,4 @@
-"""Rotation posteriors on a codebook: the Rao-Blackwellised half of the filter (ALGORITHM.md §1, §4, §6).
+"""Rotation posteriors on a codebook: the Rao-Blackwellised half of the filter (docs/algorithm.md §6–8, §10).
 
 Every translation particle i carries a discrete distribution p_i(R_j) over the codebook rotations. Almost
 all of the M codebook entries have negligible probability, so a track keeps a **sparse support**: one shared

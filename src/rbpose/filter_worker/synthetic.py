@@ -7,7 +7,7 @@ pose: the similarity of particle i's RoI to codebook rotation j is a smooth func
   (minimised over the object's symmetry rotations, so a symmetric object has several equally similar
   entries),
 - the crop-centre error in units of the particle's crop side, and
-- the crop-scale error ``log(z_i / z_true)`` (depth is observed through crop scale, ALGORITHM §3):
+- the crop-scale error ``log(z_i / z_true)`` (depth is observed through crop scale, docs/algorithm.md §5):
 
     S_ij = b + (a - b) · exp(-θ_ij² / 2σ_R²) · exp(-|Δc_i|² / 2σ_c²) · exp(-log²(z_i / z) / 2σ_s²) + noise,
 

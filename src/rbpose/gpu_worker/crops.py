@@ -1,4 +1,4 @@
-"""Regions of interest (RoIs): one square image crop per translation particle (ALGORITHM.md §3).
+"""Regions of interest (RoIs): one square image crop per translation particle (docs/algorithm.md §5).
 
 The codebook was built from views of the object at ``t = (0, 0, d_render)`` seen by a camera of focal length
 ``f_ref``, cropped to a square of ``crop_side_px`` pixels centred on the principal point and resized to

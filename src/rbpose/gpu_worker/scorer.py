@@ -1,4 +1,4 @@
-"""Scoring particles against a rotation codebook: crop → encode → compare (ALGORITHM.md §3, §9).
+"""Scoring particles against a rotation codebook: crop → encode → compare (docs/algorithm.md §5, §12).
 
 One :class:`ScoreJob` is one object in one frame: N translation particles (camera frame, metres). For every
 particle the scorer crops its RoI (:mod:`rbpose.gpu_worker.crops`), encodes it with the object's auto-encoder
