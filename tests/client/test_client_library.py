@@ -168,7 +168,6 @@ def test_iterator_ends_cleanly_on_close_and_on_client_close(bus):
             pub.put(estimate(frame_id=i).encode())
         assert wait_until(lambda: len(got) == 5, 5), got
         assert not finished.is_set()
-        t0 = time.monotonic()
         sub.close()
         assert finished.wait(10.0), "the iterator did not end after close()"
         assert sub.closed and sub.get(timeout=0.1) is None

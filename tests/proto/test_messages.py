@@ -169,3 +169,13 @@ def test_encoder_refuses_oversize_message():
     huge = Frame("cam0", 0, 0, K, 4096, 4096, "rgb8", b"\x00" * (4096 * 4096 * 3), np.zeros((4096, 4096), np.float32))
     with pytest.raises(ProtocolError):
         huge.encode()
+
+
+def test_pose_matrix_agrees_with_the_geometry_module():
+    from rbpose.common.geometry import matrix_to_quaternion, pose_matrix, quaternion_to_matrix, random_rotations
+
+    rng = np.random.default_rng(3)
+    for R in random_rotations(20, rng):
+        q, t = matrix_to_quaternion(R), rng.normal(size=3)
+        est = dataclasses.replace(examples()["pose_estimate"], quaternion_wxyz=q, translation_m=t)
+        assert np.allclose(est.matrix(), pose_matrix(quaternion_to_matrix(q), t), atol=1e-12)

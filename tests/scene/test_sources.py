@@ -68,7 +68,7 @@ def test_video_and_image_folder_sources(tmp_path):
 
 
 def test_synth_command_writes_a_dataset_readable_by_the_bop_source(assets, tmp_path, capsys):
-    from rbpose.services import synth
+    from rbpose.services.jobs import synth
 
     out = tmp_path / "ds"
     args = _parse(synth, ["--objects", "005_tomato_soup_can", "--frames", "3", "--out", str(out), "--seed", "4",
@@ -84,8 +84,8 @@ def test_synth_command_writes_a_dataset_readable_by_the_bop_source(assets, tmp_p
 def test_object_and_assets_commands(assets, tmp_path, capsys):
     import trimesh
 
-    from rbpose.services import assets as assets_cmd
-    from rbpose.services import objects
+    from rbpose.services.jobs import assets as assets_cmd
+    from rbpose.services.jobs import objects
 
     assert objects.run(_parse(objects, ["list"])) == 0
     assert "006_mustard_bottle" in capsys.readouterr().out
@@ -99,7 +99,7 @@ def test_object_and_assets_commands(assets, tmp_path, capsys):
 
 
 def test_render_bench_prints_json(assets, capsys):
-    from rbpose.services import bench_render
+    from rbpose.services.bench import render as bench_render
 
     assert bench_render.run(_parse(bench_render, ["--seconds", "0.05", "--max-texture-px", "256"])) == 0
     out = json.loads(capsys.readouterr().out)

@@ -1,8 +1,11 @@
 """The ``rbpose`` command: one console script, subcommands imported lazily (so ``rbpose --help`` is fast and
 torch is only loaded by the commands that need it).
 
-Each subcommand lives in a module ``rbpose.services.<module>`` defining ``add_arguments(parser)`` and
-``run(args) -> int``. ``rbpose bench <name>`` maps to ``rbpose.services.bench_<name>``.
+Each subcommand lives in a module defining ``add_arguments(parser)`` and ``run(args) -> int``, by role:
+``rbpose.services.<module>`` for the daemons and launchers (camera, gpu-worker, filter-worker, router, up,
+demo), ``rbpose.services.tools.<module>`` for operator tools that talk to a running deployment (track, watch,
+view, eval, load), ``rbpose.services.jobs.<module>`` for offline jobs (assets, object, synth, train, codebook,
+model) and ``rbpose.services.bench.<name>`` for ``rbpose bench <name>``.
 """
 
 from __future__ import annotations
@@ -28,17 +31,17 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "camera": ("camera", "publish frames from a camera, video, image folder, BOP scene or synthetic scene"),
     "gpu-worker": ("gpu_worker", "serve RoI scoring requests (crop, encode, compare) on the GPU or CPU"),
     "filter-worker": ("filter_worker", "host particle-filter tracks and publish poses"),
-    "track": ("track", "start / stop / reset tracks"),
-    "watch": ("watch", "print poses as a live table or JSON lines"),
-    "view": ("view", "overlay poses on frames (MP4 or PNG stream)"),
-    "eval": ("eval", "evaluate tracking on a BOP-format dataset through the real services"),
-    "load": ("load", "load test: C cameras x O objects against a running deployment"),
-    "assets": ("assets", "fetch and cache the YCB meshes and background images"),
-    "object": ("objects", "list the object registry or import a user mesh"),
-    "synth": ("synth", "write a synthetic BOP-format dataset"),
-    "train": ("train", "train an auto-encoder for an object and build its codebook"),
-    "codebook": ("codebook", "rebuild the rotation codebook of a model folder"),
-    "model": ("model", "model folder tools (report)"),
+    "track": ("tools.track", "start / stop / reset tracks"),
+    "watch": ("tools.watch", "print poses as a live table or JSON lines"),
+    "view": ("tools.view", "overlay poses on frames (MP4 or PNG stream)"),
+    "eval": ("tools.eval", "evaluate tracking on a BOP-format dataset through the real services"),
+    "load": ("tools.load", "load test: C cameras x O objects against a running deployment"),
+    "assets": ("jobs.assets", "fetch and cache the YCB meshes and background images"),
+    "object": ("jobs.objects", "list the object registry or import a user mesh"),
+    "synth": ("jobs.synth", "write a synthetic BOP-format dataset"),
+    "train": ("jobs.train", "train an auto-encoder for an object and build its codebook"),
+    "codebook": ("jobs.codebook", "rebuild the rotation codebook of a model folder"),
+    "model": ("jobs.model", "model folder tools (report)"),
     "bench": ("bench", "benchmarks (JSON): bus, render, encoder, score, gpu, filter"),
 }
 

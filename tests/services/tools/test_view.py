@@ -18,8 +18,8 @@ from busutil import hub_config
 from rbpose.common.bus import FifoSubscriber, LivelinessWatcher, data_publisher, session
 from rbpose.common.geometry import project_points, quaternion_to_matrix
 from rbpose.proto import GroundTruth, PoseEstimate, keys
-from rbpose.services import view
-from rbpose.services.view import FramePoseMatcher, MatchedFrame, MeshCache, ViewInputError, draw_poses
+from rbpose.services.tools import view
+from rbpose.services.tools.view import FramePoseMatcher, MatchedFrame, MeshCache, ViewInputError, draw_poses
 
 OBJECT = "006_mustard_bottle"
 W, H = 320, 240

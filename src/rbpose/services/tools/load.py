@@ -49,8 +49,7 @@ from rbpose.common.bus import StopFlag, session
 from rbpose.common.config import BusConfig, add_bus_arguments, bus_config_from_args
 from rbpose.common.paths import shipped_model_folders
 from rbpose.proto import keys
-
-from .launcher import ProcessGroup, bus_env, free_port
+from rbpose.services.launcher import ProcessGroup, bus_env, free_port
 
 log = logging.getLogger("rbpose.load")
 
@@ -658,8 +657,7 @@ def _camera_id(tag: str, index: int) -> str:
 def first_poses(cfg: LoadConfig, seed: int) -> list[np.ndarray]:
     """Ground-truth ``T_cam_obj`` (4, 4) of the camera's objects in its first frame (no rendering)."""
     from rbpose.scene.synth import SyntheticScene
-
-    from .camera import synthetic_config_from_args
+    from rbpose.services.camera import synthetic_config_from_args
 
     ns = _scene_namespace(cfg, seed)
     scene = SyntheticScene(list(cfg.objects), cfg.frames, seed=seed, config=synthetic_config_from_args(ns))

@@ -16,7 +16,7 @@ import pytest
 
 from rbpose.common.paths import REPO, shipped_model_folders
 from rbpose.proto.messages import WorkerStatus
-from rbpose.services.load import (
+from rbpose.services.tools.load import (
     LoadError,
     PoseRecord,
     object_cycle,

@@ -36,8 +36,7 @@ from rbpose.common.bus import StopFlag, session
 from rbpose.common.config import BusConfig
 from rbpose.common.paths import model_folder, runs_dir
 from rbpose.evaluation.bop_eval import ObjectSpec, camera_id, track_id
-
-from .launcher import ProcessGroup, bus_env, free_port
+from rbpose.services.launcher import ProcessGroup, bus_env, free_port
 
 log = logging.getLogger("rbpose.eval")
 

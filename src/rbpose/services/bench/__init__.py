@@ -1,20 +1,22 @@
-"""``rbpose bench <name>``: dispatch to ``rbpose.services.bench_<name>`` (each prints one JSON object)."""
+"""``rbpose bench <name>``: dispatch to ``rbpose.services.bench.<name>`` (each prints one JSON object)."""
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.util
 import pkgutil
 import sys
 
-import rbpose.services as _services
+import rbpose.services.bench as _bench
 
 
 def available() -> list[str]:
     """Names of the benchmarks present in this build."""
-    return sorted(
-        m.name[len("bench_") :] for m in pkgutil.iter_modules(_services.__path__) if m.name.startswith("bench_")
-    )
+    names = {m.name for m in pkgutil.iter_modules(_bench.__path__)}
+    if importlib.util.find_spec("rbpose.services.bench_gpu") is not None:  # not yet moved into bench/
+        names.add("gpu")
+    return sorted(names)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -23,7 +25,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    module = importlib.import_module(f"rbpose.services.bench_{args.name}")
+    name = f"rbpose.services.bench.{args.name}"
+    if importlib.util.find_spec(name) is None and args.name == "gpu":
+        name = "rbpose.services.bench_gpu"
+    module = importlib.import_module(name)
     p = argparse.ArgumentParser(prog=f"rbpose bench {args.name}", description=(module.__doc__ or "").split("\n")[0])
     module.add_arguments(p)
     sub_args = p.parse_args(args.rest)

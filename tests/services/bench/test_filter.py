@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from rbpose.filter_worker.params import FilterParams
-from rbpose.services.bench_filter import bench_step
+from rbpose.services.bench.filter import bench_step
 from tests.filter_worker.filter_fixtures import K, grid_codebook, grid_graph
 
 
