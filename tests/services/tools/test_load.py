@@ -13,8 +13,9 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import REPO
 
-from rbpose.common.paths import REPO, shipped_model_folders
+from rbpose.common.paths import shipped_model_folders
 from rbpose.proto.messages import WorkerStatus
 from rbpose.services.tools.load import (
     LoadError,
@@ -173,3 +174,20 @@ def test_soak_stability_compares_the_first_and_the_last_period() -> None:
 
     short = _soak_records(period, 1, lambda k: 40.0, lambda k: 500.0, lambda k: 1)
     assert summarise_stability(*short[:3], ["a", "b"], short[3], 60.0) is None  # one period: nothing to compare
+
+
+def test_cameras_are_given_the_scene_the_load_test_expects():
+    """One scene description: the camera's own parse of its command line gives the load test's SynthConfig."""
+    import argparse
+
+    from rbpose.services import camera
+    from rbpose.services.tools.load import LoadConfig
+    from rbpose.services.tools.load.config import camera_args, scene_config
+
+    cfg = LoadConfig(cameras=2, objects=("006_mustard_bottle",), fps=20.0, width=320, height=240, frames=7,
+                     translation_speed=0.05, rotation_speed_deg=12.0)
+    parser = argparse.ArgumentParser()
+    camera.add_arguments(parser)
+    args = parser.parse_args(camera_args(cfg, "camX", seed=3)[1:])
+    assert camera.synthetic_config_from_args(args) == scene_config(cfg)
+    assert (args.frames, args.seed, args.objects) == (7, 3, "006_mustard_bottle")
