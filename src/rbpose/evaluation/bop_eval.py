@@ -164,6 +164,7 @@ def estimates_from_poses(
     poses: Iterable[Mapping],
     tracks: Mapping[str, tuple[int, int]],
     image_ids: Mapping[int, Sequence[int]],
+    hold_frames: int = 0,
 ) -> tuple[list[BopEstimate], dict[tuple[int, int, int], str]]:
     """BOP estimates of recorded poses (dicts of ``rbpose watch --record``'s ``poses.jsonl``).
 
@@ -171,8 +172,13 @@ def estimates_from_poses(
     image ids in playing order (camera frame ``k`` is image ``image_ids[k]``). The last pose of a track for
     a frame wins. ``score`` is the tracker confidence; ``time`` (s) the largest frame-to-pose latency over the
     image's estimates. Returns the estimates sorted by (scene, image, object) and their tracker statuses.
+
+    ``hold_frames`` > 0 (real time): a frame without its own pose gets the track's latest earlier pose if that is
+    at most ``hold_frames`` frames older — the pose a real-time consumer holds then — with status ``"held"``
+    (the same rule as the demo's scoring, :func:`rbpose.evaluation.tracking.score` with ``hold_last_s``).
     """
     latest: dict[tuple[int, int, int], Mapping] = {}
+    own: dict[tuple[str, int], Mapping] = {}  # (track, frame index) -> its last pose
     for p in poses:
         key = tracks.get(p.get("track"))
         if key is None:
@@ -183,6 +189,17 @@ def estimates_from_poses(
         if not 0 <= k < len(ids):
             continue
         latest[(scene_id, int(ids[k]), obj_id)] = p
+        own[(p["track"], k)] = p
+    held: set[tuple[int, int, int]] = set()
+    if hold_frames > 0:
+        for track, (scene_id, obj_id) in tracks.items():
+            last_k = None
+            for k, image_id in enumerate(image_ids.get(scene_id, ())):
+                if (track, k) in own:
+                    last_k = k
+                elif last_k is not None and k - last_k <= hold_frames:
+                    latest[(scene_id, int(image_id), obj_id)] = own[(track, last_k)]
+                    held.add((scene_id, int(image_id), obj_id))
     image_time: dict[tuple[int, int], float] = {}
     for (s, i, _), p in latest.items():
         lat = p.get("latency_ms", {}).get("total")
@@ -196,7 +213,7 @@ def estimates_from_poses(
             continue
         conf = float(p.get("confidence", math.nan))
         out.append(BopEstimate(s, i, o, conf if math.isfinite(conf) else 0.0, R, t, image_time[(s, i)]))
-        statuses[(s, i, o)] = str(p.get("status", ""))
+        statuses[(s, i, o)] = "held" if (s, i, o) in held else str(p.get("status", ""))
     return out, statuses
 
 

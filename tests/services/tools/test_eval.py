@@ -104,6 +104,12 @@ def test_eval_metrics_match_hand_computed(dataset: Path, mustard_model: Path, tm
 
     m = metrics["objects"]["006_mustard_bottle"]
     assert m == metrics["all"]
+    # Real time: frames without their own pose were scored with the held pose (as the demo does); the strict
+    # figure (such a frame is a miss) is reported beside it and cannot be better.
+    rt = metrics["real_time"]
+    assert 0 < rt["frames_with_own_pose_fraction"] <= 1 and rt["hold_last_s"] == 0.5
+    assert rt["strict"]["all"]["adds_auc"] <= m["adds_auc"] + 1e-9
+    assert rt["strict"]["all"]["frames_without_estimate"] >= m["frames_without_estimate"]
     assert m["frames"] == N_FRAMES == len(scene_gt)
     assert m["frames_without_estimate"] == int(np.sum(~np.isfinite(add)))
     assert m["add_auc"] == pytest.approx(vocap_auc(add), abs=1e-4)
@@ -166,6 +172,23 @@ def test_estimates_map_camera_frames_to_image_ids() -> None:
     assert [(e.scene_id, e.im_id, e.obj_id) for e in ests] == [(3, 10, 5), (3, 20, 5), (3, 20, 7)]
     assert ests[1].t_m[2] == pytest.approx(1.2) and statuses[(3, 20, 5)] == "ok"
     assert [e.time_s for e in ests] == pytest.approx([0.040, 0.050, 0.050])  # one time per image: the slowest
+
+
+def test_a_frame_without_its_own_pose_is_scored_with_the_held_one() -> None:
+    from rbpose.evaluation.bop_eval import estimates_from_poses, track_id
+    from rbpose.services.tools.eval import hold_frames
+
+    a = track_id(1, 5)
+    poses = [_pose_dict(a, 0, [0, 0, 1.0], 40.0), _pose_dict(a, 3, [0, 0, 1.3], 40.0)]
+    ids = {1: [0, 1, 2, 3, 4, 5, 6, 7]}
+    strict, _ = estimates_from_poses(poses, {a: (1, 5)}, ids)
+    assert [e.im_id for e in strict] == [0, 3]
+    held, statuses = estimates_from_poses(poses, {a: (1, 5)}, ids, hold_frames=2)
+    # frames 1, 2 hold frame 0's pose; 4, 5 hold frame 3's; 6, 7 are too far from any pose (misses)
+    assert [e.im_id for e in held] == [0, 1, 2, 3, 4, 5]
+    assert [statuses[(1, i, 5)] for i in range(6)] == ["ok", "held", "held", "ok", "held", "held"]
+    assert held[2].t_m[2] == pytest.approx(1.0) and held[5].t_m[2] == pytest.approx(1.3)
+    assert hold_frames(30.0) == 15 and hold_frames(10.0) == 5 and hold_frames(0.0) == 0
 
 
 def test_symmetries_and_first_box_from_bop_entries() -> None:

@@ -389,8 +389,19 @@ def play(plan: EvalPlan, args: argparse.Namespace, out: Path) -> list[str]:
 # ------------------------------------------------------------------------------------------------- scoring
 
 
-def score_run(plan: EvalPlan, out: Path, bop_metrics: bool = True) -> tuple[list, list]:
-    """Estimates (BOP rows) and scored frames of the recording in ``out/recording``."""
+HOLD_LAST_S = 0.5
+"""Real time: a frame without its own pose is scored with the pose a consumer held then, if at most this old
+(the demo's rule; ``rbpose eval`` also reports the strict figure, where such a frame is a miss)."""
+
+
+def hold_frames(fps: float) -> int:
+    """Frames a held pose may be old at ``fps`` (0 = lockstep: every frame has its own pose, nothing held)."""
+    return int(math.floor(HOLD_LAST_S * fps + 1e-9)) if fps > 0 else 0
+
+
+def score_run(plan: EvalPlan, out: Path, bop_metrics: bool = True, hold: int = 0) -> tuple[list, list]:
+    """Estimates (BOP rows) and scored frames of the recording in ``out/recording``; ``hold`` frames: see
+    :func:`rbpose.evaluation.bop_eval.estimates_from_poses`."""
     from tqdm import tqdm
 
     from rbpose.evaluation.bop_eval import estimates_from_poses, score_scene
@@ -399,13 +410,29 @@ def score_run(plan: EvalPlan, out: Path, bop_metrics: bool = True) -> tuple[list
     rec = Recording.load(out / "recording")
     tracks = {tp.track: (sp.scene_id, tp.obj_id) for sp in plan.scenes for tp in sp.tracks}
     image_ids = {sp.scene_id: sp.image_ids for sp in plan.scenes}
-    estimates, statuses = estimates_from_poses(rec.poses, tracks, image_ids)
+    estimates, statuses = estimates_from_poses(rec.poses, tracks, image_ids, hold_frames=hold)
     frames = []
     for sp in tqdm(plan.scenes, desc="scoring", unit="scene", file=sys.stderr, disable=len(plan.scenes) < 2):
         tracked = {tp.obj_id: plan.objects[tp.obj_id] for tp in sp.tracks}
         frames += score_scene(sp.scene_id, sp.ground_truth, sp.cameras, estimates, tracked, statuses,
                               image_width=sp.width, bop_metrics=bop_metrics)
     return estimates, frames
+
+
+def real_time_figures(strict_frames: list, frames: list) -> dict:
+    """What a real-time run adds to the metrics: the strict figures (a frame without its own pose is a miss)
+    and the fraction of frames that had their own pose."""
+    from rbpose.evaluation.bop_eval import summarise_eval
+
+    n = len(frames)
+    own = sum(1 for f in frames if f.record.status not in ("held", "missing"))
+    strict = summarise_eval(strict_frames)
+    return {
+        "hold_last_s": HOLD_LAST_S,
+        "frames_with_own_pose_fraction": round(own / n, 4) if n else None,
+        "frames_held_fraction": round(sum(1 for f in frames if f.record.status == "held") / n, 4) if n else None,
+        "strict": {"all": strict["all"], "mean_over_objects": strict["mean_over_objects"]},
+    }
 
 
 def write_outputs(plan: EvalPlan, args: argparse.Namespace, out: Path, estimates: list, frames: list) -> dict:
@@ -513,8 +540,12 @@ def run(args: argparse.Namespace) -> int:
     if failed:
         print(f"rbpose eval: processes failed: {failed} (see {out / 'logs'})", file=sys.stderr)
         return 1
-    estimates, frames = score_run(plan, out, args.bop_metrics)
+    hold = hold_frames(args.fps)
+    estimates, frames = score_run(plan, out, args.bop_metrics, hold=hold)
     report = write_outputs(plan, args, out, estimates, frames)
+    if hold:  # real time: the held-pose figure above, the strict one beside it
+        _, strict_frames = score_run(plan, out, bop_metrics=False, hold=0)
+        report["real_time"] = real_time_figures(strict_frames, frames)
     report["wall_s"] = round(time.monotonic() - t0, 1)
     (out / "metrics.json").write_text(json.dumps(report, indent=2))
     if args.json:
