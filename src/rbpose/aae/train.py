@@ -121,6 +121,139 @@ def _checkpoint_compatible(ck: dict, cfg: TrainConfig) -> None:
                              f"{getattr(cfg, key)!r}; use another --out or the same settings")
 
 
+class _Session:
+    """One training run's state: the model, optimiser and random generators, the fixed preview batch, and the
+    loss history; checkpoints and the final model folder are written from here."""
+
+    def __init__(self, cfg: TrainConfig, out: Path, views: torch.Tensor, pool: BackgroundPool, profile) -> None:
+        choice = select_device()
+        self.cfg, self.out, self.views, self.pool, self.profile, self.choice = cfg, out, views, pool, profile, choice
+        self.device = choice.device
+        self.use_bf16 = choice.dtype == torch.bfloat16
+        self.amp_dtype = choice.dtype if choice.dtype != torch.float32 else torch.bfloat16
+        torch.manual_seed(cfg.seed)
+        self.model = AutoEncoder(profile).to(self.device).to(memory_format=torch.channels_last)
+        self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr)
+        self.gen = torch.Generator().manual_seed(cfg.seed + 1)
+        self.losses: list[float] = []
+        self.iteration, self.train_seconds = 0, 0.0
+        self.t_loop = time.monotonic()
+
+    @property
+    def checkpoint_path(self) -> Path:
+        return self.out / CHECKPOINT_FILE
+
+    def restore(self) -> None:
+        """Continue from the checkpoint, if there is one (model, optimiser, generators, losses)."""
+        if not self.checkpoint_path.exists():
+            return
+        ck = torch.load(self.checkpoint_path, map_location="cpu", weights_only=False)
+        _checkpoint_compatible(ck, self.cfg)
+        self.model.load_state_dict(ck["model"])
+        self.opt.load_state_dict(ck["optimizer"])
+        self.gen.set_state(ck["generator"])
+        torch.set_rng_state(ck["torch_rng"])
+        self.iteration, self.losses = int(ck["iteration"]), list(ck["losses"])
+        self.train_seconds = float(ck["train_seconds"])
+
+    def fix_preview_batch(self) -> None:
+        """A fixed preview batch (own generator) so that previews of successive checkpoints are comparable."""
+        pg = torch.Generator().manual_seed(self.cfg.seed + 7)
+        pidx = torch.randint(0, self.views.shape[0], (8,), generator=pg)
+        self.px, self.py = augment_batch(self.views[pidx], self.pool, self.cfg.augment, pg)
+
+    def step(self) -> float:
+        """One optimisation step on a fresh augmented batch; returns its loss."""
+        cfg = self.cfg
+        idx = torch.randint(0, self.views.shape[0], (cfg.batch_size,), generator=self.gen)
+        x, y = augment_batch(self.views[idx], self.pool, cfg.augment, self.gen)
+        x = x.to(self.device).contiguous(memory_format=torch.channels_last)
+        y = y.to(self.device)
+        with torch.autocast(self.device.type, dtype=self.amp_dtype, enabled=self.use_bf16):
+            logits = self.model.decoder.logits(self.model.encoder(x))
+        logits = logits.float()
+        loss = bootstrapped_l2(torch.sigmoid(logits), y, cfg.bootstrap_fraction)
+        if cfg.logit_penalty > 0:
+            loss = loss + cfg.logit_penalty * torch.relu(logits.abs() - cfg.logit_bound).pow(2).mean()
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"loss became {loss.item()} at iteration {self.iteration}")
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt.step()
+        self.iteration += 1
+        self.losses.append(float(loss.item()))
+        return self.losses[-1]
+
+    def save_checkpoint(self) -> None:
+        state = {
+            "model": self.model.state_dict(), "optimizer": self.opt.state_dict(), "generator": self.gen.get_state(),
+            "torch_rng": torch.get_rng_state(), "iteration": self.iteration, "losses": self.losses,
+            "train_seconds": self.train_seconds + (time.monotonic() - self.t_loop), "config": self.cfg.to_json(),
+        }
+        tmp = self.checkpoint_path.with_name(self.checkpoint_path.name + ".part")
+        torch.save(state, tmp)
+        os.replace(tmp, self.checkpoint_path)
+        self.model.eval()
+        with torch.no_grad(), torch.autocast(self.device.type, dtype=self.amp_dtype, enabled=self.use_bf16):
+            pout, _ = self.model(self.px.to(self.device).contiguous(memory_format=torch.channels_last))
+        self.model.train()
+        _preview_png(self.out / PREVIEW_FILE, self.px, self.py, pout.float().cpu())
+
+    def loop(self, start_s: float, time_limit_s: float | None, progress: bool, name: str) -> str:
+        """Iterate to ``cfg.iters``: "done", "time_limit" or "interrupted" (Ctrl-C); checkpoints on the way."""
+        from tqdm import tqdm
+
+        cfg = self.cfg
+        self.t_loop = time.monotonic()
+        status = "done"
+        bar = tqdm(total=cfg.iters, initial=self.iteration, desc=f"train {name}", unit="it", disable=not progress)
+        self.model.train()
+        try:
+            while self.iteration < cfg.iters:
+                self.step()
+                it = self.iteration
+                bar.update(1)
+                if it % 10 == 0:
+                    bar.set_postfix(loss=f"{np.mean(self.losses[-50:]):.4f}")
+                if it % cfg.checkpoint_every == 0 and it < cfg.iters:
+                    self.save_checkpoint()
+                if time_limit_s is not None and time.monotonic() - start_s > time_limit_s and it < cfg.iters:
+                    status = "time_limit"
+                    break
+        except KeyboardInterrupt:
+            status = "interrupted"
+        finally:
+            bar.close()
+        self.save_checkpoint()
+        self.train_seconds += time.monotonic() - self.t_loop
+        return status
+
+    def write_model_folder(self, target: TargetObject, geometry) -> None:
+        """The finished model: encoder (and decoder), metadata, loss log."""
+        losses, cfg = self.losses, self.cfg
+        meta = {
+            "object": target.to_json(),
+            "geometry": geometry.to_json(),
+            "training": cfg.to_json(),
+            "train_stats": {
+                "iterations": self.iteration,
+                "train_seconds": round(self.train_seconds, 1),
+                "final_loss_mean50": float(np.mean(losses[-50:])) if losses else None,
+                "first_loss_mean50": float(np.mean(losses[:50])) if losses else None,
+                "device": self.choice.reason,
+                "threads": cfg.threads,
+                "background_pool": self.pool.source,
+            },
+            "git_revision": git_revision(),
+        }
+        model_cpu = AutoEncoder(self.profile)
+        model_cpu.load_state_dict({k: v.cpu() for k, v in self.model.state_dict().items()})
+        save_model_folder(self.out, model_cpu, meta, save_decoder=cfg.save_decoder)
+        (self.out / "train_log.json").write_text(json.dumps(
+            {"losses_every_10": [round(float(np.mean(losses[i:i + 10])), 5) for i in range(0, len(losses), 10)],
+             "train_seconds": round(self.train_seconds, 1)}))
+
+
 def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = False, progress: bool = True,
           time_limit_s: float | None = None, target: TargetObject | None = None) -> TrainResult:
     """Train (or resume) and, when the last iteration is reached, write the model folder and its codebook.
@@ -128,8 +261,6 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = False, pr
     ``time_limit_s``: stop cleanly (checkpoint saved, status "time_limit") after that many seconds.
     Ctrl-C saves a checkpoint and returns status "interrupted".
     """
-    from tqdm import tqdm
-
     t_start = time.monotonic()
     out = Path(out_dir)
     ck_path = out / CHECKPOINT_FILE
@@ -137,11 +268,6 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = False, pr
         raise CheckpointExistsError(f"{ck_path} exists: pass --resume to continue it, or choose another --out")
     torch.set_num_threads(max(1, cfg.threads))
     profile = get_profile(cfg.profile)
-    choice = select_device()
-    device = choice.device
-    use_bf16 = choice.dtype == torch.bfloat16
-    amp_dtype = choice.dtype if choice.dtype != torch.float32 else torch.bfloat16
-
     target = resolve_object(cfg.object_name, cfg.mesh_path, cfg.units) if target is None else target
     out.mkdir(parents=True, exist_ok=True)
     geometry = choose_geometry(target.vertices, target.diameter_m, profile.input_size, cfg.f_ref_px)
@@ -149,110 +275,19 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = False, pr
     try:
         cache = load_or_render_training_views(out, view_renderer, cfg.n_views, cfg.seed, progress=progress)
         views = torch.from_numpy(cache.views).permute(0, 3, 1, 2).contiguous()  # (N, 4, S, S) uint8
-        pool = background_pool(profile.input_size, cfg.seed)
-
-        torch.manual_seed(cfg.seed)
-        model = AutoEncoder(profile).to(device).to(memory_format=torch.channels_last)
-        opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-        gen = torch.Generator().manual_seed(cfg.seed + 1)
-        losses: list[float] = []
-        start_it, train_seconds = 0, 0.0
-        if ck_path.exists():
-            ck = torch.load(ck_path, map_location="cpu", weights_only=False)
-            _checkpoint_compatible(ck, cfg)
-            model.load_state_dict(ck["model"])
-            opt.load_state_dict(ck["optimizer"])
-            gen.set_state(ck["generator"])
-            torch.set_rng_state(ck["torch_rng"])
-            start_it, losses, train_seconds = int(ck["iteration"]), list(ck["losses"]), float(ck["train_seconds"])
-        # A fixed preview batch (own generator) so that previews of successive checkpoints are comparable.
-        pg = torch.Generator().manual_seed(cfg.seed + 7)
-        pidx = torch.randint(0, views.shape[0], (8,), generator=pg)
-        px, py = augment_batch(views[pidx], pool, cfg.augment, pg)
-
-        def save_checkpoint(it: int) -> None:
-            nonlocal train_seconds
-            state = {
-                "model": model.state_dict(), "optimizer": opt.state_dict(), "generator": gen.get_state(),
-                "torch_rng": torch.get_rng_state(), "iteration": it, "losses": losses,
-                "train_seconds": train_seconds + (time.monotonic() - t_loop), "config": cfg.to_json(),
-            }
-            tmp = ck_path.with_name(ck_path.name + ".part")
-            torch.save(state, tmp)
-            os.replace(tmp, ck_path)
-            model.eval()
-            with torch.no_grad(), torch.autocast(device.type, dtype=amp_dtype, enabled=use_bf16):
-                pout, _ = model(px.to(device).contiguous(memory_format=torch.channels_last))
-            model.train()
-            _preview_png(out / PREVIEW_FILE, px, py, pout.float().cpu())
-
-        t_loop = time.monotonic()
-        status = "done"
-        it = start_it
-        bar = tqdm(total=cfg.iters, initial=start_it, desc=f"train {target.name}", unit="it", disable=not progress)
-        model.train()
-        try:
-            while it < cfg.iters:
-                idx = torch.randint(0, views.shape[0], (cfg.batch_size,), generator=gen)
-                x, y = augment_batch(views[idx], pool, cfg.augment, gen)
-                x = x.to(device).contiguous(memory_format=torch.channels_last)
-                y = y.to(device)
-                with torch.autocast(device.type, dtype=amp_dtype, enabled=use_bf16):
-                    logits = model.decoder.logits(model.encoder(x))
-                logits = logits.float()
-                loss = bootstrapped_l2(torch.sigmoid(logits), y, cfg.bootstrap_fraction)
-                if cfg.logit_penalty > 0:
-                    loss = loss + cfg.logit_penalty * torch.relu(logits.abs() - cfg.logit_bound).pow(2).mean()
-                if not torch.isfinite(loss):
-                    raise FloatingPointError(f"loss became {loss.item()} at iteration {it}")
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
-                it += 1
-                losses.append(float(loss.item()))
-                bar.update(1)
-                if it % 10 == 0:
-                    bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}")
-                if it % cfg.checkpoint_every == 0 and it < cfg.iters:
-                    save_checkpoint(it)
-                if time_limit_s is not None and time.monotonic() - t_start > time_limit_s and it < cfg.iters:
-                    status = "time_limit"
-                    break
-        except KeyboardInterrupt:
-            status = "interrupted"
-        finally:
-            bar.close()
-        save_checkpoint(it)
-        train_seconds += time.monotonic() - t_loop
+        session = _Session(cfg, out, views, background_pool(profile.input_size, cfg.seed), profile)
+        session.restore()
+        session.fix_preview_batch()
+        status = session.loop(t_start, time_limit_s, progress, target.name)
+        result = TrainResult(status, session.iteration, out, session.losses, session.train_seconds)
         if status != "done":
-            return TrainResult(status, it, out, losses, train_seconds)
-
-        meta = {
-            "object": target.to_json(),
-            "geometry": geometry.to_json(),
-            "training": cfg.to_json(),
-            "train_stats": {
-                "iterations": it,
-                "train_seconds": round(train_seconds, 1),
-                "final_loss_mean50": float(np.mean(losses[-50:])) if losses else None,
-                "first_loss_mean50": float(np.mean(losses[:50])) if losses else None,
-                "device": choice.reason,
-                "threads": cfg.threads,
-                "background_pool": pool.source,
-            },
-            "git_revision": git_revision(),
-        }
-        model_cpu = AutoEncoder(profile)
-        model_cpu.load_state_dict({k: v.cpu() for k, v in model.state_dict().items()})
-        save_model_folder(out, model_cpu, meta, save_decoder=cfg.save_decoder)
-        (out / "train_log.json").write_text(json.dumps(
-            {"losses_every_10": [round(float(np.mean(losses[i:i + 10])), 5) for i in range(0, len(losses), 10)],
-             "train_seconds": round(train_seconds, 1)}))
+            return result
+        session.write_model_folder(target, geometry)
         if cfg.build_codebook:
             from rbpose.aae.codebook_build import build_codebook
 
             build_codebook(out, spacing_deg=cfg.spacing_deg, progress=progress, target=target,
                            renderer=view_renderer.renderer)
-        return TrainResult(status, it, out, losses, train_seconds)
+        return result
     finally:
         view_renderer.close()
