@@ -119,36 +119,12 @@ def model_report(folder: str | os.PathLike, n_queries: int = 300, n_depth: int =
     idx_c, sim_c = retrieve(np.ascontiguousarray(clean[..., :3]))
     err_c = rotation_errors_deg(R_cb[idx_c], R_q, sym)
 
-    # Augmented queries: random real background, occluders (as many shapes as fit in 30 % of the object),
-    # lighting (gain 0.6-1.4, contrast 0.6-1.4, brightness ±0.15) and mild sensor noise; no colour shift,
-    # no blur, no geometric jitter.
-    from rbpose.aae.train import background_pool
-
-    pool = background_pool(geometry.input_size, seed + 1)
-    acfg = AugmentConfig(scale_min=1.0, scale_max=1.0, shift_frac=0.0, p_occlusion=1.0, min_occlusion=0.3,
-                         max_occlusion=0.3, n_occluders=6, p_dropout=0.0, hue_deg=0.0, saturation=(1.0, 1.0),
-                         p_blur=0.0, noise_sigma=0.02)
-    g = torch.Generator().manual_seed(seed + 2)
-    v = torch.from_numpy(clean).permute(0, 3, 1, 2).contiguous()
-    aug_info: dict = {}
-    x, _ = augment_batch(v, pool, acfg, g, random_inplane=False, info=aug_info)
-    occlusion = aug_info["occlusion"].numpy()
-    aug_u8 = (x.clamp(0, 1) * 255).round().to(torch.uint8).permute(0, 2, 3, 1).contiguous()
+    aug_u8, occlusion = _augmented_queries(clean, geometry.input_size, seed)
     idx_a, sim_a = retrieve(aug_u8)
     err_a = rotation_errors_deg(R_cb[idx_a], R_q, sym)
     floor = _nearest_grid_error(R_q, R_cb, sym)
-
-    depth_curve = []
-    for k in DEPTH_SCALES:
-        _, best = retrieve(np.ascontiguousarray(depth_views[k][..., :3]))
-        depth_curve.append(float(best.mean()))
-    i_pk = int(np.argmax(depth_curve))
-    peak = DEPTH_SCALES[i_pk]
-    if 0 < i_pk < len(DEPTH_SCALES) - 1:  # parabola through the peak and its neighbours
-        y0, y1, y2 = depth_curve[i_pk - 1:i_pk + 2]
-        den = y0 - 2 * y1 + y2
-        if den < 0:
-            peak = float(peak + 0.05 * 0.5 * (y0 - y2) / den)
+    depth_curve = [float(retrieve(np.ascontiguousarray(depth_views[k][..., :3]))[1].mean()) for k in DEPTH_SCALES]
+    peak = _depth_peak(depth_curve)
 
     thr = encoder_throughput(enc)
     spacing = cb.spacing_deg
@@ -162,10 +138,8 @@ def model_report(folder: str | os.PathLike, n_queries: int = 300, n_depth: int =
         "geometry": geometry.to_json(),
         "n_queries": n_queries,
         "retrieval": {
-            "clean": {"median_deg": float(np.median(err_c)), "p90_deg": float(np.percentile(err_c, 90)),
-                      "mean_best_similarity": float(sim_c.mean())},
-            "augmented": {"median_deg": float(np.median(err_a)), "p90_deg": float(np.percentile(err_a, 90)),
-                          "mean_best_similarity": float(sim_a.mean()), "occlusion_budget": 0.3,
+            "clean": _retrieval_stats(err_c, sim_c),
+            "augmented": {**_retrieval_stats(err_a, sim_a), "occlusion_budget": 0.3,
                           "occlusion_mean": float(occlusion.mean()),
                           "occlusion_p90": float(np.percentile(occlusion, 90)),
                           "protocol": "real background, occluders <= 30 % of the object, lighting "
@@ -188,6 +162,44 @@ def model_report(folder: str | os.PathLike, n_queries: int = 300, n_depth: int =
     _plot(png, res, err_c, err_a, floor, clean, aug_u8.numpy(), R_cb, idx_a)
     res["png"] = str(png)
     return res
+
+
+def _retrieval_stats(err_deg: np.ndarray, best_sim: np.ndarray) -> dict:
+    """Median / p90 rotation error (deg) and mean best similarity of a set of queries."""
+    return {"median_deg": float(np.median(err_deg)), "p90_deg": float(np.percentile(err_deg, 90)),
+            "mean_best_similarity": float(best_sim.mean())}
+
+
+def _augmented_queries(clean: np.ndarray, input_size: int, seed: int) -> tuple[torch.Tensor, np.ndarray]:
+    """The clean query crops (N, S, S, 4) uint8 augmented: random real background, occluders (as many shapes as
+    fit in 30 % of the object), lighting (gain 0.6-1.4, contrast 0.6-1.4, brightness ±0.15) and mild sensor
+    noise; no colour shift, no blur, no geometric jitter. Returns (N, S, S, 3) uint8 and the occluded fraction
+    (N,) of each."""
+    from rbpose.aae.train import background_pool
+
+    pool = background_pool(input_size, seed + 1)
+    acfg = AugmentConfig(scale_min=1.0, scale_max=1.0, shift_frac=0.0, p_occlusion=1.0, min_occlusion=0.3,
+                         max_occlusion=0.3, n_occluders=6, p_dropout=0.0, hue_deg=0.0, saturation=(1.0, 1.0),
+                         p_blur=0.0, noise_sigma=0.02)
+    g = torch.Generator().manual_seed(seed + 2)
+    v = torch.from_numpy(clean).permute(0, 3, 1, 2).contiguous()
+    aug_info: dict = {}
+    x, _ = augment_batch(v, pool, acfg, g, random_inplane=False, info=aug_info)
+    aug_u8 = (x.clamp(0, 1) * 255).round().to(torch.uint8).permute(0, 2, 3, 1).contiguous()
+    return aug_u8, aug_info["occlusion"].numpy()
+
+
+def _depth_peak(depth_curve: list[float]) -> float:
+    """The crop scale of the best mean similarity over :data:`DEPTH_SCALES`, refined by a parabola through the
+    peak and its neighbours."""
+    i_pk = int(np.argmax(depth_curve))
+    peak = DEPTH_SCALES[i_pk]
+    if 0 < i_pk < len(DEPTH_SCALES) - 1:
+        y0, y1, y2 = depth_curve[i_pk - 1:i_pk + 2]
+        den = y0 - 2 * y1 + y2
+        if den < 0:
+            peak = float(peak + 0.05 * 0.5 * (y0 - y2) / den)
+    return float(peak)
 
 
 def _plot(path: Path, res: dict, err_c, err_a, floor, clean, aug, R_cb, idx_a) -> None:

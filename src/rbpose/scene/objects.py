@@ -371,6 +371,50 @@ def _diameter(vertices: np.ndarray) -> float:
     return float(pdist(pts).max()) if len(pts) > 1 else 0.0
 
 
+def _check_import_request(src: Path, name: str, units: str, symmetry: str,
+                          symmetry_axis: tuple[float, float, float] | None) -> None:
+    """Refuse, with a clear error, an import that cannot be done (missing file, format, units, name, symmetry)."""
+    if not src.is_file():
+        raise FileNotFoundError(f"mesh file {src} not found")
+    if src.suffix.lower() not in _MESH_SUFFIXES:
+        raise MeshImportError(f"{src}: unsupported mesh format {src.suffix!r}; use one of {_MESH_SUFFIXES}")
+    if units not in UNIT_SCALE:
+        raise ValueError(f"unknown units {units!r}; use one of {sorted(UNIT_SCALE, key=UNIT_SCALE.get)}")
+    if not _NAME_RE.match(name or ""):
+        raise ValueError(f"invalid object name {name!r}: letters, digits, '_', '-', '.'; at most 64 characters")
+    if name in _YCB_TABLE:
+        raise ValueError(f"object name {name!r} is a built-in YCB object; choose another name")
+    if symmetry not in SYMMETRIES:
+        raise ValueError(f"symmetry must be one of {SYMMETRIES}, got {symmetry!r}")
+    if symmetry == "continuous" and symmetry_axis is None:
+        raise ValueError("a continuous symmetry needs symmetry_axis (3 numbers, mesh frame)")
+
+
+def _normalise_appearance(mesh, src: Path, name: str) -> None:
+    """Flat grey (with an :class:`UntexturedMeshWarning`) for a mesh without texture or colours; a texture made a
+    PBR base-colour image so the GLB keeps it."""
+    import trimesh
+
+    if not _has_appearance(mesh):
+        warnings.warn(
+            f"{src.name}: no texture or vertex colours; object {name!r} will render flat grey",
+            UntexturedMeshWarning, stacklevel=3)
+        mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=UNTEXTURED_GREY)
+    elif isinstance(mesh.visual, trimesh.visual.TextureVisuals):
+        img = _texture_image(mesh)
+        mesh.visual = trimesh.visual.TextureVisuals(uv=mesh.visual.uv, image=img.convert("RGB"))
+
+
+def _symmetry_axis(symmetry_axis, centre: np.ndarray) -> tuple[tuple | None, tuple | None]:
+    """The unit symmetry axis and its offset (the bounding-box centre, m), or (None, None) without an axis."""
+    if symmetry_axis is None:
+        return None, None
+    a = np.asarray(symmetry_axis, dtype=np.float64)
+    if a.shape != (3,) or not np.all(np.isfinite(a)) or np.linalg.norm(a) == 0:
+        raise ValueError(f"symmetry_axis must be 3 finite numbers, not all zero; got {symmetry_axis!r}")
+    return tuple(float(x) for x in a / np.linalg.norm(a)), tuple(float(x) for x in centre)
+
+
 def import_object(
     mesh_path: str | os.PathLike,
     name: str,
@@ -389,38 +433,15 @@ def import_object(
     A mesh without texture or colours is stored flat grey with an :class:`UntexturedMeshWarning`.
     ``bop_id`` defaults to the next free id >= 100.
     """
-    import trimesh
-
     src = Path(mesh_path)
-    if not src.is_file():
-        raise FileNotFoundError(f"mesh file {src} not found")
-    if src.suffix.lower() not in _MESH_SUFFIXES:
-        raise MeshImportError(f"{src}: unsupported mesh format {src.suffix!r}; use one of {_MESH_SUFFIXES}")
-    if units not in UNIT_SCALE:
-        raise ValueError(f"unknown units {units!r}; use one of {sorted(UNIT_SCALE, key=UNIT_SCALE.get)}")
-    if not _NAME_RE.match(name or ""):
-        raise ValueError(f"invalid object name {name!r}: letters, digits, '_', '-', '.'; at most 64 characters")
-    if name in _YCB_TABLE:
-        raise ValueError(f"object name {name!r} is a built-in YCB object; choose another name")
-    if symmetry not in SYMMETRIES:
-        raise ValueError(f"symmetry must be one of {SYMMETRIES}, got {symmetry!r}")
-    if symmetry == "continuous" and symmetry_axis is None:
-        raise ValueError("a continuous symmetry needs symmetry_axis (3 numbers, mesh frame)")
+    _check_import_request(src, name, units, symmetry, symmetry_axis)
     folder = _objects_dir(root) / name
     if folder.exists() and not overwrite:
         raise FileExistsError(f"object {name!r} already exists in {folder}; pass overwrite=True to replace it")
 
     mesh = _load_any(src)
     mesh.apply_scale(UNIT_SCALE[units])
-    if not _has_appearance(mesh):
-        warnings.warn(
-            f"{src.name}: no texture or vertex colours; object {name!r} will render flat grey",
-            UntexturedMeshWarning, stacklevel=2)
-        mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=UNTEXTURED_GREY)
-    elif isinstance(mesh.visual, trimesh.visual.TextureVisuals):
-        # Normalise materials to a PBR base-colour texture so the GLB keeps the image.
-        img = _texture_image(mesh)
-        mesh.visual = trimesh.visual.TextureVisuals(uv=mesh.visual.uv, image=img.convert("RGB"))
+    _normalise_appearance(mesh, src, name)
 
     existing = [i.bop_id for i in list_objects(root) if i.bop_id is not None and i.name != name]
     if bop_id is None:
@@ -430,14 +451,7 @@ def import_object(
 
     mn = mesh.vertices.min(axis=0)
     ext = mesh.vertices.max(axis=0) - mn
-    axis = None
-    offset = None
-    if symmetry_axis is not None:
-        a = np.asarray(symmetry_axis, dtype=np.float64)
-        if a.shape != (3,) or not np.all(np.isfinite(a)) or np.linalg.norm(a) == 0:
-            raise ValueError(f"symmetry_axis must be 3 finite numbers, not all zero; got {symmetry_axis!r}")
-        axis = tuple(float(x) for x in a / np.linalg.norm(a))
-        offset = tuple(float(x) for x in mn + 0.5 * ext)
+    axis, offset = _symmetry_axis(symmetry_axis, mn + 0.5 * ext)
 
     tmp = folder.with_name(folder.name + ".tmp")
     if tmp.exists():
