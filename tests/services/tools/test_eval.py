@@ -123,7 +123,8 @@ def test_eval_metrics_match_hand_computed(dataset: Path, mustard_model: Path, tm
     # The track starts from the ground-truth pose of image 0, so its first estimate is close to it.
     assert add[0] < 0.1 * diameter, f"first estimate ADD {add[0]:.3f} m"
 
-    assert metrics["timing"]["poses"] >= len(est)
+    held = round(rt["frames_held_fraction"] * N_FRAMES)  # estimates that are a held earlier pose
+    assert metrics["timing"]["poses"] + held >= len(est)
     with (out / "scene_000000" / "frame_errors.csv").open() as fh:
         assert sum(1 for _ in fh) == N_FRAMES + 1
     for name in ("accuracy.png", "scene_000000/obj_000005_errors.png", "scene_000000/obj_000005_trajectory.png"):

@@ -177,46 +177,27 @@ def _default_model(dataset, obj_id: int) -> tuple[Path | None, str]:
         return None, f"no shipped model for {name} (train one, or pass --model {obj_id}=DIR)"
 
 
-def plan_evaluation(args: argparse.Namespace) -> EvalPlan:
-    """Read the dataset, check the requested scenes / objects / models; everything the run needs."""
-    from rbpose.evaluation.bop_eval import init_box
-    from rbpose.scene.bop import BopDataset
-
-    if args.fps < 0 or not math.isfinite(args.fps):
-        raise EvalInputError(f"--fps must be >= 0 (0: as fast as possible), got {args.fps}")
-    if args.particles < 1:
-        raise EvalInputError(f"--particles must be >= 1, got {args.particles}")
-    path = Path(args.dataset)
-    if not path.exists():
-        raise FileNotFoundError(f"dataset folder {path} not found")
-    dataset = BopDataset(path, args.split)
-    wanted_scenes = _int_list(args.scenes, "--scenes")
-    if wanted_scenes:
-        unknown = [s for s in wanted_scenes if s not in dataset.scene_ids]
+def _chosen_scenes(dataset, scenes_arg: str | None) -> list:
+    wanted = _int_list(scenes_arg, "--scenes")
+    if wanted:
+        unknown = [s for s in wanted if s not in dataset.scene_ids]
         if unknown:
-            raise EvalInputError(
-                f"scene(s) {unknown} not in {dataset.split_dir} (scenes: {dataset.scene_ids})"
-            )
-    scene_ids = wanted_scenes or dataset.scene_ids
-    scenes = [dataset.scene(s) for s in scene_ids]
-    gts = {}
-    annotated: set[int] = set()
-    for sc in scenes:
-        gts[sc.scene_id] = {im: [(g.obj_id, g.T_cam_obj) for g in sc.ground_truth(im)] for im in sc.image_ids}
-        annotated |= {o for items in gts[sc.scene_id].values() for o, _ in items}
-    if not annotated:
-        raise EvalInputError(f"no ground truth in scenes {scene_ids} of {dataset.split_dir} (scene_gt.json)")
+            raise EvalInputError(f"scene(s) {unknown} not in {dataset.split_dir} (scenes: {dataset.scene_ids})")
+    return [dataset.scene(s) for s in (wanted or dataset.scene_ids)]
+
+
+def _chosen_models(dataset, annotated: set[int], args: argparse.Namespace) -> tuple[dict[int, Path], dict[int, str]]:
+    """The model folder of each object to track (``--model`` overrides, else the default), and why others are
+    not tracked."""
     overrides = _model_overrides(args.model)
     for oid in overrides:
         if oid not in annotated:
             raise EvalInputError(f"--model {oid}=...: object id {oid} is not annotated in the scenes "
                                  f"(annotated ids: {sorted(annotated)})")
     wanted = _int_list(args.objects, "--objects")
-    if wanted:
-        unknown = [o for o in wanted if o not in annotated]
-        if unknown:
-            raise EvalInputError(f"object id(s) {unknown} not annotated in scenes {scene_ids} "
-                                 f"(annotated ids: {sorted(annotated)})")
+    unknown = [o for o in wanted or [] if o not in annotated]
+    if unknown:
+        raise EvalInputError(f"object id(s) {unknown} not annotated in the scenes (annotated ids: {sorted(annotated)})")
     models: dict[int, Path] = {}
     skipped: dict[int, str] = {}
     for oid in sorted(wanted or annotated):
@@ -229,45 +210,75 @@ def plan_evaluation(args: argparse.Namespace) -> EvalPlan:
         models[oid] = folder
     if not models:
         raise EvalInputError("no annotated object has a model: " + "; ".join(skipped.values()))
+    return models, skipped
+
+
+def _object_names(models: dict[int, Path]) -> dict[int, str]:
     names = {oid: _model_object_name(f) for oid, f in models.items()}
     by_name: dict[str, int] = {}
     for oid, name in names.items():
         if name in by_name:
             raise EvalInputError(f"objects {by_name[name]} and {oid} both use a model of {name}: track one at a time")
         by_name[name] = oid
-    objects = {oid: _object_spec(dataset, oid, names[oid]) for oid in models}
+    return names
 
-    plans = []
-    for sc in scenes:
-        first = sc.image_ids[0]
-        h, w = sc.frame(first, load_depth=False).rgb.shape[:2]
-        cams = {im: sc.camera(im)[0] for im in sc.image_ids}
-        plan = ScenePlan(sc.scene_id, camera_id(sc.scene_id), list(sc.image_ids), w, h, gts[sc.scene_id], cams)
-        first_gt = sc.ground_truth(first)
-        in_scene = {o for items in gts[sc.scene_id].values() for o, _ in items}
-        for oid in sorted(models):
-            if oid not in in_scene:
+
+def _scene_plan(sc, gt: dict, names: dict[int, str], objects: dict[int, ObjectSpec], init: str) -> ScenePlan:
+    """One scene's plan: its cameras and ground truth, and a track per modelled object of its first image."""
+    from rbpose.evaluation.bop_eval import init_box
+
+    first = sc.image_ids[0]
+    h, w = sc.frame(first, load_depth=False).rgb.shape[:2]
+    cams = {im: sc.camera(im)[0] for im in sc.image_ids}
+    plan = ScenePlan(sc.scene_id, camera_id(sc.scene_id), list(sc.image_ids), w, h, gt, cams)
+    first_gt = sc.ground_truth(first)
+    in_scene = {o for items in gt.values() for o, _ in items}
+    for oid in sorted(o for o in names if o in in_scene):
+        k = next((k for k, g in enumerate(first_gt) if g.obj_id == oid), None)
+        if k is None:
+            plan.skipped[oid] = f"not annotated in the first image ({first}) of the scene"
+            continue
+        if sum(g.obj_id == oid for g in first_gt) > 1:
+            log.warning("scene %d: object %d has several instances; tracking the first", sc.scene_id, oid)
+        g = first_gt[k]
+        tp = TrackPlan(track_id(sc.scene_id, oid), oid, names[oid])
+        if init == "first-pose":
+            tp.pose = g.T_cam_obj
+        else:
+            try:
+                tp.bbox = init_box(g.info, objects[oid].points, g.T_cam_obj, cams[first], w, h)
+            except ValueError as exc:
+                plan.skipped[oid] = f"no first box: {exc}"
                 continue
-            k = next((k for k, g in enumerate(first_gt) if g.obj_id == oid), None)
-            if k is None:
-                plan.skipped[oid] = f"not annotated in the first image ({first}) of the scene"
-                continue
-            if sum(g.obj_id == oid for g in first_gt) > 1:
-                log.warning("scene %d: object %d has several instances; tracking the first", sc.scene_id, oid)
-            g = first_gt[k]
-            tp = TrackPlan(track_id(sc.scene_id, oid), oid, names[oid])
-            if args.init == "first-pose":
-                tp.pose = g.T_cam_obj
-            else:
-                try:
-                    tp.bbox = init_box(g.info, objects[oid].points, g.T_cam_obj, cams[first], w, h)
-                except ValueError as exc:
-                    plan.skipped[oid] = f"no first box: {exc}"
-                    continue
-            plan.tracks.append(tp)
-        for oid, why in plan.skipped.items():
-            log.warning("scene %d: object %d not tracked: %s", sc.scene_id, oid, why)
-        plans.append(plan)
+        plan.tracks.append(tp)
+    for oid, why in plan.skipped.items():
+        log.warning("scene %d: object %d not tracked: %s", sc.scene_id, oid, why)
+    return plan
+
+
+def plan_evaluation(args: argparse.Namespace) -> EvalPlan:
+    """Read the dataset, check the requested scenes / objects / models; everything the run needs."""
+    from rbpose.scene.bop import BopDataset
+
+    if args.fps < 0 or not math.isfinite(args.fps):
+        raise EvalInputError(f"--fps must be >= 0 (0: as fast as possible), got {args.fps}")
+    if args.particles < 1:
+        raise EvalInputError(f"--particles must be >= 1, got {args.particles}")
+    path = Path(args.dataset)
+    if not path.exists():
+        raise FileNotFoundError(f"dataset folder {path} not found")
+    dataset = BopDataset(path, args.split)
+    scenes = _chosen_scenes(dataset, args.scenes)
+    gts = {sc.scene_id: {im: [(g.obj_id, g.T_cam_obj) for g in sc.ground_truth(im)] for im in sc.image_ids}
+           for sc in scenes}
+    annotated = {o for gt in gts.values() for items in gt.values() for o, _ in items}
+    if not annotated:
+        raise EvalInputError(f"no ground truth in scenes {[sc.scene_id for sc in scenes]} of {dataset.split_dir} "
+                             "(scene_gt.json)")
+    models, skipped = _chosen_models(dataset, annotated, args)
+    names = _object_names(models)
+    objects = {oid: _object_spec(dataset, oid, names[oid]) for oid in models}
+    plans = [_scene_plan(sc, gts[sc.scene_id], names, objects, args.init) for sc in scenes]
     if not any(p.tracks for p in plans):
         raise EvalInputError("nothing to track: " + "; ".join(f"{o}: {w}" for p in plans for o, w in p.skipped.items()))
     for oid, spec in objects.items():
