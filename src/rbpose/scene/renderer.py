@@ -21,12 +21,16 @@ time here; site-packages is untouched). That roughly doubles the speed on CPU (l
 
 EGL is the platform (``PYOPENGL_PLATFORM=egl``, set by default before pyrender is imported). OSMesa is an
 explicit fallback only: set ``PYOPENGL_PLATFORM=osmesa`` before anything imports OpenGL (it leaks memory).
+Headless: pyrender's on-screen viewer (pyglet windows, hence libGL → libGLX → libX11) is replaced by a stub
+before pyrender is imported, so offscreen rendering needs only libEGL and libOpenGL (no X11 libraries).
 """
 
 from __future__ import annotations
 
 import itertools
 import os
+import sys
+import types
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -72,6 +76,7 @@ def _import_pyrender():
     if _pyrender is not None:
         return _pyrender
     platform = os.environ.get("PYOPENGL_PLATFORM", "egl")
+    _stub_pyrender_viewer()
     try:
         import pyrender
         import pyrender.renderer as pr_renderer
@@ -88,6 +93,27 @@ def _import_pyrender():
         pr_renderer.glRenderbufferStorageMultisample = storage_multisample
     _pyrender = pyrender
     return pyrender
+
+
+def _stub_pyrender_viewer() -> None:
+    """Keep ``pyrender.viewer`` (never used by rbpose) from being imported: it builds on ``pyglet.window``, which
+    loads libGL → libGLX → libX11 / libxcb even headless, so that ``import pyrender`` would fail on a machine
+    without X11. A stub module stands in for it (``pyrender.Viewer`` raises when used); offscreen rendering then
+    needs only libEGL and libOpenGL. Nothing is done when pyrender or its viewer was imported already."""
+    if "pyrender" in sys.modules or "pyrender.viewer" in sys.modules:
+        return
+    stub = types.ModuleType("pyrender.viewer")
+    stub.__doc__ = "Stand-in for pyrender.viewer installed by rbpose.scene.renderer (headless: no X11 needed)."
+
+    class Viewer:
+        def __init__(self, *args, **kwargs) -> None:
+            raise RuntimeError("pyrender's on-screen Viewer is not available: rbpose.scene.renderer keeps "
+                               "pyrender.viewer (pyglet windows, X11) from being imported")
+
+    Viewer.__module__ = stub.__name__
+    stub.Viewer = Viewer
+    stub._rbpose_stub = True
+    sys.modules[stub.__name__] = stub
 
 
 def _gl_help(platform: str, err: BaseException) -> str:

@@ -4,6 +4,11 @@ Starts a real GPU worker process (the shipped model of ``--object`` by default),
 then measures: latency of single requests vs particle count; throughput; and the cross-track batching gain
 (``--tracks`` concurrent requests of ``--particles`` each, batched by the worker, vs the same requests sent one
 at a time), as a ratio measured in one run. Prints one JSON object.
+
+The frame is rendered in a child process (with a time limit, so that a broken GL driver can neither crash nor hang
+the benchmark). Scoring latency does not depend on the image: when rendering fails, or with ``--no-render``, a
+synthetic frame (deterministic texture, the object's place at the same pose) is used instead, and the JSON says
+so: ``"frame": "synthetic"`` with ``"render_error"`` giving the reason (``"frame": "rendered"`` otherwise).
 """
 
 from __future__ import annotations
@@ -12,8 +17,12 @@ import argparse
 import json
 import os
 import platform
+import subprocess
+import sys
+import tempfile
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -35,20 +44,88 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rounds", type=int, default=10, help="rounds of the batching comparison")
     parser.add_argument("--device", help="worker device (default: auto)")
     parser.add_argument("--support", type=int, default=300, help="support-set size per request")
+    parser.add_argument("--no-render", action="store_true",
+                        help="do not render the test frame: use the synthetic one (the scoring cost is the same)")
+    parser.add_argument("--render-timeout", type=float, default=120.0, help="seconds allowed for rendering the frame")
 
 
-def _frame(object_name: str):
+K_BENCH = np.array([[600.0, 0, 319.5], [0, 600.0, 239.5], [0, 0, 1]])
+T_BENCH = np.array([0.0, 0.0, 0.7])  # the object 0.7 m in front of the camera, on the optical axis
+
+
+def _render_frame(object_name: str) -> np.ndarray:
+    """(480, 640, 3) uint8: the object rendered at ``T_BENCH`` through ``K_BENCH`` (needs EGL and the assets)."""
     from rbpose.scene.objects import get_object
     from rbpose.scene.renderer import Renderer, RenderMesh
 
-    K = np.array([[600.0, 0, 319.5], [0, 600.0, 239.5], [0, 0, 1]])
-    info = get_object(object_name)
     T = np.eye(4)
-    T[:3, 3] = [0.0, 0.0, 0.7]
+    T[:3, 3] = T_BENCH
     r = Renderer(640, 480)
-    rgb = r.render([(RenderMesh.from_object(info, max_texture_px=1024), T)], K).rgb
-    r.close()
-    return rgb, K, T[:3, 3]
+    try:
+        return r.render([(RenderMesh.from_object(get_object(object_name), max_texture_px=1024), T)], K_BENCH).rgb
+    finally:
+        r.close()
+
+
+def _render_child(object_name: str, path: str) -> int:
+    """Entry of the rendering child process: the frame into ``path`` (.npy), or one JSON line with the error."""
+    try:
+        np.save(path, _render_frame(object_name))
+    except Exception as e:  # noqa: BLE001 - any failure is reported to the parent, which falls back
+        print(json.dumps({"error": f"{type(e).__name__}: {e}"}))
+        return 1
+    return 0
+
+
+def synthetic_frame(K: np.ndarray = K_BENCH, t: np.ndarray = T_BENCH, size: tuple[int, int] = (480, 640)) -> np.ndarray:
+    """A deterministic (H, W, 3) uint8 frame: textured background and an object-sized textured blob at the
+    projection of ``t`` (about a 0.2 m × 0.1 m object), standing in for a rendered frame."""
+    import cv2
+
+    h, w = size
+    rng = np.random.default_rng(0)
+    img = cv2.resize(rng.uniform(40, 200, (h // 32 + 1, w // 32 + 1, 3)).astype(np.float32), (w, h),
+                     interpolation=cv2.INTER_CUBIC)
+    img += rng.normal(0, 10, img.shape).astype(np.float32)
+    u, v = K[0, 0] * t[0] / t[2] + K[0, 2], K[1, 1] * t[1] / t[2] + K[1, 2]
+    ax = (max(2, int(K[0, 0] * 0.05 / t[2])), max(2, int(K[1, 1] * 0.1 / t[2])))
+    blob = np.zeros((h, w), np.uint8)
+    cv2.ellipse(blob, (int(round(u)), int(round(v))), ax, 0, 0, 360, 255, -1)
+    yy = np.arange(h, dtype=np.float32)[:, None]
+    stripes = 0.5 + 0.5 * np.sin(yy / 6.0)  # horizontal bands: a label-like texture
+    obj = np.stack([220 * stripes + 30, 190 * stripes + 20, 40 * np.ones_like(stripes)], -1)
+    obj = np.broadcast_to(obj, img.shape) + rng.normal(0, 6, img.shape)
+    img = np.where(blob[..., None] > 0, obj, img)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def _frame(object_name: str, render: bool = True, timeout_s: float = 120.0) -> tuple[np.ndarray, dict]:
+    """The test frame and how it was made: ``{"frame": "rendered"}`` or ``{"frame": "synthetic", "render_error":
+    reason}``. Rendering runs in a child process so that a GL crash or hang cannot end the benchmark."""
+    if not render:
+        return synthetic_frame(), {"frame": "synthetic", "render_error": "rendering disabled (--no-render)"}
+    with tempfile.TemporaryDirectory(prefix="rbpose-bench-gpu-") as d:
+        path = Path(d) / "frame.npy"
+        code = f"import sys; from {__name__} import _render_child; sys.exit(_render_child(*sys.argv[1:]))"
+        try:
+            p = subprocess.run([sys.executable, "-c", code, object_name, str(path)], capture_output=True, text=True,
+                               timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            error = f"rendering took over {timeout_s:g} s (stopped)"
+        else:
+            if p.returncode == 0 and path.is_file():
+                return np.load(path), {"frame": "rendered"}
+            error = None
+            for line in reversed(p.stdout.splitlines()):
+                try:
+                    error = json.loads(line)["error"]
+                    break
+                except (ValueError, KeyError, TypeError):
+                    continue
+            if error is None:
+                tail = p.stderr.strip()[-400:]
+                error = f"the rendering process exited with status {p.returncode}" + (f": {tail}" if tail else "")
+    return synthetic_frame(), {"frame": "synthetic", "render_error": error}
 
 
 def _get(s, req: ScoreRequest) -> tuple[float, ScoreReply]:
@@ -71,10 +148,11 @@ def run(args: argparse.Namespace) -> int:
     folder = args.model or str(model_folder(args.object))
     ep = f"tcp/127.0.0.1:{free_port()}"
     env = bus_env(ep)
-    rgb, K, t = _frame(args.object)
+    rgb, frame_info = _frame(args.object, render=not args.no_render, timeout_s=args.render_timeout)
+    K, t = K_BENCH, T_BENCH
     rng = np.random.default_rng(0)
     out: dict = {"benchmark": "gpu", "machine": {"cpus": os.cpu_count(), "platform": platform.platform()},
-                 "model": folder, "support": args.support}
+                 "model": folder, "support": args.support, **frame_info}
     worker_args = ["gpu-worker", "--id", "bench-gpu", "--model", folder, "--max-wait-ms", "2"]
     if args.device:
         worker_args += ["--device", args.device]
@@ -145,6 +223,7 @@ def run(args: argparse.Namespace) -> int:
         if status:
             st = status[-1]
             out["worker"] = {"device": st.device, "dtype": st.dtype, "rois_per_s_last_5s": round(st.rois_per_s, 1)}
-    out["note"] = "latency = client get -> reply through Zenoh on loopback (shared memory on), one frame 640x480"
+    out["note"] = ("latency = client get -> reply through Zenoh on loopback (shared memory on), "
+                   f"one {out['frame']} frame 640x480")
     print(json.dumps(out, indent=2))
     return 0
