@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import importlib.util
 import pkgutil
 import sys
 
@@ -13,10 +12,7 @@ import rbpose.services.bench as _bench
 
 def available() -> list[str]:
     """Names of the benchmarks present in this build."""
-    names = {m.name for m in pkgutil.iter_modules(_bench.__path__)}
-    if importlib.util.find_spec("rbpose.services.bench_gpu") is not None:  # not yet moved into bench/
-        names.add("gpu")
-    return sorted(names)
+    return sorted(m.name for m in pkgutil.iter_modules(_bench.__path__))
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -25,10 +21,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    name = f"rbpose.services.bench.{args.name}"
-    if importlib.util.find_spec(name) is None and args.name == "gpu":
-        name = "rbpose.services.bench_gpu"
-    module = importlib.import_module(name)
+    module = importlib.import_module(f"rbpose.services.bench.{args.name}")
     p = argparse.ArgumentParser(prog=f"rbpose bench {args.name}", description=(module.__doc__ or "").split("\n")[0])
     module.add_arguments(p)
     sub_args = p.parse_args(args.rest)

@@ -10,7 +10,7 @@ import sys
 
 import numpy as np
 
-from rbpose.services.bench_gpu import _frame, synthetic_frame
+from rbpose.services.bench.gpu import _frame, synthetic_frame
 
 
 def test_bench_gpu_without_rendering_reports_the_synthetic_frame(mustard_model):

@@ -30,8 +30,7 @@ from rbpose.common.bus import LivelinessWatcher, session
 from rbpose.common.config import BusConfig
 from rbpose.common.paths import model_folder
 from rbpose.proto import ScoreReply, ScoreRequest, WorkerStatus, keys
-
-from .launcher import ProcessGroup, bus_env, free_port
+from rbpose.services.launcher import ProcessGroup, bus_env, free_port
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
