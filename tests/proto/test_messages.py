@@ -179,3 +179,27 @@ def test_pose_matrix_agrees_with_the_geometry_module():
         q, t = matrix_to_quaternion(R), rng.normal(size=3)
         est = dataclasses.replace(examples()["pose_estimate"], quaternion_wxyz=q, translation_m=t)
         assert np.allclose(est.matrix(), pose_matrix(quaternion_to_matrix(q), t), atol=1e-12)
+
+
+def _same(a, b) -> bool:
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return np.array_equal(np.asarray(a), np.asarray(b))
+    if isinstance(a, list | tuple) and isinstance(b, list | tuple):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
+    if dataclasses.is_dataclass(a) and dataclasses.is_dataclass(b):
+        return all(_same(getattr(a, f.name), getattr(b, f.name)) for f in dataclasses.fields(a))
+    return a == b
+
+
+@pytest.mark.parametrize("name", sorted(examples()))
+def test_messages_encoded_by_the_first_codec_still_decode(name):
+    """tests/proto/wire_v1/ holds every example message as encoded by the hand-written codec that preceded the
+    declared schemas (wire version 1): the declarations must read them back unchanged."""
+    from pathlib import Path
+
+    expected = examples()[name]
+    old = (Path(__file__).parent / "wire_v1" / f"{name}.msgpack").read_bytes()
+    got = type(expected).decode(old)
+    assert _same(got, expected), name
+    assert _same(type(expected).decode(got.encode()), expected)
+    assert msgpack.unpackb(got.encode(), raw=False).keys() == msgpack.unpackb(old, raw=False).keys()

@@ -1,6 +1,9 @@
 """Typed wire messages of rbpose (schema version 1).
 
-Each message is a frozen-ish dataclass with ``encode() -> bytes`` and ``Cls.decode(bytes) -> Cls``.
+Each message is a dataclass with ``encode() -> bytes`` and ``Cls.decode(bytes) -> Cls``. Every field that
+travels is declared once, with :func:`rbpose.proto.schema.wire` (type, unit, bounds, array dtype and shape);
+encoding, decoding with validation, and the protocol document (``docs/protocol.md``, ``rbpose.proto.document``)
+all derive from those declarations. Rules that tie several fields together are each message's ``check``.
 ``decode`` is safe on untrusted input: it returns a valid message or raises
 :class:`rbpose.proto.codec.ProtocolError`. ``MAX_BYTES`` is the size cap of each kind, checked before decoding.
 
@@ -13,13 +16,15 @@ stamps are integer nanoseconds (capture stamps from the camera's clock, ``*_ns``
 
 from __future__ import annotations
 
-import re
-from dataclasses import dataclass, field
+import dataclasses
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import numpy as np
 
-from .codec import ProtocolError, Reader, array_to_wire, pack, unpack
+from .camera import Intrinsics
+from .codec import ProtocolError, Reader, pack, unpack
+from .schema import ID_PATTERN, U63, decode_fields, encode_fields, wire
 
 __all__ = [
     "MAX_IMAGE_SIDE",
@@ -39,7 +44,7 @@ __all__ = [
     "TrackList",
 ]
 
-_ID = re.compile(r"^[A-Za-z0-9_.\-]{1,64}$")
+_ID = ID_PATTERN
 MAX_IMAGE_SIDE = 4096
 MAX_PARTICLES = 4096
 MAX_SUPPORT = 65536
@@ -47,13 +52,6 @@ MAX_TOP_K = 64
 MAX_CODEBOOK = 1 << 20
 TRACK_STATUSES = ("initialising", "ok", "stale", "lost")
 QUAT_TOL = 1e-3
-
-
-def _check_K(r: Reader, field_name: str = "K") -> np.ndarray:
-    K = r.array(field_name, dtypes={"<f8", "<f4"}, shape=(3, 3)).astype(np.float64)
-    if K[0, 0] <= 0 or K[1, 1] <= 0 or K[2, 2] != 1.0 or K[1, 0] or K[2, 0] or K[2, 1]:
-        raise r.err(field_name, "not a pinhole matrix (fx, fy > 0, last row 0 0 1)")
-    return K
 
 
 def _check_quaternion(r: Reader, field_name: str, q: np.ndarray) -> np.ndarray:
@@ -74,17 +72,24 @@ def _check_box(r: Reader, box: np.ndarray, width: int | None, height: int | None
 
 
 class Message:
-    """Base of all wire messages: ``encode`` / ``decode`` with a per-kind size cap."""
+    """Base of all wire messages: ``encode`` / ``decode`` with a per-kind size cap; the fields are the
+    subclass's :func:`~rbpose.proto.schema.wire` declarations."""
 
     KIND: ClassVar[str] = ""
     MAX_BYTES: ClassVar[int] = 1 << 16
+    KEY: ClassVar[str] = ""  # the key expression it travels on (for the protocol document)
 
-    def to_wire(self) -> dict[str, Any]:  # pragma: no cover - overridden
-        raise NotImplementedError
+    def to_wire(self) -> dict[str, Any]:
+        return encode_fields(self)
 
     @classmethod
-    def from_reader(cls, r: Reader):  # pragma: no cover - overridden
-        raise NotImplementedError
+    def check(cls, v: dict[str, Any], r: Reader) -> dict[str, Any]:
+        """Rules that tie fields together, on the decoded values ``v`` (raise ``r.err(field, problem)``)."""
+        return v
+
+    @classmethod
+    def from_reader(cls, r: Reader):
+        return cls(**cls.check(decode_fields(cls, r), r))
 
     def encode(self) -> bytes:
         d = self.to_wire()
@@ -107,6 +112,26 @@ class Message:
             raise ProtocolError(cls.KIND, "<payload>", f"invalid message ({type(exc).__name__}: {exc})") from None
 
 
+def _id(doc: str, **kw: Any) -> Any:
+    return wire("id", doc, **kw)
+
+
+def _stamp(doc: str, **kw: Any) -> Any:
+    return wire("int", doc, unit="ns", lo=0, hi=U63, **kw)
+
+
+def _camera_matrix() -> Any:
+    return wire("array", "3×3 pinhole matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]: fx, fy > 0, zero skew",
+                unit="px", dtype="<f8", accept=("<f4",), shape=(3, 3), copy=True)
+
+
+def _checked_K(v: dict[str, Any], r: Reader) -> None:
+    try:
+        v["K"] = Intrinsics.from_K(v["K"]).K
+    except ValueError as exc:
+        raise r.err("K", str(exc)) from None
+
+
 @dataclass
 class Frame(Message):
     """One camera image. ``data`` is raw RGB8 (``height·width·3`` bytes, row-major) or a JPEG.
@@ -115,60 +140,33 @@ class Frame(Message):
     """
 
     KIND: ClassVar[str] = "frame"
+    KEY: ClassVar[str] = "rbpose/@v1/cam/<camera>/frame"
     MAX_BYTES: ClassVar[int] = 64 << 20
-
-    camera: str
-    frame_id: int
-    stamp_ns: int
-    K: np.ndarray
-    width: int
-    height: int
-    encoding: str  # "rgb8" | "jpeg"
-    data: bytes
-    depth: np.ndarray | None = None
-    publish_ns: int = 0
-
     ENCODINGS: ClassVar[tuple[str, ...]] = ("rgb8", "jpeg")
 
-    def to_wire(self) -> dict[str, Any]:
-        return {
-            "camera": self.camera,
-            "frame_id": int(self.frame_id),
-            "stamp_ns": int(self.stamp_ns),
-            "publish_ns": int(self.publish_ns),
-            "K": array_to_wire(self.K, "<f8"),
-            "width": int(self.width),
-            "height": int(self.height),
-            "encoding": self.encoding,
-            "data": bytes(self.data),
-            "depth": None if self.depth is None else array_to_wire(self.depth, "<f4"),
-        }
+    camera: str = _id("camera id")
+    frame_id: int = wire("int", "frame number, increasing per camera", lo=0, hi=U63)
+    stamp_ns: int = _stamp("capture time (the camera's clock)")
+    K: np.ndarray = _camera_matrix()
+    width: int = wire("int", "image width", unit="px", lo=1, hi=MAX_IMAGE_SIDE)
+    height: int = wire("int", "image height", unit="px", lo=1, hi=MAX_IMAGE_SIDE)
+    encoding: str = wire("text", "pixel encoding", choices=("rgb8", "jpeg"))
+    data: bytes = wire("bytes", "rgb8: height·width·3 bytes, row-major RGB; jpeg: a JPEG stream", max_len=64 << 20)
+    depth: np.ndarray | None = wire("array", "depth image, 0 = no reading, never negative", unit="m", dtype="<f4",
+                                    shape=("height", "width"), optional=True)
+    publish_ns: int = _stamp("publication time (time.time_ns of the publisher)", default=0)
 
     @classmethod
-    def from_reader(cls, r: Reader) -> Frame:
-        width = r.int("width", lo=1, hi=MAX_IMAGE_SIDE)
-        height = r.int("height", lo=1, hi=MAX_IMAGE_SIDE)
-        encoding = r.str("encoding", choices=cls.ENCODINGS)
-        data = r.bytes("data", max_len=cls.MAX_BYTES)
-        if encoding == "rgb8" and len(data) != width * height * 3:
-            raise r.err("data", f"h*w*c = {height}*{width}*3 = {height * width * 3} != {len(data)} bytes")
-        if encoding == "jpeg" and not data.startswith(b"\xff\xd8"):
+    def check(cls, v: dict[str, Any], r: Reader) -> dict[str, Any]:
+        h, w, data = v["height"], v["width"], v["data"]
+        if v["encoding"] == "rgb8" and len(data) != w * h * 3:
+            raise r.err("data", f"h*w*c = {h}*{w}*3 = {h * w * 3} != {len(data)} bytes")
+        if v["encoding"] == "jpeg" and not data.startswith(b"\xff\xd8"):
             raise r.err("data", "not a JPEG stream (missing SOI marker)")
-        depth = r.array("depth", dtypes={"<f4"}, shape=(height, width), optional=True)
-        if depth is not None and (depth < 0).any():
+        if v["depth"] is not None and (v["depth"] < 0).any():
             raise r.err("depth", "negative depth")
-        return cls(
-            camera=r.str("camera", pattern=_ID),
-            frame_id=r.int("frame_id", lo=0, hi=(1 << 63) - 1),
-            stamp_ns=r.int("stamp_ns", lo=0, hi=(1 << 63) - 1),
-            publish_ns=r.int("publish_ns", lo=0, hi=(1 << 63) - 1),
-            K=_check_K(r),
-            width=width,
-            height=height,
-            encoding=encoding,
-            data=data,
-            depth=depth,
-        )
+        _checked_K(v, r)
+        return v
 
     @classmethod
     def from_rgb(
@@ -209,6 +207,11 @@ class Frame(Message):
             raise ProtocolError(self.KIND, "data", "JPEG does not decode to the announced size")
         return img[:, :, ::-1].copy()
 
+    @property
+    def intrinsics(self) -> Intrinsics:
+        """The camera of this frame (``K`` and the image size)."""
+        return Intrinsics.from_K(self.K, self.width, self.height)
+
     def info(self) -> FrameInfo:
         """The small notice announcing this frame (no pixels)."""
         return FrameInfo(self.camera, self.frame_id, self.stamp_ns, self.K, self.width, self.height, self.publish_ns)
@@ -219,38 +222,26 @@ class FrameInfo(Message):
     """Notice that a frame exists (for filters): everything but the pixels."""
 
     KIND: ClassVar[str] = "frame_info"
+    KEY: ClassVar[str] = "rbpose/@v1/cam/<camera>/info"
     MAX_BYTES: ClassVar[int] = 4096
 
-    camera: str
-    frame_id: int
-    stamp_ns: int
-    K: np.ndarray
-    width: int
-    height: int
-    publish_ns: int = 0
-
-    def to_wire(self) -> dict[str, Any]:
-        return {
-            "camera": self.camera,
-            "frame_id": int(self.frame_id),
-            "stamp_ns": int(self.stamp_ns),
-            "publish_ns": int(self.publish_ns),
-            "K": array_to_wire(self.K, "<f8"),
-            "width": int(self.width),
-            "height": int(self.height),
-        }
+    camera: str = _id("camera id")
+    frame_id: int = wire("int", "frame number of the frame it announces", lo=0, hi=U63)
+    stamp_ns: int = _stamp("capture time (the camera's clock)")
+    K: np.ndarray = _camera_matrix()
+    width: int = wire("int", "image width", unit="px", lo=1, hi=MAX_IMAGE_SIDE)
+    height: int = wire("int", "image height", unit="px", lo=1, hi=MAX_IMAGE_SIDE)
+    publish_ns: int = _stamp("publication time of the frame", default=0)
 
     @classmethod
-    def from_reader(cls, r: Reader) -> FrameInfo:
-        return cls(
-            camera=r.str("camera", pattern=_ID),
-            frame_id=r.int("frame_id", lo=0, hi=(1 << 63) - 1),
-            stamp_ns=r.int("stamp_ns", lo=0, hi=(1 << 63) - 1),
-            K=_check_K(r),
-            width=r.int("width", lo=1, hi=MAX_IMAGE_SIDE),
-            height=r.int("height", lo=1, hi=MAX_IMAGE_SIDE),
-            publish_ns=r.int("publish_ns", lo=0, hi=(1 << 63) - 1),
-        )
+    def check(cls, v: dict[str, Any], r: Reader) -> dict[str, Any]:
+        _checked_K(v, r)
+        return v
+
+    @property
+    def intrinsics(self) -> Intrinsics:
+        """The camera of this frame (``K`` and the image size)."""
+        return Intrinsics.from_K(self.K, self.width, self.height)
 
 
 @dataclass
@@ -264,51 +255,63 @@ class ObjectPose:
 
 
 @dataclass
-class GroundTruth(Message):
-    """Ground truth of one synthetic frame, published by the synthetic camera beside the frame."""
+class GroundTruthWire(Message):
+    """How :class:`GroundTruth` travels: parallel lists, one entry per object."""
 
     KIND: ClassVar[str] = "ground_truth"
+    KEY: ClassVar[str] = "rbpose/@v1/cam/<camera>/gt"
     MAX_BYTES: ClassVar[int] = 1 << 16
+
+    camera: str = _id("camera id")
+    frame_id: int = wire("int", "frame number", lo=0, hi=U63)
+    stamp_ns: int = _stamp("capture time")
+    objects: list[str] = wire("names", "object names, one per annotated object", max_len=256)
+    quaternions: np.ndarray = wire("array", "unit rotations, wxyz, object to camera", dtype="<f8",
+                                   shape=("len:objects", 4))
+    translations: np.ndarray = wire("array", "object origins in the camera frame", unit="m", dtype="<f8",
+                                    shape=("len:objects", 3))
+    visib_fract: np.ndarray = wire("array", "visible fraction of each object, in [0, 1]", dtype="<f8",
+                                   shape=("len:objects",))
+
+    @classmethod
+    def check(cls, v: dict[str, Any], r: Reader) -> dict[str, Any]:
+        for i in range(len(v["objects"])):
+            _check_quaternion(r, f"quaternions[{i}]", v["quaternions"][i])
+        if ((v["visib_fract"] < 0) | (v["visib_fract"] > 1)).any():
+            raise r.err("visib_fract", "must lie in [0, 1]")
+        return v
+
+
+@dataclass
+class GroundTruth(Message):
+    """Ground truth of one synthetic frame, published by the synthetic camera beside the frame
+    (its wire fields: :class:`GroundTruthWire`)."""
+
+    KIND: ClassVar[str] = "ground_truth"
+    KEY: ClassVar[str] = GroundTruthWire.KEY
+    MAX_BYTES: ClassVar[int] = GroundTruthWire.MAX_BYTES
+    WIRE: ClassVar[type[Message]] = GroundTruthWire
 
     camera: str
     frame_id: int
     stamp_ns: int
-    objects: list[ObjectPose] = field(default_factory=list)
+    objects: list[ObjectPose] = dataclasses.field(default_factory=list)
 
     def to_wire(self) -> dict[str, Any]:
-        return {
-            "camera": self.camera,
-            "frame_id": int(self.frame_id),
-            "stamp_ns": int(self.stamp_ns),
-            "objects": [o.object for o in self.objects],
-            "quaternions": array_to_wire(np.array([o.quaternion_wxyz for o in self.objects]).reshape(-1, 4), "<f8"),
-            "translations": array_to_wire(np.array([o.translation_m for o in self.objects]).reshape(-1, 3), "<f8"),
-            "visib_fract": array_to_wire(np.array([o.visib_fract for o in self.objects], np.float64), "<f8"),
-        }
+        o = self.objects
+        return GroundTruthWire(
+            self.camera, self.frame_id, self.stamp_ns, [p.object for p in o],
+            np.array([p.quaternion_wxyz for p in o], np.float64).reshape(-1, 4),
+            np.array([p.translation_m for p in o], np.float64).reshape(-1, 3),
+            np.array([p.visib_fract for p in o], np.float64),
+        ).to_wire()
 
     @classmethod
     def from_reader(cls, r: Reader) -> GroundTruth:
-        names = r.obj.get("objects")
-        if (
-            not isinstance(names, list)
-            or len(names) > 256
-            or not all(isinstance(n, str) and _ID.match(n) for n in names)
-        ):
-            raise r.err("objects", "must be a list of at most 256 object names")
-        n = len(names)
-        q = r.array("quaternions", dtypes={"<f8"}, shape=(n, 4))
-        t = r.array("translations", dtypes={"<f8"}, shape=(n, 3))
-        vis = r.array("visib_fract", dtypes={"<f8"}, shape=(n,))
-        for i in range(n):
-            _check_quaternion(r, f"quaternions[{i}]", q[i])
-        if ((vis < 0) | (vis > 1)).any():
-            raise r.err("visib_fract", "must lie in [0, 1]")
-        return cls(
-            camera=r.str("camera", pattern=_ID),
-            frame_id=r.int("frame_id", lo=0, hi=(1 << 63) - 1),
-            stamp_ns=r.int("stamp_ns", lo=0, hi=(1 << 63) - 1),
-            objects=[ObjectPose(names[i], q[i].copy(), t[i].copy(), float(vis[i])) for i in range(n)],
-        )
+        w = GroundTruthWire.from_reader(r)
+        poses = [ObjectPose(n, w.quaternions[i].astype(np.float64), w.translations[i].copy(), float(w.visib_fract[i]))
+                 for i, n in enumerate(w.objects)]
+        return cls(w.camera, w.frame_id, w.stamp_ns, poses)
 
 
 @dataclass
@@ -322,59 +325,34 @@ class ScoreRequest(Message):
     """
 
     KIND: ClassVar[str] = "score_request"
+    KEY: ClassVar[str] = "rbpose/@v1/gpu/<worker>/score (query)"
     MAX_BYTES: ClassVar[int] = 1 << 20
     REDUCTIONS: ClassVar[tuple[str, ...]] = ("support_topk", "best")
 
-    request_id: int
-    track: str
-    object: str
-    camera: str
-    frame_id: int
-    translations: np.ndarray
-    support: np.ndarray | None = None
-    all_rotations: bool = False
-    top_k: int = 8
-    reduction: str = "support_topk"
-    sent_ns: int = 0
-
-    def to_wire(self) -> dict[str, Any]:
-        return {
-            "request_id": int(self.request_id),
-            "track": self.track,
-            "object": self.object,
-            "camera": self.camera,
-            "frame_id": int(self.frame_id),
-            "translations": array_to_wire(self.translations, "<f4"),
-            "support": None if self.support is None else array_to_wire(self.support, "<i4"),
-            "all_rotations": bool(self.all_rotations),
-            "top_k": int(self.top_k),
-            "reduction": self.reduction,
-            "sent_ns": int(self.sent_ns),
-        }
+    request_id: int = wire("int", "the client's id of this request, echoed by the reply", lo=0, hi=U63)
+    track: str = _id("track id")
+    object: str = _id("object name (a model the worker serves)")
+    camera: str = _id("camera id of the frame")
+    frame_id: int = wire("int", "the frame to crop (kept by the worker for a few frames)", lo=0, hi=U63)
+    translations: np.ndarray = wire("array", "particle translations, camera frame, z > 0", unit="m", dtype="<f4",
+                                    shape=("N", 3), max_dims=((0, MAX_PARTICLES),))
+    support: np.ndarray | None = wire("array", "codebook indices whose similarities are wanted", dtype="<i4",
+                                      shape=("S",), max_dims=((0, MAX_SUPPORT),), optional=True)
+    all_rotations: bool = wire("bool", "reply with all M codebook similarities per particle", default=False)
+    top_k: int = wire("int", "per-particle global top-k entries wanted", lo=0, hi=MAX_TOP_K, default=8)
+    reduction: str = wire("text", "what the reply carries", choices=("support_topk", "best"), default="support_topk")
+    sent_ns: int = _stamp("when the request was sent", default=0)
 
     @classmethod
-    def from_reader(cls, r: Reader) -> ScoreRequest:
-        t = r.array("translations", dtypes={"<f4"}, shape=(None, 3), max_dims={0: MAX_PARTICLES})
+    def check(cls, v: dict[str, Any], r: Reader) -> dict[str, Any]:
+        t, s = v["translations"], v["support"]
         if t.shape[0] == 0:
             raise r.err("translations", "no particles (N = 0)")
         if (t[:, 2] <= 0).any():
             raise r.err("translations", "depth z must be positive")
-        s = r.array("support", dtypes={"<i4"}, shape=(None,), max_dims={0: MAX_SUPPORT}, optional=True)
         if s is not None and s.size and (s.min() < 0 or s.max() >= MAX_CODEBOOK):
             raise r.err("support", "codebook index out of range")
-        return cls(
-            request_id=r.int("request_id", lo=0, hi=(1 << 63) - 1),
-            track=r.str("track", pattern=_ID),
-            object=r.str("object", pattern=_ID),
-            camera=r.str("camera", pattern=_ID),
-            frame_id=r.int("frame_id", lo=0, hi=(1 << 63) - 1),
-            translations=t,
-            support=s,
-            all_rotations=r.bool("all_rotations"),
-            top_k=r.int("top_k", lo=0, hi=MAX_TOP_K),
-            reduction=r.str("reduction", choices=cls.REDUCTIONS),
-            sent_ns=r.int("sent_ns", lo=0, hi=(1 << 63) - 1),
-        )
+        return v
 
 
 @dataclass
@@ -387,67 +365,51 @@ class ScoreReply(Message):
     """
 
     KIND: ClassVar[str] = "score_reply"
+    KEY: ClassVar[str] = "rbpose/@v1/gpu/<worker>/score (reply)"
     MAX_BYTES: ClassVar[int] = 64 << 20
 
-    request_id: int
-    track: str
-    frame_id: int
-    ok: bool
-    error: str | None = None
-    support_sims: np.ndarray | None = None
-    top_idx: np.ndarray | None = None
-    top_sims: np.ndarray | None = None
-    best: np.ndarray | None = None
-    timings_ms: dict[str, float] = field(default_factory=dict)
-    batch_rois: int = 0
-    worker: str = ""
+    request_id: int = wire("int", "the request's id", lo=0, hi=U63)
+    track: str = _id("track id")
+    frame_id: int = wire("int", "the request's frame", lo=0, hi=U63)
+    ok: bool = wire("bool", "scored (true) or refused (false, see error)")
+    error: str | None = wire("text", "why the request was refused (ok false)", max_len=1000, optional=True)
+    support_sims: np.ndarray | None = wire("array", "cosine similarities on the request's support", dtype="<f2",
+                                           shape=("N", None), when="ok")
+    top_idx: np.ndarray | None = wire("array", "per-particle global top-k codebook indices", dtype="<i4",
+                                      shape=("N", "k"), max_dims=((1, MAX_TOP_K),), when="ok")
+    top_sims: np.ndarray | None = wire("array", "their similarities", dtype="<f2", shape=("N", "k"), when="ok")
+    best: np.ndarray | None = wire("array", "per-particle best similarity over the whole codebook", dtype="<f4",
+                                   shape=("N",), max_dims=((0, MAX_PARTICLES),), when="ok")
+    timings_ms: dict[str, float] = wire("float_map", "queue, crop, encode, compare, total", unit="ms",
+                                        default_factory=dict)
+    batch_rois: int = wire("int", "RoIs in the batch this request was scored in", lo=0, hi=1 << 24, default=0)
+    worker: str = wire("text", "the worker's id", max_len=64, default="")
+
+    def __post_init__(self) -> None:
+        if self.timings_ms is None:
+            self.timings_ms = {}
+
+    @classmethod
+    def check(cls, v: dict[str, Any], r: Reader) -> dict[str, Any]:
+        if not v["ok"]:
+            if v["error"] is None:
+                raise r.err("error", "missing")
+            return v
+        n = v["best"].shape[0]
+        if v["support_sims"].shape[0] != n:
+            raise r.err("support_sims", f"dimension 0 is {v['support_sims'].shape[0]}, expected {n}")
+        top_idx = v["top_idx"]
+        if top_idx.size and (top_idx.min() < 0 or top_idx.max() >= MAX_CODEBOOK):
+            raise r.err("top_idx", "codebook index out of range")
+        for name in ("best", "support_sims", "top_sims"):
+            a = v[name]
+            if a.size and (np.abs(a.astype(np.float32)) > 1.001).any():
+                raise r.err(name, "cosine similarity outside [-1, 1]")
+        return v
 
     @classmethod
     def failure(cls, request_id: int, track: str, frame_id: int, error: str, worker: str = "") -> ScoreReply:
         return cls(request_id, track, frame_id, ok=False, error=error[:1000], worker=worker)
-
-    def to_wire(self) -> dict[str, Any]:
-        d: dict[str, Any] = {
-            "request_id": int(self.request_id),
-            "track": self.track,
-            "frame_id": int(self.frame_id),
-            "ok": bool(self.ok),
-            "error": self.error,
-            "timings_ms": {k: float(v) for k, v in self.timings_ms.items()},
-            "batch_rois": int(self.batch_rois),
-            "worker": self.worker,
-        }
-        if self.ok:
-            d["support_sims"] = array_to_wire(self.support_sims, "<f2")
-            d["top_idx"] = array_to_wire(self.top_idx, "<i4")
-            d["top_sims"] = array_to_wire(self.top_sims, "<f2")
-            d["best"] = array_to_wire(self.best, "<f4")
-        return d
-
-    @classmethod
-    def from_reader(cls, r: Reader) -> ScoreReply:
-        ok = r.bool("ok")
-        common = dict(
-            request_id=r.int("request_id", lo=0, hi=(1 << 63) - 1),
-            track=r.str("track", pattern=_ID),
-            frame_id=r.int("frame_id", lo=0, hi=(1 << 63) - 1),
-            timings_ms=r.float_map("timings_ms") or {},
-            batch_rois=r.int("batch_rois", lo=0, hi=1 << 24),
-            worker=r.str("worker", max_len=64),
-        )
-        if not ok:
-            return cls(ok=False, error=r.str("error", max_len=1000), **common)
-        best = r.array("best", dtypes={"<f4"}, shape=(None,), max_dims={0: MAX_PARTICLES})
-        n = best.shape[0]
-        sims = r.array("support_sims", dtypes={"<f2"}, shape=(n, None))
-        top_idx = r.array("top_idx", dtypes={"<i4"}, shape=(n, None), max_dims={1: MAX_TOP_K})
-        top_sims = r.array("top_sims", dtypes={"<f2"}, shape=(n, top_idx.shape[1]))
-        if top_idx.size and (top_idx.min() < 0 or top_idx.max() >= MAX_CODEBOOK):
-            raise r.err("top_idx", "codebook index out of range")
-        for name, a in (("best", best), ("support_sims", sims), ("top_sims", top_sims)):
-            if a.size and (np.abs(a.astype(np.float32)) > 1.001).any():
-                raise r.err(name, "cosine similarity outside [-1, 1]")
-        return cls(ok=True, error=None, support_sims=sims, top_idx=top_idx, top_sims=top_sims, best=best, **common)
 
 
 @dataclass
@@ -459,75 +421,43 @@ class TrackCommand(Message):
     """
 
     KIND: ClassVar[str] = "track_command"
+    KEY: ClassVar[str] = "rbpose/@v1/track/<track>/cmd"
     MAX_BYTES: ClassVar[int] = 1 << 14
     ACTIONS: ClassVar[tuple[str, ...]] = ("start", "stop", "reset")
 
-    action: str
-    track: str
-    object: str | None = None
-    camera: str | None = None
-    bbox: tuple[float, float, float, float] | None = None
-    quaternion_wxyz: np.ndarray | None = None
-    translation_m: np.ndarray | None = None
-    image_size: tuple[int, int] | None = None
-    params: dict[str, float] | None = None
-    stamp_ns: int = 0
-    seq: int = 0
-
-    def to_wire(self) -> dict[str, Any]:
-        return {
-            "action": self.action,
-            "track": self.track,
-            "object": self.object,
-            "camera": self.camera,
-            "bbox": None if self.bbox is None else array_to_wire(np.asarray(self.bbox, np.float64), "<f8"),
-            "quaternion_wxyz": None if self.quaternion_wxyz is None else array_to_wire(self.quaternion_wxyz, "<f8"),
-            "translation_m": None if self.translation_m is None else array_to_wire(self.translation_m, "<f8"),
-            "image_size": None if self.image_size is None else [int(v) for v in self.image_size],
-            "params": self.params,
-            "stamp_ns": int(self.stamp_ns),
-            "seq": int(self.seq),
-        }
+    action: str = wire("text", "what to do", choices=("start", "stop", "reset"))
+    track: str = _id("track id")
+    object: str | None = _id("object name (required to start)", optional=True)
+    camera: str | None = _id("camera id (required to start)", optional=True)
+    bbox: tuple[float, float, float, float] | None = wire(
+        "array", "initial 2D box (x, y, w, h), top-left corner and size, w, h > 0", unit="px", dtype="<f8",
+        shape=(4,), optional=True)
+    quaternion_wxyz: np.ndarray | None = wire("array", "initial rotation (unit, wxyz; with translation_m)",
+                                              dtype="<f8", shape=(4,), optional=True)
+    translation_m: np.ndarray | None = wire("array", "initial translation, camera frame, z > 0 (with "
+                                            "quaternion_wxyz)", unit="m", dtype="<f8", shape=(3,), optional=True,
+                                            copy=True)
+    image_size: tuple[int, int] | None = wire("int_pair", "[width, height] of the camera's images (checks the box)",
+                                              unit="px", hi=MAX_IMAGE_SIDE, optional=True)
+    params: dict[str, float] | None = wire("float_map", "filter parameter overrides for this track",
+                                           optional=True)
+    stamp_ns: int = _stamp("when the command was issued (with seq: tells a repeat from a new command)", default=0)
+    seq: int = wire("int", "the issuer's command counter", lo=0, hi=U63, default=0)
 
     @classmethod
-    def from_reader(cls, r: Reader) -> TrackCommand:
-        action = r.str("action", choices=cls.ACTIONS)
-        obj = r.str("object", pattern=_ID, optional=True)
-        cam = r.str("camera", pattern=_ID, optional=True)
-        if action == "start" and (obj is None or cam is None):
-            raise r.err("object" if obj is None else "camera", "required to start a track")
-        size = r.obj.get("image_size")
-        if size is not None:
-            if (
-                not isinstance(size, list)
-                or len(size) != 2
-                or not all(isinstance(v, int) and not isinstance(v, bool) and 0 < v <= MAX_IMAGE_SIDE for v in size)
-            ):
-                raise r.err("image_size", "must be [width, height] positive integers")
-            size = (size[0], size[1])
-        box = r.array("bbox", dtypes={"<f8"}, shape=(4,), optional=True)
-        bbox = None if box is None else _check_box(r, box, *(size or (None, None)))
-        q = r.array("quaternion_wxyz", dtypes={"<f8"}, shape=(4,), optional=True)
-        t = r.array("translation_m", dtypes={"<f8"}, shape=(3,), optional=True)
+    def check(cls, v: dict[str, Any], r: Reader) -> dict[str, Any]:
+        if v["action"] == "start" and (v["object"] is None or v["camera"] is None):
+            raise r.err("object" if v["object"] is None else "camera", "required to start a track")
+        if v["bbox"] is not None:
+            v["bbox"] = _check_box(r, v["bbox"], *(v["image_size"] or (None, None)))
+        q, t = v["quaternion_wxyz"], v["translation_m"]
         if (q is None) != (t is None):
             raise r.err("quaternion_wxyz" if q is None else "translation_m", "a pose needs both R and t")
         if q is not None:
-            q = _check_quaternion(r, "quaternion_wxyz", q)
+            v["quaternion_wxyz"] = _check_quaternion(r, "quaternion_wxyz", q)
             if t[2] <= 0:
                 raise r.err("translation_m", "object must be in front of the camera (z > 0)")
-        return cls(
-            action=action,
-            track=r.str("track", pattern=_ID),
-            object=obj,
-            camera=cam,
-            bbox=bbox,
-            quaternion_wxyz=q,
-            translation_m=None if t is None else t.astype(np.float64),
-            image_size=size,
-            params=r.float_map("params"),
-            stamp_ns=r.int("stamp_ns", lo=0, hi=(1 << 63) - 1),
-            seq=r.int("seq", lo=0, hi=(1 << 63) - 1),
-        )
+        return v
 
 
 @dataclass
@@ -542,70 +472,52 @@ class PoseEstimate(Message):
     """
 
     KIND: ClassVar[str] = "pose_estimate"
+    KEY: ClassVar[str] = "rbpose/@v1/track/<track>/pose"
     MAX_BYTES: ClassVar[int] = 1 << 16
 
-    track: str
-    object: str
-    camera: str
-    frame_id: int
-    stamp_ns: int
-    quaternion_wxyz: np.ndarray
-    translation_m: np.ndarray
-    covariance: np.ndarray
-    confidence: float
-    status: str
-    publish_ns: int = 0
-    latency_ms: dict[str, float] = field(default_factory=dict)
-    modes: np.ndarray | None = None
-    filter_id: str = ""
+    track: str = _id("track id")
+    object: str = _id("object name")
+    camera: str = _id("camera id")
+    frame_id: int = wire("int", "the frame this estimate is for", lo=0, hi=U63)
+    stamp_ns: int = _stamp("that frame's capture time")
+    quaternion_wxyz: np.ndarray = wire("array", "rotation object → camera, unit, wxyz", dtype="<f8", shape=(4,))
+    translation_m: np.ndarray = wire("array", "the object's origin in the camera frame", unit="m", dtype="<f8",
+                                     shape=(3,), copy=True)
+    covariance: np.ndarray = wire("array", "symmetric, over (x, y, z, rx, ry, rz), row-major", unit="m², rad²",
+                                  dtype="<f8", shape=(6, 6), copy=True)
+    confidence: float = wire("float", "best similarity of the frame", lo=-1.001, hi=1.001)
+    status: str = wire("text", "the track's status", choices=TRACK_STATUSES)
+    publish_ns: int = _stamp("publication time", default=0)
+    latency_ms: dict[str, float] = wire("float_map", "total, frame_in, score_roundtrip, worker_*, filter", unit="ms",
+                                        default_factory=dict)
+    modes: np.ndarray | None = wire("array", "alternative rotation modes (unit, wxyz)", dtype="<f8",
+                                    shape=(None, 4), max_dims=((0, 64),), optional=True)
+    filter_id: str = wire("text", "the filter worker that published it", max_len=64, default="")
 
-    def to_wire(self) -> dict[str, Any]:
-        return {
-            "track": self.track,
-            "object": self.object,
-            "camera": self.camera,
-            "frame_id": int(self.frame_id),
-            "stamp_ns": int(self.stamp_ns),
-            "publish_ns": int(self.publish_ns),
-            "quaternion_wxyz": array_to_wire(self.quaternion_wxyz, "<f8"),
-            "translation_m": array_to_wire(self.translation_m, "<f8"),
-            "covariance": array_to_wire(self.covariance, "<f8"),
-            "confidence": float(self.confidence),
-            "status": self.status,
-            "latency_ms": {k: float(v) for k, v in self.latency_ms.items()},
-            "modes": None if self.modes is None else array_to_wire(self.modes, "<f8"),
-            "filter_id": self.filter_id,
-        }
+    def __post_init__(self) -> None:
+        if self.latency_ms is None:
+            self.latency_ms = {}
 
     @classmethod
-    def from_reader(cls, r: Reader) -> PoseEstimate:
-        q = _check_quaternion(r, "quaternion_wxyz", r.array("quaternion_wxyz", dtypes={"<f8"}, shape=(4,)))
-        cov = r.array("covariance", dtypes={"<f8"}, shape=(6, 6))
-        if not np.allclose(cov, cov.T, atol=1e-9, rtol=1e-6):
+    def check(cls, v: dict[str, Any], r: Reader) -> dict[str, Any]:
+        v["quaternion_wxyz"] = _check_quaternion(r, "quaternion_wxyz", v["quaternion_wxyz"])
+        if not np.allclose(v["covariance"], v["covariance"].T, atol=1e-9, rtol=1e-6):
             raise r.err("covariance", "not symmetric")
-        modes = r.array("modes", dtypes={"<f8"}, shape=(None, 4), max_dims={0: 64}, optional=True)
-        return cls(
-            track=r.str("track", pattern=_ID),
-            object=r.str("object", pattern=_ID),
-            camera=r.str("camera", pattern=_ID),
-            frame_id=r.int("frame_id", lo=0, hi=(1 << 63) - 1),
-            stamp_ns=r.int("stamp_ns", lo=0, hi=(1 << 63) - 1),
-            publish_ns=r.int("publish_ns", lo=0, hi=(1 << 63) - 1),
-            quaternion_wxyz=q,
-            translation_m=r.array("translation_m", dtypes={"<f8"}, shape=(3,)).astype(np.float64),
-            covariance=cov.astype(np.float64),
-            confidence=r.float("confidence", lo=-1.001, hi=1.001),
-            status=r.str("status", choices=TRACK_STATUSES),
-            latency_ms=r.float_map("latency_ms") or {},
-            modes=modes,
-            filter_id=r.str("filter_id", max_len=64),
-        )
+        return v
 
     def matrix(self) -> np.ndarray:
-        """The pose as a (4, 4) ``T_cam_obj`` matrix (metres)."""
-        from rbpose.common.geometry import pose_matrix, quaternion_to_matrix
-
-        return pose_matrix(quaternion_to_matrix(self.quaternion_wxyz), self.translation_m)
+        """The pose as a (4, 4) ``T_cam_obj`` matrix (metres): ``[[R, t], [0, 1]]`` with R from the unit wxyz
+        quaternion. Written out here because ``proto`` is the bottom layer and imports nothing of the project;
+        ``tests/proto/test_messages.py`` checks it against :func:`rbpose.common.geometry.quaternion_to_matrix`."""
+        w, x, y, z = np.asarray(self.quaternion_wxyz, np.float64) / np.linalg.norm(self.quaternion_wxyz)
+        T = np.eye(4)
+        T[:3, :3] = [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+        T[:3, 3] = self.translation_m
+        return T
 
 
 @dataclass
@@ -613,62 +525,27 @@ class WorkerStatus(Message):
     """1 Hz health and load report of a GPU worker."""
 
     KIND: ClassVar[str] = "worker_status"
+    KEY: ClassVar[str] = "rbpose/@v1/gpu/<worker>/status"
     MAX_BYTES: ClassVar[int] = 1 << 16
 
-    worker: str
-    device: str
-    dtype: str
-    objects: list[str]
-    cameras: list[str]
-    queue_depth: int
-    rois_per_s: float
-    mean_batch_rois: float
-    max_batch_rois: int
-    requests_per_s: float
-    uptime_s: float
-    stamp_ns: int
-    counters: dict[str, float] = field(default_factory=dict)
+    worker: str = _id("worker id")
+    device: str = wire("text", "compute device (cpu, cuda:0, ...)", max_len=128)
+    dtype: str = wire("text", "encoder precision (float32, bfloat16, ...)", max_len=32)
+    objects: list[str] = wire("names", "objects it serves")
+    cameras: list[str] = wire("names", "cameras whose frames it holds")
+    queue_depth: int = wire("int", "requests not yet answered (waiting, being scored, not yet taken in)", lo=0)
+    rois_per_s: float = wire("float", "RoIs scored per second (last 5 s)", lo=0)
+    mean_batch_rois: float = wire("float", "mean RoIs per batch (last 5 s)", lo=0)
+    max_batch_rois: int = wire("int", "largest batch (last 5 s)", lo=0)
+    requests_per_s: float = wire("float", "requests scored per second (last 5 s)", lo=0)
+    uptime_s: float = wire("float", "seconds since start", unit="s", lo=0)
+    stamp_ns: int = _stamp("when the report was made")
+    counters: dict[str, float] = wire("float_map", "requests, replies, errors, frames, bad inputs by kind",
+                                      max_len=64, default_factory=dict)
 
-    def to_wire(self) -> dict[str, Any]:
-        return {
-            "worker": self.worker,
-            "device": self.device,
-            "dtype": self.dtype,
-            "objects": list(self.objects),
-            "cameras": list(self.cameras),
-            "queue_depth": int(self.queue_depth),
-            "rois_per_s": float(self.rois_per_s),
-            "mean_batch_rois": float(self.mean_batch_rois),
-            "max_batch_rois": int(self.max_batch_rois),
-            "requests_per_s": float(self.requests_per_s),
-            "uptime_s": float(self.uptime_s),
-            "stamp_ns": int(self.stamp_ns),
-            "counters": {k: float(v) for k, v in self.counters.items()},
-        }
-
-    @classmethod
-    def from_reader(cls, r: Reader) -> WorkerStatus:
-        def names(field_name: str) -> list[str]:
-            v = r.obj.get(field_name)
-            if not isinstance(v, list) or len(v) > 1024 or not all(isinstance(x, str) and _ID.match(x) for x in v):
-                raise r.err(field_name, "must be a list of names")
-            return v
-
-        return cls(
-            worker=r.str("worker", pattern=_ID),
-            device=r.str("device", max_len=128),
-            dtype=r.str("dtype", max_len=32),
-            objects=names("objects"),
-            cameras=names("cameras"),
-            queue_depth=r.int("queue_depth", lo=0),
-            rois_per_s=r.float("rois_per_s", lo=0),
-            mean_batch_rois=r.float("mean_batch_rois", lo=0),
-            max_batch_rois=r.int("max_batch_rois", lo=0),
-            requests_per_s=r.float("requests_per_s", lo=0),
-            uptime_s=r.float("uptime_s", lo=0),
-            stamp_ns=r.int("stamp_ns", lo=0),
-            counters=r.float_map("counters", max_items=64) or {},
-        )
+    def __post_init__(self) -> None:
+        if self.counters is None:
+            self.counters = {}
 
 
 @dataclass
@@ -676,28 +553,12 @@ class TrackList(Message):
     """Reply of a filter's ``tracks`` queryable: the tracks it hosts and their last status."""
 
     KIND: ClassVar[str] = "track_list"
+    KEY: ClassVar[str] = "rbpose/@v1/filter/<filter>/tracks (reply)"
     MAX_BYTES: ClassVar[int] = 1 << 20
 
-    filter_id: str
-    tracks: list[dict[str, str]] = field(default_factory=list)  # {track, object, camera, status}
-
-    def to_wire(self) -> dict[str, Any]:
-        return {"filter_id": self.filter_id, "tracks": self.tracks}
-
-    @classmethod
-    def from_reader(cls, r: Reader) -> TrackList:
-        tr = r.obj.get("tracks")
-        keys = {"track", "object", "camera", "status"}
-        if (
-            not isinstance(tr, list)
-            or len(tr) > 4096
-            or not all(
-                isinstance(t, dict) and set(t) == keys and all(isinstance(v, str) and len(v) <= 64 for v in t.values())
-                for t in tr
-            )
-        ):
-            raise r.err("tracks", "must be a list of {track, object, camera, status}")
-        return cls(filter_id=r.str("filter_id", pattern=_ID), tracks=tr)
+    filter_id: str = _id("the filter worker")
+    tracks: list[dict[str, str]] = wire("records", "the tracks it hosts", max_len=4096,
+                                        record_keys=("track", "object", "camera", "status"), default_factory=list)
 
 
 ALL_MESSAGES: tuple[type[Message], ...] = (

@@ -5,7 +5,7 @@ Each subcommand lives in a module defining ``add_arguments(parser)`` and ``run(a
 ``rbpose.services.<module>`` for the daemons and launchers (camera, gpu-worker, filter-worker, router, up,
 demo), ``rbpose.services.tools.<module>`` for operator tools that talk to a running deployment (track, watch,
 view, eval, load), ``rbpose.services.jobs.<module>`` for offline jobs (assets, object, synth, train, codebook,
-model) and ``rbpose.services.bench.<name>`` for ``rbpose bench <name>``.
+model, protocol) and ``rbpose.services.bench.<name>`` for ``rbpose bench <name>``.
 """
 
 from __future__ import annotations
@@ -28,12 +28,13 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("demo", "run the whole pipeline on a synthetic camera and write a report (the main job)"),
     "up": ("up", "start a deployment (router, GPU worker, filter workers) from one config file"),
     "router": ("router", "run a Zenoh router (for multi-machine setups)"),
-    "camera": ("camera", "publish frames from a camera, video, image folder, BOP scene or synthetic scene"),
+    "camera": ("camera", "publish frames from a camera, RealSense, video, image folder, BOP scene, MCAP recording "
+                         "or synthetic scene"),
     "gpu-worker": ("gpu_worker", "serve RoI scoring requests (crop, encode, compare) on the GPU or CPU"),
     "filter-worker": ("filter_worker", "host particle-filter tracks and publish poses"),
     "track": ("tools.track", "start / stop / reset tracks"),
-    "watch": ("tools.watch", "print poses as a live table or JSON lines"),
-    "view": ("tools.view", "overlay poses on frames (MP4 or PNG stream)"),
+    "watch": ("tools.watch", "print poses as a live table or JSON lines; record a run (JSON lines or MCAP)"),
+    "view": ("tools.view", "overlay poses on frames (MP4 or PNG stream), or serve a live Foxglove view"),
     "eval": ("tools.eval", "evaluate tracking on a BOP-format dataset through the real services"),
     "load": ("tools.load", "load test: C cameras x O objects against a running deployment"),
     "assets": ("jobs.assets", "fetch and cache the YCB meshes and background images"),
@@ -42,6 +43,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("jobs.train", "train an auto-encoder for an object and build its codebook"),
     "codebook": ("jobs.codebook", "rebuild the rotation codebook of a model folder"),
     "model": ("jobs.model", "model folder tools (report)"),
+    "protocol": ("jobs.protocol", "write the protocol document and JSON Schemas (from the message declarations)"),
     "bench": ("bench", "benchmarks (JSON): bus, render, encoder, score, gpu, filter"),
 }
 

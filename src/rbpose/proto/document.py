@@ -1,0 +1,218 @@
+"""The protocol document and JSON Schemas, generated from the message declarations (``rbpose protocol``).
+
+``docs/protocol.md`` and ``docs/schemas/<kind>.json`` are this module's output, committed; a test regenerates
+them and fails when they differ, so the document cannot drift from the code. Someone implementing a client in
+another language needs only them.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+from . import keys
+from .codec import SCHEMA_VERSION, WIRE_DTYPES
+from .messages import ALL_MESSAGES, Message
+from .schema import ID_PATTERN, describe
+
+__all__ = ["json_schema", "json_schemas", "protocol_markdown"]
+
+_DTYPE_JSON = {"<f2": "float16", "<f4": "float32", "<f8": "float64", "<i2": "int16", "<i4": "int32", "<i8": "int64",
+               "|u1": "uint8", "<u2": "uint16", "<u4": "uint32"}
+
+
+def _wire_class(cls: type[Message]) -> type[Message]:
+    return getattr(cls, "WIRE", cls)
+
+
+def _text(doc: str | None, first_paragraph: bool = False) -> str:
+    """A docstring as one Markdown line (reST roles and double backticks made plain)."""
+    import re
+
+    text = (doc or "").strip()
+    if first_paragraph:
+        text = text.split("\n\n")[0]
+    text = re.sub(r":[a-z]+:`~?([^`]+)`", r"`\1`", " ".join(text.split()))
+    return text.replace("``", "`")
+
+
+def _kb(n: int) -> str:
+    return f"{n >> 20} MiB" if n >= 1 << 20 else f"{n >> 10} KiB" if n >= 1 << 10 else f"{n} B"
+
+
+def json_schema(cls: type[Message]) -> dict[str, Any]:
+    """A JSON Schema (draft 2020-12) of the msgpack map of message ``cls`` (bin fields as ``contentEncoding``
+    binary; arrays as ``{dtype, shape, data}`` maps)."""
+    props: dict[str, Any] = {"k": {"const": cls.KIND}, "v": {"const": SCHEMA_VERSION}}
+    required = ["k", "v"]
+    for row in describe(_wire_class(cls)):
+        s = row["spec"]
+        if s.kind == "array":
+            p: dict[str, Any] = {
+                "type": "object", "required": ["dtype", "shape", "data"], "additionalProperties": False,
+                "properties": {"dtype": {"enum": sorted(s.dtypes)},
+                               "shape": {"type": "array", "items": {"type": "integer", "minimum": 0},
+                                         "minItems": len(s.shape), "maxItems": len(s.shape)},
+                               "data": {"contentEncoding": "binary",
+                                        "description": "little-endian, row-major, shape × itemsize bytes"}},
+                "x-shape": [d if isinstance(d, int) or d is None else str(d) for d in s.shape],
+            }
+        elif s.kind == "names":
+            p = {"type": "array", "items": {"type": "string", "pattern": ID_PATTERN.pattern},
+                 "maxItems": s.max_len or 1024}
+        elif s.kind == "records":
+            p = {"type": "array", "maxItems": s.max_len or 1024,
+                 "items": {"type": "object", "required": list(s.record_keys), "additionalProperties": False,
+                           "properties": {k: {"type": "string", "maxLength": 64} for k in s.record_keys}}}
+        elif s.kind == "int_pair":
+            p = {"type": "array", "items": {"type": "integer", "minimum": 1, "maximum": s.hi},
+                 "minItems": 2, "maxItems": 2}
+        elif s.kind == "float_map":
+            p = {"type": "object", "additionalProperties": {"type": "number"}, "maxProperties": s.max_len or 32}
+        elif s.kind == "bytes":
+            p = {"contentEncoding": "binary", "maxLength": s.max_len}
+        else:
+            p = {"type": row["json_type"]}
+            if s.kind == "id":
+                p["pattern"] = ID_PATTERN.pattern
+            if s.kind == "text":
+                p["maxLength"] = s.max_len or 256
+                if s.choices:
+                    p["enum"] = list(s.choices)
+            if s.lo is not None:
+                p["minimum"] = s.lo
+            if s.hi is not None:
+                p["maximum"] = s.hi
+        p["description"] = row["doc"] + (f" [{s.unit}]" if s.unit else "")
+        if s.optional or s.when:
+            p = {"anyOf": [p, {"type": "null"}]} if s.optional else p
+        else:
+            required.append(row["name"])
+        props[row["name"]] = p
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "$id": f"rbpose/@v1/{cls.KIND}",
+        "title": cls.KIND,
+        "description": _text(cls.__doc__, first_paragraph=True),
+        "type": "object",
+        "required": required,
+        "properties": props,
+        "x-max-bytes": cls.MAX_BYTES,
+        "x-key": cls.KEY,
+    }
+
+
+def json_schemas() -> dict[str, dict[str, Any]]:
+    """``{kind: JSON Schema}`` of every message kind."""
+    return {cls.KIND: json_schema(cls) for cls in ALL_MESSAGES}
+
+
+def protocol_markdown() -> str:
+    """The whole protocol document (Markdown)."""
+    out = [
+        "# The rbpose wire protocol (version 1)",
+        "",
+        "Generated by `rbpose protocol` from the message declarations (`src/rbpose/proto/messages.py`); do not "
+        "edit by hand. JSON Schemas of every message: [`schemas/`](schemas/).",
+        "",
+        "## Transport",
+        "",
+        "- **Zenoh** (eclipse-zenoh 1.x): publications and queries on the key expressions below. A plain "
+        "`zenoh` session (peer or client) that reaches the deployment's routers or peers can take part.",
+        "- **Encoding**: every message is one **msgpack** map. Two entries come first in meaning: `\"k\"` (the "
+        "message kind string, below) and `\"v\"` (the schema version, "
+        f"`{SCHEMA_VERSION}`). A decoder refuses another kind or version.",
+        "- **Arrays** never travel as nested lists: an array field is a map `{\"dtype\": <numpy dtype string>, "
+        "\"shape\": [dims], \"data\": <bin>}`, little-endian, row-major, `data` exactly `prod(shape) × itemsize` "
+        f"bytes. Wire dtypes: {', '.join(f'`{d}`' for d in sorted(WIRE_DTYPES))}. Floats must be finite.",
+        "- **Strings** are UTF-8; **ids** (cameras, tracks, objects, workers, filters) match "
+        f"`{ID_PATTERN.pattern}`. **Stamps** are integer nanoseconds. Quaternions are unit, **wxyz**; "
+        "translations in metres in the OpenCV camera frame (x right, y down, z forward).",
+        "- **Size caps**: each kind has a cap (below), checked before decoding; larger payloads are refused.",
+        "- **Errors**: a message that fails any rule is refused and counted by the receiver; a refused score "
+        "request is answered with a `score_reply` whose `ok` is false and `error` says why.",
+        "- **Versioning**: every key lives under `rbpose/@v1` (a chunk starting with `@` is never matched by a "
+        "wildcard). A change that an old decoder would misread bumps the version and the prefix; adding an "
+        "optional field does not.",
+        "",
+        "## Key expressions",
+        "",
+        _keys_table(),
+        "",
+        "## Messages",
+        "",
+        "| kind string | key | size cap | what |",
+        "|---|---|---|---|",
+    ]
+    for cls in ALL_MESSAGES:
+        what = _text(cls.__doc__, first_paragraph=True)
+        out.append(f"| `{cls.KIND}` | `{cls.KEY}` | {_kb(cls.MAX_BYTES)} | {what} |")
+    for cls in ALL_MESSAGES:
+        out += ["", f"### `{cls.KIND}`", "", _text(cls.__doc__), "",
+                f"Key `{cls.KEY}`; at most {_kb(cls.MAX_BYTES)}.", "",
+                "| field | type | unit | bounds | presence | meaning |", "|---|---|---|---|---|---|"]
+        for row in describe(_wire_class(cls)):
+            out.append(f"| `{row['name']}` | {row['type']} | {row['unit']} | {row['bounds']} | {row['presence']} | "
+                       f"{row['doc']} |")
+        rules = _rules(cls)
+        if rules:
+            out += ["", "Rules across fields: " + rules]
+    return "\n".join(out) + "\n"
+
+
+def _keys_table() -> str:
+    """The key table of :mod:`rbpose.proto.keys`'s docstring (the one place it is written), as Markdown."""
+    lines = (keys.__doc__ or "").split("\n")
+    rows, cur = [], None
+    bounds = [i for i, line in enumerate(lines) if line.startswith("=====")]
+    cols = [len(c) for c in lines[bounds[0]].split("  ") if c]
+    starts = [0]
+    for c in cols[:-1]:
+        starts.append(starts[-1] + c + 2)
+    for line in lines[bounds[1] + 1:bounds[2]]:
+        cells = [line[a:b].strip() for a, b in zip(starts, [*starts[1:], None], strict=True)]
+        if cells[0]:
+            cur = cells
+            rows.append(cur)
+        elif cur is not None:
+            for i, c in enumerate(cells):
+                if c:
+                    cur[i] = f"{cur[i]} {c}".strip()
+    md = ["| key (under `rbpose/@v1/`) | publisher | subscriber | rate / QoS |", "|---|---|---|---|"]
+    md += ["| " + " | ".join(c.replace("``", "`") for c in r) + " |" for r in rows]
+    return "\n".join(md)
+
+
+_RULES = {
+    "frame": "`rgb8` data is exactly height·width·3 bytes; `jpeg` data starts with the JPEG SOI marker and decodes "
+             "to width × height; depth has shape (height, width) and no negative value; `K` as in "
+             "`rbpose.proto.camera.Intrinsics` (fx, fy > 0, zero skew, last row 0 0 1).",
+    "frame_info": "`K` as for `frame`.",
+    "ground_truth": "quaternions unit (norm within 1e-3); visib_fract in [0, 1]; one entry per name.",
+    "score_request": "at least one particle; every z > 0; support indices in [0, 2^20).",
+    "score_reply": "with `ok` true the four arrays share N (rows) and top_idx / top_sims share k; similarities in "
+                   "[-1, 1]; with `ok` false `error` is required and the arrays are absent.",
+    "track_command": "`start` needs object and camera; a pose needs both quaternion_wxyz (unit) and translation_m "
+                     "(z > 0); bbox w, h > 0 and inside image_size when given; `reset` keeps the track's object "
+                     "and camera when omitted.",
+    "pose_estimate": "quaternion unit (norm within 1e-3); covariance symmetric.",
+}
+
+
+def _rules(cls: type[Message]) -> str:
+    return _RULES.get(cls.KIND, "")
+
+
+def write(docs_dir: str) -> list[str]:
+    """Write ``<docs_dir>/protocol.md`` and ``<docs_dir>/schemas/<kind>.json``; returns the paths written."""
+    from pathlib import Path
+
+    d = Path(docs_dir)
+    (d / "schemas").mkdir(parents=True, exist_ok=True)
+    paths = [d / "protocol.md"]
+    paths[0].write_text(protocol_markdown())
+    for kind, schema in json_schemas().items():
+        p = d / "schemas" / f"{kind}.json"
+        p.write_text(json.dumps(schema, indent=1, ensure_ascii=False) + "\n")
+        paths.append(p)
+    return [str(p) for p in paths]
