@@ -56,7 +56,7 @@ def test_json_schemas_accept_real_messages_and_refuse_broken_ones():
             return [as_json(v) for v in obj]
         return obj.hex() if isinstance(obj, bytes) else obj
 
-    for name, msg in examples().items():
+    for msg in examples().values():
         doc = as_json(msgpack.unpackb(msg.encode(), raw=False))
         jsonschema.validate(doc, schemas[msg.KIND])
         broken = dict(doc, k="nonsense")
