@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Install everything rbpose needs on a fresh Debian/Ubuntu machine, into ./.venv:
-#   1. system libraries for headless EGL rendering (Mesa llvmpipe on CPU, the NVIDIA driver's EGL on a GPU);
+#   1. system libraries for headless EGL rendering (Mesa llvmpipe on CPU, the NVIDIA driver's EGL on a GPU)
+#      and libusb for the RealSense SDK;
 #   2. a virtual environment with the package and its pinned dependencies (torch 2.13.0: an unpinned torch
 #      pulls a multi-GB CUDA build; pyrender 0.1.45 with --no-deps beside PyOpenGL 3.1.10);
 #   3. the object meshes and background images (`rbpose assets fetch`, cached in ./assets).
@@ -8,7 +9,8 @@
 set -euo pipefail
 cd "$(dirname "$0")"
 PY=${PYTHON:-python3}
-APT_PACKAGES="libegl1 libegl-mesa0 libgl1-mesa-dri libgl1 libopengl0 libgbm1"
+# libusb-1.0-0: pyrealsense2 (rbpose camera --source realsense) links against it
+APT_PACKAGES="libegl1 libegl-mesa0 libgl1-mesa-dri libgl1 libopengl0 libgbm1 libusb-1.0-0"
 
 missing=""
 for p in $APT_PACKAGES; do

@@ -1,11 +1,13 @@
 """Frame sources: iterables of :class:`SourceFrame` from a synthetic scene, a video file, an image folder,
-a BOP scene or an OpenCV camera. Pure producers (no bus, no pacing): ``rbpose camera`` publishes them.
+a BOP scene, an OpenCV camera, an Intel RealSense camera (:mod:`rbpose.scene.realsense`) or an MCAP recording
+(:mod:`rbpose.scene.recording`). Pure producers (no bus, no pacing): ``rbpose camera`` publishes them.
 
 :func:`open_source` parses a short spec::
 
     synth:006_mustard_bottle,005_tomato_soup_can   (options: frames, seed, config)
     video:/path/clip.mp4      images:/path/folder     bop:/path/dataset[:scene_id]     device:0
-    /path/clip.mp4 | /path/folder | /path/bop_dataset  (guessed from the path)
+    realsense:[SERIAL]        mcap:/path/run.mcap     (options: camera)
+    /path/clip.mp4 | /path/folder | /path/bop_dataset | /path/run.mcap  (guessed from the path)
 
 Intrinsics: sources without calibration (video, images, device) use ``K`` if given, else a guess
 (:func:`rbpose.scene.synth.default_K`: f = 600 px at 640 px width) — pass the real ``K`` for real poses.
@@ -241,8 +243,16 @@ def open_source(spec: str, K: np.ndarray | None = None, **options) -> FrameSourc
     """A :class:`FrameSource` from a spec string (see the module docstring). ``options`` go to the class
     (e.g. ``n_frames``, ``seed``, ``config`` for synth; ``fps``, ``start_ns``, ``loop``)."""
     kind, _, rest = spec.partition(":")
-    if kind not in ("synth", "video", "images", "bop", "device"):
+    if kind not in ("synth", "video", "images", "bop", "device", "realsense", "mcap"):
         kind, rest = "", spec
+    if kind == "realsense":
+        from .realsense import RealSenseSource
+
+        return RealSenseSource(serial=rest or None, **options)
+    if kind == "mcap" or (not kind and rest.endswith(".mcap")):
+        from .recording import McapSource
+
+        return McapSource(rest, **options)
     if kind == "synth":
         objects = [s for s in rest.split(",") if s]
         if not objects:
@@ -267,4 +277,5 @@ def open_source(spec: str, K: np.ndarray | None = None, **options) -> FrameSourc
             return BopSource(p, **options)
         return ImageFolderSource(p, K=K, **options)
     raise FileNotFoundError(f"frame source {spec!r}: no such file, folder or device "
-                            "(use synth:OBJ,..., video:PATH, images:DIR, bop:DIR[:SCENE] or device:N)")
+                            "(use synth:OBJ,..., video:PATH, images:DIR, bop:DIR[:SCENE], device:N, "
+                            "realsense:[SERIAL] or mcap:FILE)")

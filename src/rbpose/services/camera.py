@@ -1,9 +1,16 @@
-"""``rbpose camera``: publish frames from a synthetic scene, a video file, an image folder, a BOP scene or an
-OpenCV device, at a set rate (or as fast as possible), through :class:`rbpose.client.CameraClient`.
+"""``rbpose camera``: publish frames from a synthetic scene, a video file, an image folder, a BOP scene, an
+OpenCV device, an Intel RealSense camera or an MCAP recording, at a set rate (or as fast as possible), through
+:class:`rbpose.client.CameraClient`.
 
 The synthetic source also publishes the ground truth of every frame on ``cam/<camera>/gt``. Synthetic
 frames are rendered before publishing starts (``--no-prerender`` renders live), so the rendering cost does not
 disturb the timing of the pipeline it feeds.
+
+Timing and stamps by source: ``realsense`` frames go out as the device delivers them, stamped with their
+capture time; ``mcap`` frames keep their recorded frame ids and the recorded intervals between their stamps
+(all stamps shifted by one constant so that the first frame is stamped "now"), and are paced by those
+intervals unless ``--fps`` is given (``--fps 0``: as fast as possible; with ``--lockstep``: as fast as the
+tracks follow); every other source is paced at ``--fps`` (default 30) and stamped at publication.
 """
 
 from __future__ import annotations
@@ -27,12 +34,15 @@ log = logging.getLogger("rbpose.camera")
 @dataclass
 class CameraFrame:
     """One frame from a source: rgb (H, W, 3) uint8, K (3, 3), optional depth (H, W) float32 m, ground truth
-    as ``[(object name, T_cam_obj (4, 4), visible fraction)]`` (empty for real cameras)."""
+    as ``[(object name, T_cam_obj (4, 4), visible fraction)]`` (empty for real cameras), and where the source
+    has them the capture stamp (ns) and recorded frame id."""
 
     rgb: np.ndarray
     K: np.ndarray
     depth: np.ndarray | None = None
     gt: list[tuple[str, np.ndarray, float]] = field(default_factory=list)
+    stamp_ns: int | None = None  # capture time (ns) where the source knows it (realsense, mcap)
+    frame_id: int | None = None  # the recorded frame id (mcap)
 
 
 def synthetic_config_from_args(args: argparse.Namespace):
@@ -41,7 +51,7 @@ def synthetic_config_from_args(args: argparse.Namespace):
     return SynthConfig(
         width=args.width,
         height=args.height,
-        fps=args.fps if args.fps > 0 else 30.0,
+        fps=args.fps if args.fps else 30.0,
         occlusion_start=args.occlusion_start,
         occlusion_frames=args.occlusion_frames,
         translation_speed=args.translation_speed,
@@ -108,18 +118,50 @@ def recorded_frames(args: argparse.Namespace) -> Iterator[CameraFrame]:
             return
 
 
-SOURCES = ("synthetic", "video", "images", "bop", "device")
+def mcap_frames(args: argparse.Namespace) -> Iterator[CameraFrame]:
+    """Frames of one camera of an MCAP recording (:class:`rbpose.scene.recording.McapSource`): the recorded
+    camera named ``--camera`` if the file has it, else the file's only camera."""
+    from rbpose.scene.recording import McapRecording, McapSource
+
+    with McapRecording(args.path) as rec:
+        cameras = rec.cameras
+    recorded = args.camera if args.camera in cameras else None
+    while True:
+        with McapSource(args.path, recorded) as src:
+            for f in src:
+                yield CameraFrame(f.rgb, f.K, f.depth if args.depth else None, [(n, T, 1.0) for n, T in f.gt],
+                                  stamp_ns=f.stamp_ns, frame_id=f.frame_id)
+        if not args.loop:
+            return
+
+
+def realsense_frames(args: argparse.Namespace) -> Iterator[CameraFrame]:
+    """Colour (and with ``--depth``, depth aligned to colour, metres) of a RealSense camera
+    (:class:`rbpose.scene.realsense.RealSenseSource`), stamped with their capture time."""
+    from rbpose.scene.realsense import RealSenseSource
+
+    with RealSenseSource(serial=args.serial, width=args.width, height=args.height, fps=int(args.fps or 30),
+                         depth=args.depth) as src:
+        for f in src:
+            yield CameraFrame(f.rgb, f.K, f.depth, stamp_ns=f.stamp_ns)
+
+
+SOURCES = ("synthetic", "video", "images", "bop", "device", "realsense", "mcap")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_bus_arguments(parser)
     parser.add_argument("--source", choices=SOURCES, default="synthetic")
     parser.add_argument("--camera", default="cam0", help="camera id (default cam0)")
-    parser.add_argument("--path", help="video file, image folder, BOP dataset folder, or device index")
-    parser.add_argument("--fps", type=float, default=30.0, help="publish rate (0 = as fast as possible)")
+    parser.add_argument("--path", help="video file, image folder, BOP dataset folder, device index, or MCAP file")
+    parser.add_argument("--fps", type=float,
+                        help="publish rate (default 30; 0 = as fast as possible; mcap: default the recorded timing; "
+                             "realsense: the stream rate, default 30)")
     parser.add_argument("--K", help="intrinsics fx,fy,cx,cy for video / image / device sources")
     parser.add_argument("--jpeg", type=int, metavar="QUALITY", help="send JPEG instead of raw RGB")
-    parser.add_argument("--depth", action="store_true", help="send depth when the source has it")
+    parser.add_argument("--depth", action="store_true",
+                        help="send depth when the source has it (realsense: stream depth aligned to colour)")
+    parser.add_argument("--serial", help="realsense: the camera's serial number (default: the first camera found)")
     parser.add_argument("--loop", action="store_true", help="start again at the end")
     parser.add_argument("--max-frames", type=int, help="stop after this many frames")
     parser.add_argument("--lockstep", type=float, metavar="TIMEOUT_S",
@@ -136,8 +178,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--objects", default="006_mustard_bottle", help="comma-separated object names")
     g.add_argument("--frames", type=int, default=300, help="scene length in frames")
     g.add_argument("--seed", type=int, default=0)
-    g.add_argument("--width", type=int, default=640)
-    g.add_argument("--height", type=int, default=480)
+    g.add_argument("--width", type=int, default=640, help="image width, px (synthetic and realsense)")
+    g.add_argument("--height", type=int, default=480, help="image height, px (synthetic and realsense)")
     g.add_argument("--occlusion-start", type=int, help="first frame of a full occlusion")
     g.add_argument("--occlusion-frames", type=int, default=0, help="length of the full occlusion")
     g.add_argument("--translation-speed", type=float, default=0.10, help="m/s")
@@ -148,11 +190,52 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def frames_for(args: argparse.Namespace) -> Iterator[CameraFrame]:
+    if args.fps is not None and not (np.isfinite(args.fps) and args.fps >= 0):
+        raise ValueError(f"--fps must be >= 0, got {args.fps}")
     if args.source == "synthetic":
         return synthetic_frames(args, args.prerender)
+    if args.source == "realsense":
+        return realsense_frames(args)
     if args.path is None:
         raise ValueError(f"--source {args.source} needs --path")
+    if args.source == "mcap":
+        return mcap_frames(args)
     return recorded_frames(args)
+
+
+class _Pacer:
+    """When to publish the next frame: at ``1 / fps`` intervals, by the recorded stamps of the frames
+    (``recorded``), or not at all (``period_s`` 0, e.g. a camera that paces itself). Never catches up with a
+    burst after running late. ``clock`` (seconds, monotonic) is injectable for tests."""
+
+    def __init__(self, period_s: float, recorded: bool, clock=time.monotonic) -> None:
+        self.period_s, self.recorded, self.clock = period_s, recorded, clock
+        self._t_next = clock()
+        self._last_stamp: int | None = None
+
+    def delay(self, frame: CameraFrame) -> float:
+        """Seconds to wait before publishing ``frame`` (called once per frame, after the previous one)."""
+        now = self.clock()
+        if self.recorded and frame.stamp_ns is not None:
+            step = 0.0 if self._last_stamp is None else max(0, frame.stamp_ns - self._last_stamp) / 1e9
+            self._last_stamp = frame.stamp_ns
+            step = min(step, 5.0)  # a gap in the recording is not replayed as a long silence
+        else:
+            step = self.period_s
+        self._t_next += step
+        if self._t_next < now:
+            self._t_next = now  # running late: do not try to catch up with a burst
+        return self._t_next - now
+
+
+def _pacer(args: argparse.Namespace) -> _Pacer:
+    if args.source == "realsense":
+        return _Pacer(0.0, recorded=False)  # the device delivers at its stream rate (--fps)
+    if args.fps is not None:
+        return _Pacer(1.0 / args.fps if args.fps > 0 else 0.0, recorded=False)
+    if args.source == "mcap":
+        return _Pacer(0.0, recorded=True)
+    return _Pacer(1.0 / 30.0, recorded=False)
 
 
 class _Lockstep:
@@ -196,8 +279,9 @@ def run(args: argparse.Namespace) -> int:
 
     stop = StopFlag()
     frames = frames_for(args)
-    first = next(frames)  # renders / opens the source before connecting
-    period = 1.0 / args.fps if args.fps > 0 else 0.0
+    first = next(frames, None)  # renders / opens the source before connecting
+    if first is None:
+        raise ValueError(f"--source {args.source}: no frames to publish")
     bus = bus_config_from_args(args, role="camera")
     with session(bus) as s, CameraClient(args.camera, session=s, jpeg_quality=args.jpeg) as cam:
         if args.wait_roles:
@@ -212,13 +296,25 @@ def run(args: argparse.Namespace) -> int:
         if args.wait_subscribers > 0 and not cam.wait_for_subscribers(args.wait_subscribers):
             log.warning("no GPU worker subscribes to camera %s yet; publishing anyway", args.camera)
         print(f"rbpose camera {args.camera}: publishing ({args.source})", flush=True)
-        t_next = time.monotonic()
         n = 0
         frame = first
         lock = _Lockstep(s, args.camera) if args.lockstep else None
+        shift: int | None = None  # mcap: recorded stamp -> published stamp
+        last_stamp = -1
+        pacer = _pacer(args)
+        pacer.delay(first)
         while not stop.is_set():
-            stamp = time.time_ns()
-            fid = cam.publish(frame.rgb, frame.K, stamp_ns=stamp, depth=frame.depth)
+            if args.source == "mcap" and frame.stamp_ns is not None:
+                if shift is None or frame.stamp_ns + shift <= last_stamp:  # first frame, or the file looped
+                    shift = max(time.time_ns(), last_stamp + 1) - frame.stamp_ns
+                stamp = frame.stamp_ns + shift
+            elif frame.stamp_ns is not None:
+                stamp = frame.stamp_ns
+            else:
+                stamp = time.time_ns()
+            last_stamp = stamp
+            fid_in = frame.frame_id if frame.frame_id is not None and frame.frame_id >= cam.next_frame_id else None
+            fid = cam.publish(frame.rgb, frame.K, stamp_ns=stamp, depth=frame.depth, frame_id=fid_in)
             if frame.gt:
                 cam.publish_ground_truth(
                     fid,
@@ -236,12 +332,8 @@ def run(args: argparse.Namespace) -> int:
             frame = next(frames, None)
             if frame is None:
                 break
-            if period:
-                t_next += period
-                delay = t_next - time.monotonic()
-                if delay > 0:
-                    stop.wait(delay)
-                else:
-                    t_next = time.monotonic()  # running late: do not try to catch up with a burst
+            delay = pacer.delay(frame)
+            if delay > 0:
+                stop.wait(delay)
         print(f"rbpose camera {args.camera}: published {n} frames", flush=True)
     return 0

@@ -1,8 +1,11 @@
-"""``rbpose watch``: the consumer — poses as a live table or JSON lines, optionally recorded to a folder.
+"""``rbpose watch``: the consumer — poses as a live table or JSON lines, optionally recorded.
 
 ``--record DIR`` writes ``poses.jsonl``, ``gt.jsonl`` (ground truth of synthetic cameras) and ``frames.jsonl``
-(frame notices), which ``rbpose demo`` and ``rbpose eval`` score afterwards. Malformed messages are counted
-and skipped.
+(frame notices), which ``rbpose demo`` and ``rbpose eval`` score afterwards. ``--record FILE.mcap`` writes an
+MCAP file instead, with the frames (pixels and depth, as sent), frame notices, ground truth, poses, track
+commands and GPU worker statuses of every camera and track (format: :mod:`rbpose.scene.recording`; writer:
+:mod:`rbpose.services.tools.record`); ``rbpose camera --source mcap --path FILE.mcap`` replays it. Malformed
+messages are counted and skipped (never recorded).
 """
 
 from __future__ import annotations
@@ -65,7 +68,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--object", help="only this object")
     parser.add_argument("--camera", help="only this camera")
     parser.add_argument("--json", action="store_true", help="JSON lines on stdout instead of a table")
-    parser.add_argument("--record", metavar="DIR", help="record poses, ground truth and frame notices to DIR")
+    parser.add_argument("--record", metavar="DIR|FILE.mcap",
+                        help="record poses, ground truth and frame notices to DIR (JSON lines), or everything "
+                             "(frames, notices, ground truth, poses, track commands, worker statuses) to an MCAP "
+                             "file when the name ends in .mcap")
     parser.add_argument("--duration", type=float, help="stop after this many seconds")
     parser.add_argument("--quiet", action="store_true", help="no table / progress output")
 
@@ -94,26 +100,56 @@ class _Stats:
         return "\n".join(rows)
 
 
+def _recording_target(value: str | None) -> tuple[Path | None, Path | None]:
+    """``(folder, mcap file)`` of ``--record``: a name ending in ``.mcap`` is an MCAP file, anything else a folder."""
+    if not value:
+        return None, None
+    path = Path(value)
+    if path.suffix.lower() == ".mcap":
+        if path.is_dir():
+            raise ValueError(f"--record {value}: a folder of that name exists; give a file name")
+        return None, path
+    return path, None
+
+
 def run(args: argparse.Namespace) -> int:
+    out_dir, mcap_path = _recording_target(args.record)
     stop = StopFlag()
     bad = BadInputLog(log)
-    out_dir = Path(args.record) if args.record else None
     files = {}
+    recorder = None
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
         files = {name: open(out_dir / f"{name}.jsonl", "w") for name in ("poses", "gt", "frames")}
+    if mcap_path is not None:
+        from .record import McapRecorder
+
+        recorder = McapRecorder(mcap_path)
+    recording = out_dir is not None or recorder is not None
     stats = _Stats()
     end = time.monotonic() + args.duration if args.duration else None
     try:
-        with session(bus_config_from_args(args, role="monitor" if out_dir else "consumer")) as s:
+        with session(bus_config_from_args(args, role="monitor" if recording else "consumer")) as s:
             poses = FifoSubscriber(s, keys.pose(args.track) if args.track else keys.ALL_POSES, maxsize=100_000)
-            gts = FifoSubscriber(s, keys.ALL_GROUND_TRUTH, maxsize=100_000) if out_dir else None
-            infos = FifoSubscriber(s, keys.ALL_FRAME_INFOS, maxsize=100_000) if out_dir else None
+            gts = FifoSubscriber(s, keys.ALL_GROUND_TRUTH, maxsize=100_000) if recording else None
+            infos = FifoSubscriber(s, keys.ALL_FRAME_INFOS, maxsize=100_000) if recording else None
+            # MCAP only: the pixels (bounded: ~64 frames wait while the file is written), commands, statuses
+            extra = [FifoSubscriber(s, k, maxsize=m) for k, m in (
+                (keys.ALL_FRAMES, 64), (keys.ALL_TRACK_COMMANDS, 10_000), (keys.ALL_WORKER_STATUS, 10_000))
+            ] if recorder is not None else []
             token = s.liveliness().declare_token(keys.alive("consumer", f"watch-{__import__('os').getpid()}"))
-            print("rbpose watch: listening", file=sys.stderr, flush=True)
+            print(f"rbpose watch: listening{f', recording to {mcap_path}' if recorder else ''}", file=sys.stderr,
+                  flush=True)
             next_table = time.monotonic() + 1.0
-            while not stop.is_set() and (end is None or time.monotonic() < end):
-                item = poses.get(timeout=0.05)
+
+            def record(item: tuple[str, bytes]) -> None:
+                try:
+                    recorder.add(item[0], item[1])
+                except (ProtocolError, ValueError) as exc:
+                    bad.refuse("recording", f"{item[0]}: {exc}")
+
+            def drain(timeout: float) -> None:
+                item = poses.get(timeout=timeout)
                 while item is not None:
                     try:
                         p = PoseEstimate.decode(item[1])
@@ -128,7 +164,12 @@ def run(args: argparse.Namespace) -> int:
                             print(json.dumps(pose_to_json(p)), flush=True)
                         if files:
                             files["poses"].write(json.dumps(pose_to_json(p)) + "\n")
+                        if recorder is not None:
+                            record(item)
                     item = poses.get(timeout=0)
+                for sub in extra:
+                    while (it := sub.get(timeout=0)) is not None:
+                        record(it)
                 for sub, name, cls, conv in ((gts, "gt", GroundTruth, gt_to_json), (infos, "frames", FrameInfo, None)):
                     while sub is not None and (it := sub.get(timeout=0)) is not None:
                         try:
@@ -136,7 +177,11 @@ def run(args: argparse.Namespace) -> int:
                         except ProtocolError as exc:
                             bad.refuse(cls.KIND, str(exc))
                             continue
-                        if conv is not None:
+                        if recorder is not None:
+                            record(it)
+                        if not files:
+                            stats.frames += conv is None
+                        elif conv is not None:
                             files[name].write(json.dumps(conv(m)) + "\n")
                         else:
                             stats.frames += 1
@@ -151,12 +196,23 @@ def run(args: argparse.Namespace) -> int:
                                 )
                                 + "\n"
                             )
+
+            while not stop.is_set() and (end is None or time.monotonic() < end):
+                drain(0.05)
                 if not args.json and not args.quiet and time.monotonic() >= next_table:
                     next_table += 1.0
-                    head = f"frames seen: {stats.frames}  " if out_dir else ""
+                    head = f"frames seen: {stats.frames}  " if recording else ""
                     print(f"{head}bad messages: {bad.total}\n{stats.table()}", file=sys.stderr, flush=True)
+            drain(0)  # what arrived before the stop
             token.undeclare()
+            dropped = sum(sub.dropped for sub in extra)
     finally:
         for f in files.values():
             f.close()
+        if recorder is not None:
+            recorder.close()
+    if recorder is not None:
+        print(json.dumps({"recording": str(mcap_path), "messages": dict(recorder.counts),
+                          "frames_dropped_by_subscriber": dropped, "bad_messages": bad.total}),
+              file=sys.stderr, flush=True)
     return 0
