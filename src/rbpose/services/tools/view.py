@@ -1,5 +1,7 @@
 """``rbpose view``: a consumer that draws the poses of a camera's tracks on its frames and writes an overlay
-video (MP4) or a window-less PNG stream (``--png-dir``); optionally it also logs to a rerun viewer.
+video (MP4) or a window-less PNG stream (``--png-dir``); optionally it also logs to a rerun viewer. With
+``--foxglove`` it serves a live Foxglove view instead (images, calibration, transforms, meshes, stats of every
+camera and track: :mod:`rbpose.services.tools.foxglove_bridge`).
 
 It subscribes to the camera's full frames (``cam/<camera>/frame``) and to the poses (``track/*/pose``, or one
 ``--track``) of that camera, and matches them **by frame id**: the last ``--keep-frames`` frames wait in a
@@ -270,11 +272,19 @@ def rerun_available() -> bool:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_bus_arguments(parser)
-    parser.add_argument("--camera", default="cam0", help="camera id (default cam0)")
+    parser.add_argument("--camera", help="camera id (default cam0; with --foxglove: every camera)")
     parser.add_argument("--track", help="only this track (default: every track of the camera)")
     out = parser.add_mutually_exclusive_group()
     out.add_argument("--out", help="overlay video file (default overlay.mp4; Motion-JPEG .avi if mp4v fails)")
     out.add_argument("--png-dir", help="write one PNG per frame into this folder instead of a video")
+    out.add_argument("--foxglove", action="store_true",
+                     help="serve a live Foxglove WebSocket view (images, calibration, /tf, meshes, stats) instead")
+    g = parser.add_argument_group("Foxglove (--foxglove)")
+    g.add_argument("--port", type=int, default=8765, help="WebSocket port (default 8765; 0 = any free port)")
+    g.add_argument("--host", default="127.0.0.1",
+                   help="address to serve on (default 127.0.0.1; 0.0.0.0 for other hosts)")
+    g.add_argument("--jpeg-quality", type=int, default=80, help="JPEG quality of rgb8 frames sent (1..100)")
+    g.add_argument("--max-faces", type=int, default=2000, help="triangles per object mesh sent (decimated)")
     parser.add_argument("--fps", type=float, default=30.0, help="frame rate written into the video")
     parser.add_argument("--duration", type=float, help="stop after this many seconds")
     parser.add_argument("--frames", type=int, help="stop after writing this many frames")
@@ -287,6 +297,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _check_args(args: argparse.Namespace) -> None:
+    args.camera = args.camera or "cam0"
     keys.check_id(args.camera, "camera")
     if args.track:
         keys.check_id(args.track, "track")
@@ -301,6 +312,10 @@ def _check_args(args: argparse.Namespace) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if getattr(args, "foxglove", False):
+        from .foxglove_bridge import run as run_foxglove
+
+        return run_foxglove(args)
     _check_args(args)
     from rbpose.evaluation.overlay import OverlayVideoWriter
 
