@@ -62,3 +62,67 @@ def test_ctrl_c_leaves_no_process_behind(tmp_path, mustard_model):
     _, alive = psutil.wait_procs(children, timeout=15)
     assert not alive, [c.cmdline() for c in alive]
     assert proc.returncode in (0, 130), proc.returncode
+
+
+def _clean_env(model_dir) -> dict[str, str]:
+    """The test's environment without any RBPOSE_ZENOH_* (the joining command must stand on its flags alone)."""
+    env = {k: v for k, v in _env(model_dir).items() if not k.startswith("RBPOSE_ZENOH")}
+    return env
+
+
+def test_demo_prints_its_endpoint_and_watch_joins_it(tmp_path, mustard_model):
+    """``rbpose demo --listen tcp/127.0.0.1:PORT`` prints the command to join; that very command (with --json)
+    receives the demo's poses while it runs."""
+    import re
+
+    from conftest import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    env = _clean_env(mustard_model)
+    demo = subprocess.Popen(
+        [sys.executable, "-m", "rbpose.services.cli", "demo", "--listen", endpoint, "--frames", "150",
+         "--occlusion-start", "-1", "--no-video", "--out", str(tmp_path / "run")],
+        env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )
+    watch = None
+    try:
+        command = None
+        for line in demo.stdout:
+            m = re.search(r"join it with: (rbpose watch --connect (\S+))", line)
+            if m:
+                command, joined = m.group(1), m.group(2)
+                break
+        assert command is not None, "the demo did not print how to join it"
+        assert joined == endpoint
+        watch = subprocess.Popen(
+            [sys.executable, "-m", "rbpose.services.cli", *command.split()[1:], "--json", "--duration", "120"],
+            env=env, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+        )
+        first = json.loads(watch.stdout.readline())  # blocks until a pose arrives (or watch ends: "" -> error)
+        assert first["track"] == "demo" and first["camera"] == "cam0" and first["object"] == "006_mustard_bottle"
+        for _ in demo.stdout:  # let the demo finish (its output must be read, or it blocks)
+            pass
+        assert demo.wait(120) == 0
+    finally:
+        for p in (watch, demo):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.wait()
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())  # the demo's own run went on as usual
+    assert summary["frames"] > 0 and summary["poses"] > 0, summary
+
+
+def test_demo_refuses_a_bad_or_taken_listen_endpoint(tmp_path, mustard_model):
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        for value, message in ((f"tcp/127.0.0.1:{port}", "cannot listen there"),
+                               ("udp/127.0.0.1:7447", "tcp/HOST:PORT"), ("tcp/127.0.0.1:0", "tcp/HOST:PORT")):
+            proc = subprocess.run(
+                [sys.executable, "-m", "rbpose.services.cli", "demo", "--listen", value, "--out", str(tmp_path)],
+                env=_env(mustard_model), capture_output=True, text=True, timeout=60,
+            )
+            assert proc.returncode == 2 and message in proc.stderr, (value, proc.stderr[-2000:])

@@ -6,6 +6,9 @@ worker and a consumer (``rbpose watch --record``). The track is started from the
 ground truth is used after that. At the end the run is scored and ``--out DIR`` (default
 ``runs/<timestamp>/``) holds ``summary.json``, an overlay video, trajectory and error plots, per-frame errors
 and the raw recording.
+
+The demo's bus is a peer listening on a loopback endpoint (a free port, or ``--listen tcp/HOST:PORT``); it
+prints how to join it from another terminal (``rbpose watch --connect tcp/127.0.0.1:PORT``, or ``rbpose view``).
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import socket
 import sys
 import time
 from datetime import datetime
@@ -55,6 +59,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="extra argument for the GPU worker (repeatable), e.g. --gpu-arg=--threads=1",
     )
     parser.add_argument(
+        "--listen",
+        metavar="tcp/HOST:PORT",
+        help="the endpoint of the demo's bus, to join it from other terminals (default: a free port on 127.0.0.1)",
+    )
+    parser.add_argument(
         "--lockstep",
         action="store_true",
         help="publish each frame only once its pose is out (accuracy independent of speed)",
@@ -87,22 +96,48 @@ def _scene(args: argparse.Namespace):
                           config=camera.synthetic_config_from_args(cam))
 
 
+def listen_endpoint(value: str | None) -> tuple[str, str]:
+    """``(listen, join)`` endpoints of the demo's bus from ``--listen`` (``tcp/HOST:PORT``; default a free port on
+    127.0.0.1): the hub listens on ``listen``; ``join`` is what a process on this host connects to (127.0.0.1
+    for a wildcard host). Raises ValueError for a malformed endpoint or a port that is taken."""
+    if value is None:
+        ep = f"tcp/127.0.0.1:{free_port()}"
+        return ep, ep
+    proto, _, hostport = value.partition("/")
+    host, _, port_s = hostport.rpartition(":")
+    if proto != "tcp" or not host or not port_s.isdigit() or not 1 <= int(port_s) <= 65535:
+        raise ValueError(f"--listen must be tcp/HOST:PORT with a port in 1..65535, got {value!r}")
+    port = int(port_s)
+    bind_host = host.strip("[]")
+    family = socket.AF_INET6 if ":" in bind_host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as sock:
+        try:
+            sock.bind((bind_host, port))
+        except OSError as exc:
+            raise ValueError(f"--listen {value}: cannot listen there ({exc.strerror or exc})") from None
+    wildcard = bind_host in ("0.0.0.0", "::")
+    join = f"tcp/{'127.0.0.1' if wildcard else host}:{port}"
+    return value, join
+
+
 def run(args: argparse.Namespace) -> int:
     from rbpose.client import TrackerClient
 
+    endpoint, join = listen_endpoint(args.listen)
     folder = model_folder(args.object)
     out = Path(args.out) if args.out else runs_dir() / datetime.now().strftime("%Y%m%d-%H%M%S")
     out.mkdir(parents=True, exist_ok=True)
     scene = _scene(args)
     T0 = scene.poses(0)[0]
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    env = bus_env(endpoint)
+    env = bus_env(join)
     stop = StopFlag()
     t_start = time.monotonic()
     print(
         f"rbpose demo: {args.object}, {args.frames} frames at {args.fps:g} Hz, {args.particles} particles -> {out}",
         flush=True,
     )
+    print(f"rbpose demo: bus on {endpoint}; join it with: rbpose watch --connect {join}   (or rbpose view "
+          f"--connect {join} --foxglove)", flush=True)
     hub_cfg = BusConfig(mode="peer", listen=(endpoint,), connect=(), multicast=False)
     with session(hub_cfg) as hub, ProcessGroup(env, out / "logs", echo=True) as group:
         group.start("gpu", ["gpu-worker", "--id", "gpu0", "--model", str(folder), *args.gpu_arg])
