@@ -275,14 +275,26 @@ class Encoder:
 
         Inputs are scaled to [0, 1] and laid out channels_last in the compute dtype. B may be 0.
         """
+        return self.head(self.features(crops))
+
+    def features(self, crops: np.ndarray | torch.Tensor) -> torch.Tensor:
+        """The convolutional part: flattened feature maps (B, F) in the compute dtype of crops (B, S, S, 3)
+        uint8 RGB (``encode = head ∘ features``)."""
         t = _crops_to_tensor(crops, self.input_size)
         if t.shape[0] == 0:
-            return torch.zeros((0, self.code_dim), dtype=torch.float32, device=self.device)
+            side = self.input_size // 16
+            return torch.zeros((0, self.profile.filters[-1] * side * side), dtype=self.dtype, device=self.device)
         with torch.inference_mode():
             x = t.to(self.device, non_blocking=True).permute(0, 3, 1, 2).to(self.dtype).div_(255.0)
             x = x.contiguous(memory_format=torch.channels_last)
-            z = self.net(x).float()
-            return torch.nn.functional.normalize(z, dim=1)
+            return torch.flatten(self.net.conv(x), 1)
+
+    def head(self, features: torch.Tensor) -> torch.Tensor:
+        """Unit codes (B, D) float32 of :meth:`features` (the fully connected layer, then L2 normalisation)."""
+        if features.shape[0] == 0:
+            return torch.zeros((0, self.code_dim), dtype=torch.float32, device=self.device)
+        with torch.inference_mode():
+            return torch.nn.functional.normalize(self.net.fc(features).float(), dim=1)
 
     def __repr__(self) -> str:
         return (f"Encoder(profile={self.profile.name}, input_size={self.input_size}, device={self.device}, "

@@ -14,9 +14,9 @@ Batch invariance: matrix products on CPU (MKL/oneDNN) and GPU (cuBLAS/cuDNN) pic
 particle's code can change in the last bits with the batch it is encoded in (measured here: fully connected
 layers and the codebook matmul differ by ~1e-6 between batch sizes, convolutions do not). With
 ``batch_invariant=True`` (default) the encoder and the matmul always run on fixed-size chunks of
-``chunk_rois`` rows (the last one zero-padded), which makes every result bit-identical whatever the batch
-composition, at the cost of padding (< ``chunk_rois`` rows per object and call; a 1-RoI job costs a whole
-chunk). ``batch_invariant=False``
+``chunk_rois`` rows (the convolutions unpadded, the fully connected head and the matmul on chunks zero-padded
+to ``chunk_rois`` rows), which makes every result bit-identical whatever the batch composition; the padding
+costs only head and matmul rows. ``batch_invariant=False``
 makes one call per object (results then agree to ~1e-6 in float32 and ~1e-2 in bfloat16).
 
 Precision: codes are held on the encoder's device, float32 on CPU (bf16 matmul output would quantise cosines
@@ -247,22 +247,25 @@ class ObjectScorer:
         return crop_rois(image, K, translations, self.geometry, method=self.crop_method)
 
     def encode(self, crops: np.ndarray | torch.Tensor) -> torch.Tensor:
-        """Codes (B, D) float32 unit rows on ``self.device`` of crops (B, S, S, 3) uint8."""
+        """Codes (B, D) float32 unit rows on ``self.device`` of crops (B, S, S, 3) uint8.
+
+        Batch invariant: the convolutions (most of the work) run on chunks of ``chunk_rois`` rows without
+        padding — their per-row results do not depend on the batch size (measured, and tested bit for bit) —
+        and only the fully connected head, whose kernels do, runs on chunks zero-padded to ``chunk_rois`` rows
+        (cheap). So a 1-RoI job costs one RoI of convolution, not a whole chunk.
+        """
         n = int(crops.shape[0])
         if not self.batch_invariant or n == 0:
             return self.encoder.encode(crops)
         C = self.chunk_rois
+        feats = torch.cat([self.encoder.features(crops[start : start + C]) for start in range(0, n, C)])
         out = []
         for start in range(0, n, C):
-            chunk = crops[start : start + C]
+            chunk = feats[start : start + C]
             m = int(chunk.shape[0])
-            if m < C:  # zero-pad so every call has the same shape (hence the same kernels)
-                if isinstance(chunk, np.ndarray):
-                    pad = np.zeros((C - m,) + chunk.shape[1:], dtype=chunk.dtype)
-                    chunk = np.concatenate([chunk, pad])
-                else:
-                    chunk = torch.cat([chunk, chunk.new_zeros((C - m,) + tuple(chunk.shape[1:]))])
-            out.append(self.encoder.encode(chunk)[:m])
+            if m < C:  # zero-pad so every call of the head has the same shape (hence the same kernels)
+                chunk = torch.cat([chunk, chunk.new_zeros((C - m, chunk.shape[1]))])
+            out.append(self.encoder.head(chunk)[:m])
         return torch.cat(out)
 
     def similarities(self, codes: torch.Tensor) -> torch.Tensor:
