@@ -14,6 +14,17 @@ What a scene contains (all configurable):
 - slow lighting changes (ambient and directional intensity, light direction, colour temperature);
 - a real background image (from ``rbpose assets fetch``) composited behind the render, at a constant depth;
 - motion blur along each frame's image motion, Gaussian sensor noise, JPEG artefacts, depth noise.
+
+Options for harder scenes (all off by default; a default scene is the same, pixel for pixel, as before they
+existed, because each option draws from its own random stream ``default_rng([seed, tag])``):
+- ``occluder_passes``: annotated object 1 (the occluder) passes in front of annotated object 0 (the target)
+  that many times, each pass planned to hide a fraction in ``occluder_hide`` of the target at its peak;
+- ``occlusion_jump_m`` / ``occlusion_jump_deg``: in the middle of the full-occlusion period every annotated
+  object's pose jumps by that distance (random direction, kept in view) and rotation (random axis);
+- ``gain_range``: an image gain that swings between the two values over time (exposure), ``light_tint``: a
+  slowly changing colour of the light (per-channel gains of that relative amplitude);
+- ``orbit_radius_m``: the annotated objects circle one common centre, equally spaced, on an orbit tilted
+  ``orbit_tilt_deg`` out of the horizontal plane, so that they pass in front of each other.
 """
 
 from __future__ import annotations
@@ -31,7 +42,8 @@ from rbpose.scene.renderer import Light, Lights, Renderer, RenderMesh
 
 _SKY_TEXTURES = {"cloudy", "dawn", "night", "stormy"}
 
-__all__ = ["SynthConfig", "SynthObjectGT", "SynthFrame", "SyntheticScene", "default_K", "textured_plane"]
+__all__ = ["SynthConfig", "SynthObjectGT", "SynthFrame", "SyntheticScene", "default_K", "textured_plane", "write_scene",
+           "write_synthetic_dataset"]
 
 
 @dataclass(frozen=True)
@@ -64,6 +76,18 @@ class SynthConfig:
     background_depth_range: tuple[float, float] = (1.6, 3.0)
     msaa: bool = False
     max_texture_px: int = 1024
+    # -- options for harder scenes (see the module docstring); the defaults leave a scene as it always was
+    occluder_passes: int = 0  # passes of annotated object 1 in front of annotated object 0
+    occluder_hide: tuple[float, float] = (0.35, 0.7)  # peak hidden fraction of the target per pass, drawn in
+    occluder_gap_m: float = 0.3  # the occluder's reference point is this much nearer than the target's
+    occlusion_jump_m: float = 0.0  # pose jump in the middle of the full occlusion: translation (m) ...
+    occlusion_jump_deg: float = 0.0  # ... and rotation (deg)
+    gain_range: tuple[float, float] | None = None  # image gain over time, between these two values
+    gain_period_s: float = 4.0
+    light_tint: float = 0.0  # relative amplitude of the per-channel gains of a slowly changing light colour
+    orbit_radius_m: float = 0.0  # > 0: the annotated objects orbit one centre (m)
+    orbit_period_s: float = 6.0
+    orbit_tilt_deg: float = 10.0  # tilt of the orbit's plane out of the horizontal (camera x-z) plane
 
     def __post_init__(self) -> None:
         if self.width < 16 or self.height < 16:
@@ -80,6 +104,24 @@ class SynthConfig:
             raise ValueError(f"jpeg_quality must be in [1, 100] or None, got {self.jpeg_quality}")
         if 2 * self.margin_px >= min(self.width, self.height):
             raise ValueError(f"margin_px {self.margin_px} too large for {self.width}x{self.height}")
+        if self.occluder_passes < 0 or not 0 <= self.occluder_hide[0] <= self.occluder_hide[1] <= 1:
+            raise ValueError(f"occluder_passes must be >= 0 and occluder_hide within [0, 1] in order, got "
+                             f"{self.occluder_passes} and {self.occluder_hide}")
+        if self.occluder_gap_m <= 0:
+            raise ValueError(f"occluder_gap_m must be > 0, got {self.occluder_gap_m}")
+        if self.occlusion_jump_m < 0 or self.occlusion_jump_deg < 0:
+            raise ValueError("occlusion_jump_m and occlusion_jump_deg must be >= 0")
+        if (self.occlusion_jump_m or self.occlusion_jump_deg) and (self.occlusion_start is None
+                                                                   or self.occlusion_frames < 2):
+            raise ValueError("a pose jump needs a full-occlusion period of at least 2 frames")
+        if self.gain_range is not None and not 0 < self.gain_range[0] <= self.gain_range[1]:
+            raise ValueError(f"gain_range must satisfy 0 < low <= high, got {self.gain_range}")
+        if self.gain_period_s <= 0 or not 0 <= self.light_tint < 1:
+            raise ValueError("gain_period_s must be > 0 and light_tint in [0, 1)")
+        if self.orbit_radius_m < 0 or self.orbit_period_s <= 0:
+            raise ValueError("orbit_radius_m must be >= 0 and orbit_period_s > 0")
+        if self.orbit_radius_m > 0 and self.occluder_passes > 0:
+            raise ValueError("an orbit and planned occluder passes cannot be combined")
 
 
 @dataclass
@@ -295,6 +337,162 @@ class SyntheticScene:
         self._light_phase = rng.uniform(0, 2 * np.pi, size=4)
         self._plane_meshes: dict[tuple, RenderMesh] = {}
 
+        # Options for harder scenes, each drawing from its own random stream (a default scene draws nothing more).
+        self.passes: list[dict] = []  # planned occluder passes: frame, drawn and planned hidden fraction
+        self.jump: dict | None = None  # the pose jump: frame, translation (m), rotation (deg)
+        self._unjumped: list[tuple[np.ndarray, np.ndarray]] | None = None  # the paths without the jump
+        if cfg.orbit_radius_m > 0:
+            self._plan_orbit(np.random.default_rng([self.seed, 1303]))
+        if cfg.occluder_passes > 0:
+            self._plan_passes(np.random.default_rng([self.seed, 1302]))
+        if cfg.occlusion_jump_m > 0 or cfg.occlusion_jump_deg > 0:
+            self._plan_jump(np.random.default_rng([self.seed, 1301]))
+        self._photo_phase = np.random.default_rng([self.seed, 1304]).uniform(0, 2 * np.pi, size=4)
+
+    # -- planned motions of the harder options ------------------------------------------------------------
+    def _reference_path(self, k: int) -> np.ndarray:
+        """Camera-frame path (n, 3) of annotated object ``k``'s reference point (its bounding-box centre)."""
+        t, R = self._paths[k]
+        return t + R @ self.infos[k].center_m
+
+    def _set_reference_path(self, k: int, p: np.ndarray) -> None:
+        """Move annotated object ``k`` so that its reference point follows ``p`` (n, 3); rotations unchanged."""
+        _, R = self._paths[k]
+        self._paths[k] = (p - R @ self.infos[k].center_m, R)
+
+    def _backproject(self, u: np.ndarray, v: np.ndarray, z: np.ndarray) -> np.ndarray:
+        K = self.K
+        return np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], axis=-1)
+
+    def _hull_points(self, info: ObjectInfo, max_points: int = 3000) -> np.ndarray:
+        """Mesh vertices (V, 3) relative to the reference point, subsampled (for silhouettes)."""
+        v = self._mesh(info).vertices - info.center_m
+        return v[:: max(1, int(np.ceil(len(v) / max_points)))]
+
+    def _plan_orbit(self, rng: np.random.Generator) -> None:
+        """Every annotated object on one circle about a common centre, equally spaced, object 0 nearest at
+        the first frame; the circle's plane is tilted out of the camera's x-z plane so they cross in the image."""
+        cfg, K, n = self.config, self.K, self.n_frames
+        u_c = K[0, 2] + rng.uniform(-0.1, 0.1) * cfg.width
+        v_c = K[1, 2] + rng.uniform(-0.1, 0.1) * cfg.height
+        z_c = 0.5 * (cfg.z_range[0] + cfg.z_range[1])
+        centre = self._backproject(np.array(u_c), np.array(v_c), np.array(z_c))
+        tilt = np.radians(cfg.orbit_tilt_deg)
+        e1, e2 = np.array([1.0, 0.0, 0.0]), np.array([0.0, -np.sin(tilt), np.cos(tilt)])  # far side higher up
+        omega = float(rng.choice([-1.0, 1.0])) * 2 * np.pi / (cfg.orbit_period_s * cfg.fps)
+        for k in range(len(self.infos)):
+            theta = -np.pi / 2 + omega * np.arange(n) + 2 * np.pi * k / len(self.infos)
+            p = centre + cfg.orbit_radius_m * (np.cos(theta)[:, None] * e1 + np.sin(theta)[:, None] * e2)
+            self._set_reference_path(k, p)
+
+    def _plan_passes(self, rng: np.random.Generator) -> None:
+        """Annotated object 1 sweeps sideways across object 0, ``occluder_gap_m`` nearer, crossing it
+        ``occluder_passes`` times (away from it at the first and last frame). At each crossing its vertical
+        offset is set so that its silhouette (convex hull) covers a fraction drawn from ``occluder_hide`` of the
+        target's; between crossings the offset is interpolated."""
+        if len(self.infos) < 2:
+            raise ValueError("occluder_passes needs two annotated objects: the target first, the occluder second")
+        cfg, K, n, N = self.config, self.K, self.n_frames, self.config.occluder_passes
+        tgt, occ = self.infos[0], self.infos[1]
+        R0, R1 = self._paths[0][1], self._paths[1][1]
+        p0 = self._reference_path(0)
+        z1 = np.maximum(p0[:, 2] - cfg.occluder_gap_m, 0.25)
+        uv0 = project_points(p0, K)
+        pts0, pts1 = self._hull_points(tgt), self._hull_points(occ)
+
+        def hull(points: np.ndarray, R: np.ndarray, p: np.ndarray) -> np.ndarray:
+            return project_points(points @ R.T + p, K)
+
+        axis_c = self._backproject(np.full(n, K[0, 2]), np.full(n, K[1, 2]), z1)
+        half_w = np.array([np.ptp(hull(pts0, R0[i], p0[i])[:, 0]) / 2 + np.ptp(hull(pts1, R1[i], axis_c[i])[:, 0]) / 2
+                           for i in range(n)])
+        amplitude = 1.05 * half_w + 10.0  # px: the two silhouettes apart at the turning points
+        s = (np.arange(n) + 0.5) / n
+        du = float(rng.choice([-1.0, 1.0])) * amplitude * np.cos(np.pi * N * s)
+        crossings = [int(round((k + 0.5) / N * n - 0.5)) for k in range(N)]
+        drawn = rng.uniform(*cfg.occluder_hide, size=N)
+        offsets = []
+        for c, h in zip(crossings, drawn, strict=True):
+            h0 = hull(pts0, R0[c], p0[c])
+
+            def hidden(dv: float, c: int = c, h0: np.ndarray = h0) -> float:
+                p1 = self._backproject(np.array(uv0[c, 0]), np.array(uv0[c, 1] + dv), np.array(z1[c]))
+                return _hull_overlap(h0, hull(pts1, R1[c], p1))
+
+            sign = -1.0 if uv0[c, 1] > K[1, 2] else 1.0  # offset towards the image centre
+            lo, hi = 0.0, float(np.ptp(h0[:, 1]) + np.ptp(hull(pts1, R1[c], axis_c[c])[:, 1]))
+            if hidden(0.0) > h:
+                for _ in range(24):
+                    mid = 0.5 * (lo + hi)
+                    lo, hi = (mid, hi) if hidden(sign * mid) > h else (lo, mid)
+            dv = sign * (0.5 * (lo + hi) if hidden(0.0) > h else 0.0)
+            offsets.append(dv)
+            self.passes.append({"frame": c, "drawn_hidden": round(float(h), 4),
+                                "planned_hidden": round(hidden(dv), 4)})
+        dv_path = np.interp(np.arange(n), crossings, offsets)
+        self._set_reference_path(1, self._backproject(uv0[:, 0] + du, uv0[:, 1] + dv_path, z1))
+
+    def _plan_jump(self, rng: np.random.Generator) -> None:
+        """In the middle of the full occlusion every annotated object's reference point jumps by
+        ``occlusion_jump_m`` and its rotation by ``occlusion_jump_deg`` (one random direction and axis for all,
+        the first of up to 200 draws that keeps every object in view and in depth range)."""
+        cfg, n = self.config, self.n_frames
+        j = int(cfg.occlusion_start) + cfg.occlusion_frames // 2
+        if not 0 < j < n:
+            return
+        self._unjumped = [(t.copy(), R.copy()) for t, R in self._paths]
+        refs = [self._reference_path(k)[j:] for k in range(len(self.infos))]
+        best, best_score = None, -np.inf
+        for _ in range(200):
+            d = rng.normal(size=3)
+            d *= cfg.occlusion_jump_m / max(float(np.linalg.norm(d)), 1e-12)
+            a = rng.normal(size=3)
+            a *= np.radians(cfg.occlusion_jump_deg) / max(float(np.linalg.norm(a)), 1e-12)
+            score = self._in_view_score([p + d for p in refs])
+            if score > best_score:
+                best, best_score = (d, a), score
+            if score >= 0:
+                break
+        d, a = best
+        Rj = axis_angle_to_matrix(a)
+        for k, info in enumerate(self.infos):
+            t, R = self._paths[k]
+            c = R[j:] @ info.center_m
+            R_new = Rj @ R[j:]
+            t_new = t[j:] + d + c - R_new @ info.center_m  # the reference point moves by d exactly
+            self._paths[k] = (np.concatenate([t[:j], t_new]), np.concatenate([R[:j], R_new]))
+        self.jump = {"frame": j, "translation_m": [round(float(x), 5) for x in d],
+                     "rotation_deg": round(float(np.degrees(np.linalg.norm(a))), 3), "in_view": bool(best_score >= 0)}
+
+    def _in_view_score(self, paths: list[np.ndarray]) -> float:
+        """Smallest distance (px) of the points' projections inside the image margins, or a large negative
+        number when a depth leaves the scene's depth range (by more than 10 %); >= 0: all in view."""
+        cfg = self.config
+        p = np.concatenate(paths)
+        if p[:, 2].min() < 0.9 * cfg.z_range[0] or p[:, 2].max() > 1.1 * cfg.z_range[1]:
+            return -1e9 + float(-np.abs(p[:, 2] - np.clip(p[:, 2], *cfg.z_range)).max())
+        uv = project_points(p, self.K)
+        m = cfg.margin_px
+        return float(np.min([uv[:, 0] - m, cfg.width - 1 - m - uv[:, 0], uv[:, 1] - m, cfg.height - 1 - m - uv[:, 1]]))
+
+    def _unjumped_poses(self, i: int) -> list[np.ndarray]:
+        assert self._unjumped is not None
+        return [pose_matrix(R[i], t[i]) for t, R in self._unjumped]
+
+    def photometric_gains(self, i: int) -> np.ndarray:
+        """Per-channel gains (3,) float32 multiplying frame ``i`` (exposure ``gain_range`` x light colour
+        ``light_tint``); ones when neither option is set."""
+        cfg, ph = self.config, self._photo_phase
+        s = i / cfg.fps
+        g = np.ones(3)
+        if cfg.gain_range is not None:
+            lo, hi = np.log(cfg.gain_range[0]), np.log(cfg.gain_range[1])
+            g *= np.exp(lo + (hi - lo) * 0.5 * (1.0 + np.sin(2 * np.pi * s / cfg.gain_period_s + ph[0])))
+        if cfg.light_tint > 0:
+            tint = 1.0 + cfg.light_tint * np.sin(2 * np.pi * s / np.array([5.0, 7.0, 9.0]) + ph[1:])
+            g *= tint / tint.mean()
+        return g.astype(np.float32)
+
     # -- helpers --------------------------------------------------------------------------------------
     def _fit_background(self, img: np.ndarray, rng) -> np.ndarray:
         """Random crop of the image with the output aspect ratio, resized to the output size."""
@@ -366,10 +564,13 @@ class SyntheticScene:
             a, n, tr = cfg.occlusion_start, cfg.occlusion_frames, max(1, cfg.occlusion_transition)
             cover = _ramp(i, a - tr, a) * (1.0 - _ramp(i, a + n, a + n + tr))
             if cover > 0:
-                z = max(0.12, 0.6 * min(T[2, 3] for T in T_objs))
+                cover_T, cover_infos = T_objs, self.infos
+                if self._unjumped is not None:  # cover the objects where they are both before and after the jump
+                    cover_T, cover_infos = T_objs + self._unjumped_poses(i), self.infos + self.infos
+                z = max(0.12, 0.6 * min(T[2, 3] for T in cover_T))
                 # cover the union of the objects' projected bounding spheres, at depth z
-                uv = np.array([project_points(T[:3, 3], K) for T in T_objs])
-                rad = np.array([info.diameter_m / 2 * K[0, 0] / T[2, 3] for info, T in zip(self.infos, T_objs,
+                uv = np.array([project_points(T[:3, 3], K) for T in cover_T])
+                rad = np.array([info.diameter_m / 2 * K[0, 0] / T[2, 3] for info, T in zip(cover_infos, cover_T,
                                                                                                strict=True)])
                 lo = (uv - rad[:, None]).min(axis=0) - 20
                 hi = (uv + rad[:, None]).max(axis=0) + 20
@@ -418,9 +619,11 @@ class SyntheticScene:
         layer = out.rgb.astype(np.float32)
         if cfg.motion_blur > 0 and i > 0:
             # image motion of the annotated objects' centres over the exposure
-            prev = self.poses(i - 1)
+            cur, prev = T_objs, self.poses(i - 1)
+            if self._unjumped is not None and self.jump is not None and i == self.jump["frame"]:
+                cur, prev = self._unjumped_poses(i), self._unjumped_poses(i - 1)  # no blur from the jump itself
             d = np.mean([project_points(T[:3, 3], self.K) - project_points(P[:3, 3], self.K)
-                         for T, P in zip(T_objs, prev, strict=True)], axis=0) * cfg.motion_blur
+                         for T, P in zip(cur, prev, strict=True)], axis=0) * cfg.motion_blur
             length = float(np.linalg.norm(d))
             if length >= 1.0:
                 k = int(np.ceil(length)) | 1
@@ -433,6 +636,8 @@ class SyntheticScene:
                 alpha = cv2.filter2D(alpha, -1, kernel)
                 layer = np.where(alpha[..., None] > 1e-6, layer / np.maximum(alpha[..., None], 1e-6), 0)
         rgb = layer * alpha[..., None] + self._background.astype(np.float32) * (1 - alpha[..., None])
+        if cfg.gain_range is not None or cfg.light_tint > 0:
+            rgb = rgb * self.photometric_gains(i)[None, None, :]
         if cfg.noise_sigma > 0:
             rgb += rng.normal(0.0, cfg.noise_sigma, size=rgb.shape).astype(np.float32)
         rgb = np.clip(np.round(rgb), 0, 255).astype(np.uint8)
@@ -501,6 +706,41 @@ def _bbox(mask: np.ndarray) -> tuple[int, int, int, int]:
     return (int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1))
 
 
+def _hull_overlap(target_uv: np.ndarray, occluder_uv: np.ndarray, scale: float = 0.5) -> float:
+    """Fraction of the convex hull of ``target_uv`` (P, 2) px covered by the convex hull of ``occluder_uv``
+    (rasterised at ``scale`` of the pixel size)."""
+    import cv2
+
+    both = np.vstack([target_uv, occluder_uv])
+    lo = both.min(axis=0)
+    size = np.ceil((both.max(axis=0) - lo) * scale).astype(int) + 3
+    masks = []
+    for uv in (target_uv, occluder_uv):
+        m = np.zeros((size[1], size[0]), np.uint8)
+        hull = cv2.convexHull(np.round((uv - lo) * scale + 1).astype(np.int32))
+        cv2.fillConvexPoly(m, hull, 1)
+        masks.append(m.astype(bool))
+    area = masks[0].sum()
+    return float((masks[0] & masks[1]).sum() / area) if area else 0.0
+
+
+
+def write_scene(out: str | Path, scene_id: int, scene: SyntheticScene, split: str = "test", rgb_ext: str = "png",
+                write_masks: bool = True, bar=None) -> Path:
+    """Render every frame of ``scene`` into BOP scene ``scene_id`` of the dataset ``out`` (rgb, depth, masks,
+    scene_camera / scene_gt / scene_gt_info); ``bar`` a tqdm bar updated per frame. Returns the scene folder."""
+    from rbpose.scene.bop import BopSceneWriter, gt_info_entry
+
+    with BopSceneWriter(out, scene_id, split=split, rgb_ext=rgb_ext, write_masks=write_masks) as w:
+        for f in scene:
+            gt_infos = [gt_info_entry(o.px_count_all, o.px_count_valid, o.px_count_visib, o.bbox_obj,
+                                      o.bbox_visib) for o in f.objects]
+            w.add_frame(f.index, f.rgb, f.depth, f.K, [(o.bop_id, o.T_cam_obj) for o in f.objects],
+                        gt_infos, [o.mask_visib for o in f.objects])
+            if bar is not None:
+                bar.update(1)
+    return w.folder
+
 
 def write_synthetic_dataset(
     out: str | Path,
@@ -513,15 +753,16 @@ def write_synthetic_dataset(
     rgb_ext: str = "png",
     write_masks: bool = True,
     progress: bool = True,
+    K: np.ndarray | None = None,
 ) -> Path:
     """Write ``n_scenes`` synthetic scenes of ``n_frames`` each as a BOP dataset under ``out``.
 
-    Scene ``k`` uses seed ``seed * 1000 + k``. Returns the dataset folder. Depth is written with
-    ``depth_scale`` 0.1 (0.1 mm per unit).
+    Scene ``k`` uses seed ``seed * 1000 + k``; ``K`` the intrinsics (3, 3) of every scene (default
+    :func:`default_K`). Returns the dataset folder. Depth is written with ``depth_scale`` 0.1 (0.1 mm per unit).
     """
     from tqdm import tqdm
 
-    from rbpose.scene.bop import BopSceneWriter, gt_info_entry, write_models
+    from rbpose.scene.bop import write_models
 
     out = Path(out)
     cfg = config or SynthConfig()
@@ -532,15 +773,9 @@ def write_synthetic_dataset(
     bar = tqdm(total=n_frames * n_scenes, desc="synth", unit="frame", disable=not progress, file=sys.stderr)
     try:
         for k in range(n_scenes):
-            scene = SyntheticScene(infos, n_frames, seed=seed * 1000 + k, config=cfg, renderer=renderer,
+            scene = SyntheticScene(infos, n_frames, seed=seed * 1000 + k, config=cfg, K=K, renderer=renderer,
                                    meshes=meshes)
-            with BopSceneWriter(out, k, split=split, rgb_ext=rgb_ext, write_masks=write_masks) as w:
-                for f in scene:
-                    gt_infos = [gt_info_entry(o.px_count_all, o.px_count_valid, o.px_count_visib, o.bbox_obj,
-                                              o.bbox_visib) for o in f.objects]
-                    w.add_frame(f.index, f.rgb, f.depth, f.K, [(o.bop_id, o.T_cam_obj) for o in f.objects],
-                                gt_infos, [o.mask_visib for o in f.objects])
-                    bar.update(1)
+            write_scene(out, k, scene, split=split, rgb_ext=rgb_ext, write_masks=write_masks, bar=bar)
     finally:
         bar.close()
         renderer.close()
