@@ -371,10 +371,19 @@ def test_init_from_pose_and_box_geometry():
     est = tracker.estimate()
     np.testing.assert_allclose(est.translation, T[:3, 3], atol=1e-9)
     assert rotation_angle_deg(est.T_cam_obj[:3, :3], T[:3, :3]) < grid_codebook().spacing_deg
-    # a box exactly the crop size at depth z gives candidates around z
-    tracker.init_from_box(*_box_around(T, offset_px=(0, 0), scale=1.0))
+    # the largest box the object can have at depth z (its diameter seen from its near half) puts the far end
+    # of the candidates at z: z0 · (1 + spread) = z (rbpose.common.roi.box_depth)
+    cb, p = grid_codebook(), tracker.params
+    side = cb.diameter_m * K[0, 0] / (T[2, 3] - cb.diameter_m / 2)
+    u, v = project_points(T[:3, 3], K)
+    tracker.init_from_box(u - side / 2, v - side / 2, side, side)
     z = tracker.particles.uvz[:, 2]
-    assert tracker.particles.n == 300 and abs(np.median(z) - T[2, 3]) < 0.05 * T[2, 3]
+    assert tracker.particles.n == 300 and abs(z.max() - T[2, 3]) < 0.01 * T[2, 3]
+    assert abs(np.median(z) - T[2, 3] / (1 + p.box_depth_spread)) < 0.05 * T[2, 3]
+    # the old rule, box_to_crop_ratio set: a box exactly the crop size at depth z gives candidates around z
+    legacy = _tracker(FilterParams(box_to_crop_ratio=1.0))
+    legacy.init_from_box(*_box_around(T, offset_px=(0, 0), scale=1.0))
+    assert abs(np.median(legacy.particles.uvz[:, 2]) - T[2, 3]) < 0.05 * T[2, 3]
     with pytest.raises(ValueError, match="box"):
         tracker.init_from_box(10, 10, 0, 5)
     with pytest.raises(ValueError, match="rotation"):
@@ -384,7 +393,8 @@ def test_init_from_pose_and_box_geometry():
 def test_a_region_rejected_again_is_hidden_twice_as_long():
     """A static lookalike is found and rejected again and again: each rejection of the same region (within a
     crop side, at any depth) doubles how many searches skip it; another region starts at the base count."""
-    from rbpose.filter_worker import rbpf
+    from rbpose.filter_worker import lookalikes
+    from rbpose.filter_worker.replies import Scores
 
     tracker = _tracker()
     spot = np.array([300.0, 200.0, 0.8])
@@ -393,17 +403,17 @@ def test_a_region_rejected_again_is_hidden_twice_as_long():
     def hidden_searches() -> int:
         n = 0
         while True:
-            scores = rbpf._Scores(np.zeros((2, 0)), np.zeros((2, 1), np.int64), np.full((2, 1), 0.9, np.float16),
-                                  np.full(2, 0.9, np.float32), 0.9)
+            scores = Scores(np.zeros((2, 0)), np.zeros((2, 1), np.int64), np.full((2, 1), 0.9, np.float16),
+                            np.full(2, 0.9, np.float32), 0.9)
             out = tracker._suppress(cand, scores)
             if out.best[0] > 0:
                 return n
             assert out.best[1] > 0  # the far candidate is never hidden
             n += 1
 
-    tracker._remember_rejection(spot)
-    assert hidden_searches() == rbpf._SUPPRESS_SEARCHES
-    tracker._remember_rejection(spot + [20.0, -10.0, 0.3])  # the same patch again
-    assert hidden_searches() == 2 * rbpf._SUPPRESS_SEARCHES
-    tracker._remember_rejection(np.array([600.0, 50.0, 0.8]))  # a new region: the base count
-    assert tracker._suppressed[-1][1] == rbpf._SUPPRESS_SEARCHES
+    tracker.lookalikes.reject(spot)
+    assert hidden_searches() == lookalikes.HIDE_SEARCHES
+    tracker.lookalikes.reject(spot + [20.0, -10.0, 0.3])  # the same patch again
+    assert hidden_searches() == 2 * lookalikes.HIDE_SEARCHES
+    tracker.lookalikes.reject(np.array([600.0, 50.0, 0.8]))  # a new region: the base count
+    assert tracker.lookalikes.regions[-1].searches_left == lookalikes.HIDE_SEARCHES

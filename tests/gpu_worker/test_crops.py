@@ -1,4 +1,5 @@
-"""RoI crop geometry (docs/algorithm.md §5): pixel-centre convention, scale with depth, cv2 vs grid_sample."""
+"""RoI crop geometry (docs/algorithm.md §5): pixel-centre convention, scale with depth, cv2 vs grid_sample, the
+perspective crop of an off-axis particle."""
 
 from __future__ import annotations
 
@@ -64,7 +65,9 @@ def test_methods_agree_within_one_grey_level(antialias: bool) -> None:
 def test_unit_scale_crop_is_an_exact_sub_image() -> None:
     """Side == S and centre on the pixel grid's half-offset: both methods must copy pixels exactly.
 
-    This pins the pixel-centre convention: output pixel i samples x = u - s/2 + (i + 0.5) s / S.
+    This pins the pixel-centre convention: output pixel i samples x = u - s/2 + (i + 0.5) s / S — for the affine
+    crop anywhere, and for the perspective crop on the optical axis of a square-pixel camera (where the two are
+    the same map).
     """
     img = textured_image()
     S = GEOM.input_size
@@ -75,24 +78,36 @@ def test_unit_scale_crop_is_an_exact_sub_image() -> None:
     _, sides = roi_centres_and_sides(K, t, GEOM)
     assert sides[0] == pytest.approx(S, rel=1e-9)
     want = img[y0 : y0 + S, x0 : x0 + S]
+    f = 610.0
+    K_square = np.array([[f, 0.0, u], [0.0, f, v], [0.0, 0.0, 1.0]])  # principal point at the crop centre
+    t_axis = np.array([[0.0, 0.0, GEOM.d_render_m * GEOM.crop_side_px * f / (GEOM.f_ref_px * S)]])
     for method in ("cv2", "grid_sample"):
-        got = crop_rois(img, K, t, GEOM, method=method)[0]
+        got = crop_rois(img, K, t, GEOM, method=method, perspective=False)[0]
+        assert np.array_equal(got, want), method
+        got = crop_rois(img, K_square, t_axis, GEOM, method=method)[0]
         assert np.array_equal(got, want), method
 
 
 @pytest.mark.parametrize("method", ["cv2", "grid_sample"])
 @pytest.mark.parametrize("z_factor", [1.0, 1.3])
 def test_disc_lands_centred_with_the_metric_size(method: str, z_factor: float) -> None:
-    """A disc of metric radius r at the particle's true place appears centred in its RoI with the codebook's
-    radius r · f_ref / d_render · S / crop_side, whatever the depth and camera focal length; a particle on the
-    same ray but 1.3× too deep gets a 1.3× smaller crop, so the disc fills it 1.3× larger (the depth cue).
+    """A sphere of metric radius r at the particle's true place appears as a disc centred in its RoI with the
+    codebook's radius (r at distance |t| seen as the codebook sees r at d_render), whatever the depth and camera
+    focal length; a particle on the same ray but 1.3× too deep gets a 1.3× smaller crop, so the disc fills it
+    1.3× larger (the depth cue).
     """
     r_m, z = 0.05, 0.9
     t_true = uvz_to_translation(np.array([[250.3, 190.7, z]]), K)[0]
-    # Anti-aliased disc drawn analytically (cv2.circle draws ~0.6 px too large): coverage ramp of 1 px.
+    # The sphere's exact silhouette (an ellipse off the axis: the rays within asin(r / |t|) of t), 4 × 4
+    # supersampled for anti-aliased edges.
+    sub = (np.arange(4) + 0.5) / 4 - 0.5
     ys, xs = np.mgrid[0:480, 0:640]
-    dist = np.hypot(xs - 250.3, ys - 190.7)
-    coverage = np.clip(r_m * F_CAM / z - dist + 0.5, 0.0, 1.0)
+    xs = xs[..., None, None] + sub[None, None, None, :]
+    ys = ys[..., None, None] + sub[None, None, :, None]
+    xs, ys = np.broadcast_arrays(xs, ys)
+    rays = np.stack([(xs - K[0, 2]) / K[0, 0], (ys - K[1, 2]) / K[1, 1], np.ones_like(xs)], axis=-1)
+    cos_angle = rays @ (t_true / np.linalg.norm(t_true)) / np.linalg.norm(rays, axis=-1)
+    coverage = (cos_angle > np.sqrt(1.0 - (r_m / np.linalg.norm(t_true)) ** 2)).mean(axis=(2, 3))
     img = np.repeat(np.round(coverage * 255).astype(np.uint8)[:, :, None], 3, axis=2)
     particle = t_true.copy()
     particle[2] *= z_factor
@@ -103,7 +118,8 @@ def test_disc_lands_centred_with_the_metric_size(method: str, z_factor: float) -
     mass = crop.sum()
     cx, cy = (crop * xs).sum() / mass, (crop * ys).sum() / mass
     radius = np.sqrt(mass / np.pi)
-    want = r_m * GEOM.f_ref_px / GEOM.d_render_m * S / GEOM.crop_side_px * z_factor
+    d = np.linalg.norm(t_true)
+    want = S * GEOM.f_ref_px * d / (GEOM.crop_side_px * GEOM.d_render_m) * r_m / np.sqrt(d * d - r_m * r_m) * z_factor
     assert cx == pytest.approx((S - 1) / 2, abs=0.1) and cy == pytest.approx((S - 1) / 2, abs=0.1)
     assert radius == pytest.approx(want, rel=0.02)
 
@@ -244,3 +260,38 @@ def test_crop_of_a_render_matches_the_codebook_view(mustard, uvz: tuple) -> None
         iou = [(c & view_alpha).sum() / (c | view_alpha).sum() for c in crops]
         assert iou[0] >= 0.93, (method, iou)
         assert max(iou[1:]) < 0.7, (method, iou)
+
+
+@pytest.mark.parametrize("rotvec", [(0.4, -1.0, 0.3), (1.2, 0.3, -0.5), (0.0, 0.0, 0.0)])
+def test_crop_30_degrees_off_axis_matches_the_on_axis_view(mustard, rotvec: tuple) -> None:
+    """The object 30° off the optical axis and on it at the same distance, with the same allocentric rotation
+    (the same viewing direction: egocentric R_ray(t) · R, as the filter converts): the perspective crop of the
+    off-axis render overlays the crop of the on-axis render and the codebook view (silhouette IoU ≥ 0.95, both
+    methods). The square affine crop (the crops before) leaves the off-axis object stretched radially by
+    1 / cos 30° = 1.15 and does not (IoU 0.82-0.86 measured)."""
+    from rbpose.common.geometry import allocentric_to_egocentric, axis_angle_to_matrix, pose_matrix
+
+    mesh, geometry, renderer, views = mustard
+    W, H = 1280, 960
+    K_wide = np.array([[600.0, 0.0, 639.5], [0.0, 600.0, 479.5], [0.0, 0.0, 1.0]])
+    R = axis_angle_to_matrix(np.array(rotvec))
+    view = views.render(R)[..., 3] > 127
+    th, az = np.radians(30.0), np.radians(35.0)
+    t_off = 0.8 * np.array([np.sin(th) * np.cos(az), np.sin(th) * np.sin(az), np.cos(th)])
+    t_on = np.array([0.0, 0.0, 0.8])
+    silhouettes = {}
+    for name, t in (("off", t_off), ("on", t_on)):
+        R_ego = allocentric_to_egocentric(R, t)
+        out = renderer.render([(mesh, pose_matrix(R_ego, t - R_ego @ np.asarray(geometry.center_m)))], K_wide, W, H)
+        silhouettes[name] = np.repeat(((out.mask > 0) * 255).astype(np.uint8)[..., None], 3, axis=2)
+
+    def iou(a, b):
+        return (a & b).sum() / (a | b).sum()
+
+    for method in ("cv2", "grid_sample"):
+        on = crop_rois(silhouettes["on"], K_wide, t_on[None], geometry, method=method)[0, ..., 0] > 127
+        off = crop_rois(silhouettes["off"], K_wide, t_off[None], geometry, method=method)[0, ..., 0] > 127
+        assert iou(off, on) >= 0.95 and iou(off, view) >= 0.95, (method, iou(off, on), iou(off, view))
+        affine = crop_rois(silhouettes["off"], K_wide, t_off[None], geometry, method=method, perspective=False)
+        affine = affine[0, ..., 0] > 127
+        assert iou(affine, on) < 0.9 and iou(affine, view) < 0.9, (method, iou(affine, on), iou(affine, view))

@@ -109,8 +109,12 @@ class RotationCodebook:
         return quaternion_to_matrix(self.quaternions.astype(np.float64))
 
     def crop_side_at(self, z_m: np.ndarray | float, f_cam_px: float) -> np.ndarray:
-        """Crop side (px) for objects at depth ``z_m`` (m) in a camera of focal ``f_cam_px`` (docs/algorithm.md §5)."""
-        return self.crop_side_px * (self.d_render_m / np.asarray(z_m, dtype=np.float64)) * (f_cam_px / self.f_ref_px)
+        """Crop side (px) for objects at depth ``z_m`` (m) in a camera of focal ``f_cam_px`` (docs/algorithm.md §5;
+        :func:`rbpose.common.roi.crop_side_px`, which takes the camera's K)."""
+        from rbpose.common.roi import crop_side_px
+        from rbpose.proto.camera import Intrinsics
+
+        return crop_side_px(z_m, Intrinsics(f_cam_px, f_cam_px, 0.0, 0.0), self)
 
     def center_translation(self, R_ego: np.ndarray, t_origin: np.ndarray) -> np.ndarray:
         """Camera-frame position (..., 3) of ``center_m`` for poses (R_ego (..., 3, 3), t_origin (..., 3)) m."""

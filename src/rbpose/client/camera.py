@@ -16,27 +16,20 @@ import zenoh
 from rbpose.common.bus import data_publisher, frame_publisher, open_session
 from rbpose.common.config import BusConfig, bus_config_from
 from rbpose.proto import Frame, GroundTruth, ObjectPose, keys
+from rbpose.proto.camera import Intrinsics
 from rbpose.proto.messages import MAX_IMAGE_SIDE
 
 __all__ = ["CameraClient", "check_intrinsics"]
 
 
-def check_intrinsics(K: np.ndarray) -> np.ndarray:
-    """``K`` as a (3, 3) float64 pinhole matrix ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]`` in pixels.
+def check_intrinsics(K: np.ndarray | Intrinsics) -> np.ndarray:
+    """``K`` as a (3, 3) float64 pinhole matrix ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`` in pixels.
 
-    Raises ValueError naming the problem (wrong shape, NaN, fx or fy <= 0, last row not ``0 0 1``): the same
-    rules as the wire decoder, so a frame that leaves :meth:`CameraClient.publish` is never refused later.
+    Raises ValueError naming the problem (wrong shape, NaN, fx or fy <= 0, skew, last row not ``0 0 1``): it is
+    :meth:`rbpose.proto.camera.Intrinsics.from_K`, the rule of the wire decoder, so a frame that leaves
+    :meth:`CameraClient.publish` is never refused later.
     """
-    K = np.asarray(K, dtype=np.float64)
-    if K.shape != (3, 3):
-        raise ValueError(f"K must be a (3, 3) matrix, got shape {K.shape}")
-    if not np.isfinite(K).all():
-        raise ValueError("K contains NaN or infinite values")
-    if K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise ValueError(f"K must have positive focal lengths, got fx={K[0, 0]}, fy={K[1, 1]}")
-    if K[1, 0] or K[2, 0] or K[2, 1] or K[2, 2] != 1.0:
-        raise ValueError(f"K is not a pinhole matrix: its lower part must be [0 fy cy; 0 0 1], got {K[1:].tolist()}")
-    return K
+    return Intrinsics.from_K(K).K
 
 
 class CameraClient:

@@ -35,6 +35,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from rbpose.common.geometry import axis_angle_to_matrix, project_points
+from rbpose.proto.camera import Intrinsics
 
 __all__ = [
     "MetricInputError",
@@ -286,9 +287,10 @@ def mspd_error(
     """
     p = _points(points)
     S = _symmetries(symmetries)
-    K = np.asarray(K, dtype=np.float64)
-    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
-        raise MetricInputError(f"K must be a finite (3, 3) matrix, got {K.shape}")
+    try:
+        K = Intrinsics.from_K(K).K  # the one validation of a camera matrix (rbpose.proto.camera)
+    except ValueError as exc:
+        raise MetricInputError(str(exc)) from None
     R_gt = _rotation(R_gt, "R_gt")
     t_gt = _translation(t_gt, "t_gt")
     est = transform_points(p, R_est, t_est)

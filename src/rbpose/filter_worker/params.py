@@ -77,7 +77,10 @@ class FilterParams:
     # --- initialisation from a 2D box (§11.2)
     box_uv_spread_px: float = 20.0  # candidate centres: box centre ± U(box_uv_spread_px)
     box_depth_spread: float = 0.25  # candidate depths: z0 · U(1 - spread, 1 + spread)
-    box_to_crop_ratio: float = 1.0  # codebook crop side / detector box side at the same depth
+    # None: z0 from the object's diameter (rbpose.common.roi.box_depth: the candidates end at the farthest depth at
+    # which the object can fill the box); a number: codebook crop side / detector box side at the same depth (the
+    # old rule; 1.0 put the candidates 1.2-1.3x too deep, the crop being 1.1-1.2x the object's projected size)
+    box_to_crop_ratio: float | None = None
 
     # --- detector-free global search (§11.3)
     search_depths_m: tuple[float, ...] = field(default=(0.5, 0.75, 1.1, 1.6))
@@ -119,7 +122,7 @@ class FilterParams:
         ):
             raise ParamsError(f"global_top_k must be an integer in [0, 64], got {self.global_top_k!r}")
         floats_pos = ("likelihood_sigma", "frame_interval_s", "min_depth_m", "max_depth_m",
-                      "lost_noise_factor", "box_to_crop_ratio", "search_stride", "mode_separation_deg")
+                      "lost_noise_factor", "search_stride", "mode_separation_deg")
         for name in floats_pos:
             v = getattr(self, name)
             if not _is_real(v) or v <= 0:
@@ -143,6 +146,9 @@ class FilterParams:
             raise ParamsError(
                 f"min_depth_m ({self.min_depth_m}) must be below max_depth_m ({self.max_depth_m})"
             )
+        ratio = self.box_to_crop_ratio
+        if ratio is not None and (not _is_real(ratio) or ratio <= 0):
+            raise ParamsError(f"box_to_crop_ratio must be None or a positive number, got {ratio!r}")
         st = self.search_threshold
         if st is not None and (not _is_real(st) or not (-1.0 <= st <= 1.0)):
             raise ParamsError(f"search_threshold must be None or a number in [-1, 1], got {st!r}")

@@ -46,6 +46,7 @@ from rbpose.common.geometry import (
     quaternion_to_matrix,
     translation_to_uvz,
 )
+from rbpose.common.roi import box_depth, crop_side_px, search_grid
 from rbpose.filter_worker.likelihood import SIMILARITY_LIMIT, log_similarity_likelihood, similarity_likelihood
 from rbpose.filter_worker.motion import interval_ratio, motion_noise_std, predict_uvz, velocity_from_means
 from rbpose.filter_worker.params import FilterParams
@@ -59,6 +60,7 @@ from rbpose.filter_worker.rotation import (
     joint_and_marginal,
     rotation_statistics,
 )
+from rbpose.proto.camera import Intrinsics
 
 __all__ = ["RBPFTracker", "ScoringPlan", "TrackEstimate", "ScoreError", "TrackStateError", "COUNTERS"]
 
@@ -162,21 +164,20 @@ class RBPFTracker:
     """PoseRBPF track of one object in one camera.
 
     ``codebook``: the object's rotation codebook (:class:`~rbpose.filter_worker.rotation.CodebookView`);
-    ``K`` (3, 3) camera intrinsics; ``params`` (defaults if None); ``rng`` (a fresh generator if None);
+    ``K`` (3, 3) camera intrinsics or an :class:`~rbpose.proto.camera.Intrinsics` (validated there, the one
+    rule); ``params`` (defaults if None); ``rng`` (a fresh generator if None);
     ``graph``: a prebuilt :class:`RotationGraph` of the codebook to share between tracks (built if None).
     """
 
     def __init__(
         self,
         codebook: CodebookView,
-        K: np.ndarray,
+        K: np.ndarray | Intrinsics,
         params: FilterParams | None = None,
         rng: np.random.Generator | None = None,
         graph: RotationGraph | None = None,
     ):
-        K = np.asarray(K, dtype=np.float64)
-        if K.shape != (3, 3) or not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
-            raise ValueError(f"K must be a finite (3, 3) intrinsics matrix with fx, fy > 0, got {K.tolist()}")
+        self.camera = Intrinsics.from_K(K)
         for name in ("d_render_m", "f_ref_px", "crop_side_px"):
             v = getattr(codebook, name, None)
             if not _is_real(v) or v <= 0:
@@ -184,7 +185,7 @@ class RBPFTracker:
         self.codebook = codebook
         # The codebook's reference point (object frame, m) that crops are centred on (RotationCodebook.center_m).
         self._center = np.asarray(getattr(codebook, "center_m", (0.0, 0.0, 0.0)), dtype=np.float64).reshape(3)
-        self.K = K
+        self.K = self.camera.K
         self.params = FilterParams() if params is None else params
         self.rng = np.random.default_rng() if rng is None else rng
         if graph is None:
@@ -267,19 +268,18 @@ class RBPFTracker:
     def init_from_box(self, x: float, y: float, w: float, h: float) -> None:
         """Start from a 2D box (pixels, top-left x, y, size w × h) (docs/algorithm.md §11.2).
 
-        ``n_init`` candidates: centre ± U(box_uv_spread_px), depth from the box size
-        ``z0 = d_render · crop_side · f / (f_ref · ratio · max(w, h))`` times U(1 ± box_depth_spread). The
-        next :meth:`plan` scores them against the full codebook; its update keeps the best and spreads the
-        N particles around them.
+        ``n_init`` candidates: centre ± U(box_uv_spread_px), depth ``z0 · U(1 ± box_depth_spread)`` with z0 from
+        the box size and the object's diameter (:func:`rbpose.common.roi.box_depth`: the candidates end at the
+        farthest depth at which the object can fill the box; ``box_to_crop_ratio``, when set, uses the old
+        ``codebook crop = ratio × box`` rule instead). The next :meth:`plan` scores them against the full
+        codebook; its update keeps the best and spreads the N particles around them.
         """
         vals = (x, y, w, h)
         if not all(_is_real(v) for v in vals) or w <= 0 or h <= 0:
             raise ValueError(f"box must be finite (x, y, w, h) pixels with w, h > 0, got {vals}")
         x, y, w, h = (float(v) for v in vals)
         p = self.params
-        cb = self.codebook
-        side = max(w, h) * p.box_to_crop_ratio
-        z0 = cb.d_render_m * cb.crop_side_px * self.K[0, 0] / (cb.f_ref_px * side)
+        z0 = box_depth(w, h, self.camera, self.codebook, p.box_depth_spread, p.box_to_crop_ratio)
         self._init_candidates(x + 0.5 * w, y + 0.5 * h, z0, p.box_uv_spread_px, p.box_depth_spread)
         self._forget_appearance()
 
@@ -318,29 +318,7 @@ class RBPFTracker:
             return None
         p = self.params
         depths = np.sort(np.asarray(p.search_depths_m, dtype=np.float64))
-        sides = self._crop_side_px(depths)
-        scale = 1.0
-        for _ in range(50):
-            steps = np.maximum(p.search_stride * sides * scale, 1.0)
-            nu = np.maximum(1, np.ceil(width / steps)).astype(int)
-            nv = np.maximum(1, np.ceil(height / steps)).astype(int)
-            if int((nu * nv).sum()) <= p.search_max_rois:
-                break
-            scale *= 1.1
-        rel = np.diff(np.log(depths))
-        half_z = np.full(depths.size, 0.1)
-        if depths.size > 1:
-            gaps = np.minimum(np.concatenate([rel, rel[-1:]]), np.concatenate([rel[:1], rel]))
-            half_z = np.expm1(0.5 * gaps)
-        uvz, jitter = [], []
-        for d, z in enumerate(depths):
-            u = (np.arange(nu[d]) + 0.5) * (width / nu[d])
-            v = (np.arange(nv[d]) + 0.5) * (height / nv[d])
-            uu, vv = np.meshgrid(u, v, indexing="xy")
-            c = uu.size
-            uvz.append(np.stack([uu.ravel(), vv.ravel(), np.full(c, z)], axis=1))
-            jitter.append(np.tile([0.5 * width / nu[d], 0.5 * height / nv[d], half_z[d] * z], (c, 1)))
-        cand, jit = np.concatenate(uvz), np.concatenate(jitter)
+        cand, jit = search_grid(width, height, depths, self._crop_side_px(depths), p.search_stride, p.search_max_rois)
         plan = ScoringPlan(self._translations(cand), None, p.global_top_k, "search", frame_id)
         if self._pending_search is not None:
             self.counters["missed_replies"] += 1
@@ -588,7 +566,8 @@ class RBPFTracker:
         uvz = predict_uvz(
             particles.uvz, dt, p, self.rng, None if lost else self._velocity, p.lost_noise_factor if lost else 1.0
         )
-        steps, sigma = self._diffusion_schedule(ratio)
+        steps, fraction = self._diffusion_schedule(ratio)
+        sigma = math.radians(p.rotation_diffusion_deg)
         for _ in range(steps):
             if rotations.size > p.support_max_size:
                 # Frames without a measurement (stale, lost) and long gaps would dilate the support step after
@@ -596,7 +575,7 @@ class RBPFTracker:
                 # a loaded CPU): cut it back first, as an update would.
                 rotations = rotations.pruned(particles.weights, p.support_max_size, p.support_min_mass)
                 self.counters["support_cuts"] += 1
-            rotations = self.graph.diffuse(rotations, sigma, 1)
+            rotations = self.graph.diffuse(rotations, sigma, 1, fraction)
         self.particles, self.rotations = particles.moved(uvz), rotations
         self._elapsed_s += dt
         self._measured_last = False
@@ -605,13 +584,24 @@ class RBPFTracker:
         self.counters["predictions"] += 1
 
     def _diffusion_schedule(self, ratio: float) -> tuple[int, float]:
-        """(steps, σ per step in rad) for an interval of ``ratio`` reference intervals: total variance
-        σ_ref² · ratio, split into ceil(ratio) steps of at most σ_ref (capped at max_diffusion_steps)."""
-        sigma_ref = math.radians(self.params.rotation_diffusion_deg)
-        if sigma_ref <= 0:
+        """(steps, lazy fraction per step) of the rotation diffusion over ``ratio`` reference intervals.
+
+        The diffusion is a Wiener process on the codebook graph: its variance grows linearly in time, one full
+        step of the σ_ref kernel (``rotation_diffusion_deg``) per reference interval, whatever the frame rate.
+        An interval is ``steps = ceil(ratio)`` lazy steps of fraction ``min(1, ratio / steps)`` each
+        (:meth:`RotationGraph.diffusion_operator`: a lazy step's variance is exactly that fraction of a full
+        step's), so 60 fps gets two half steps where 30 fps gets one full step, and a 1.05 interval of a 30 fps
+        camera 2 × 0.525 — variance ∝ dt, per second independent of the frame rate. An interval within 0.1 % of
+        a whole number of reference intervals takes that many full steps (nanosecond stamps at 30 fps are
+        33333333 or 33333334 ns apart: one step each, not two half steps). Long gaps are capped at
+        ``max_diffusion_steps`` full steps. (Narrowing σ instead was not linear: on the 10° grid
+        half the variance per step realised 0.36 of a full step, a quarter 0.07, so 60 fps got 73 % and 120 fps
+        29 % of the intended diffusion per second.)
+        """
+        if self.params.rotation_diffusion_deg <= 0:
             return 0, 0.0
-        steps = int(min(self.params.max_diffusion_steps, max(1, math.ceil(ratio - 1e-9))))
-        return steps, min(sigma_ref, sigma_ref * math.sqrt(ratio / steps))
+        steps = int(min(self.params.max_diffusion_steps, max(1, math.ceil(ratio - 1e-3))))
+        return steps, min(1.0, ratio / steps)
 
     def _after_measurement(self, confidence: float) -> None:
         p = self.params
@@ -732,9 +722,9 @@ class RBPFTracker:
         return np.hypot(uvz[:, 0] - spot[0], uvz[:, 1] - spot[1]) < limit
 
     def _crop_side_px(self, z):
-        """Side (px) of the crop at depth ``z`` (m; scalar or array) in this camera (docs/algorithm.md §5)."""
-        cb = self.codebook
-        return cb.crop_side_px * (cb.d_render_m / z) * (self.K[0, 0] / cb.f_ref_px)
+        """Side (px) of the crop at depth ``z`` (m; scalar or array) in this camera (docs/algorithm.md §5;
+        :func:`rbpose.common.roi.crop_side_px`)."""
+        return crop_side_px(z, self.camera, self.codebook)
 
     def _remember_rejection(self, spot: np.ndarray) -> None:
         """Hide the region of a rejected find from the next searches: :data:`_SUPPRESS_SEARCHES` of them, twice

@@ -62,7 +62,8 @@ class CodebookView(Protocol):
 
     ``quaternions`` (M, 4) wxyz allocentric; ``neighbours`` (M, k) int indices of each rotation's nearest
     rotations; the reference view geometry ``d_render_m`` (m), ``f_ref_px`` (px), ``crop_side_px`` (px);
-    ``spacing_deg`` the grid spacing.
+    ``spacing_deg`` the grid spacing. Optional: ``diameter_m`` (m), the object's diameter, from which a detector
+    box gives the initial depth (:func:`rbpose.common.roi.box_depth`; without it the old crop = box rule).
     """
 
     quaternions: np.ndarray
@@ -136,17 +137,27 @@ class RotationGraph:
             self._norm_cache[key] = c
         return c
 
-    def diffusion_operator(self, support: np.ndarray, sigma_rad: float) -> tuple[np.ndarray, sp.csc_matrix]:
+    def diffusion_operator(
+        self, support: np.ndarray, sigma_rad: float, fraction: float = 1.0
+    ) -> tuple[np.ndarray, sp.csc_matrix]:
         """The diffusion restricted to ``support`` (S,): (new support (S',) int32 sorted, Dᵀ (S', S) CSC).
 
         Column j of ``Dᵀ`` says where rotation ``support[j]`` sends its mass; each column sums to 1, so
         ``p̄ = Dᵀ @ p`` maps distributions (S, N) on the support to distributions (S', N) on the dilated
         support (the support and all its neighbours), conserving every particle's mass exactly.
+
+        ``fraction`` in (0, 1] makes it a *lazy* step: every weight sent to a neighbour is scaled by it (the
+        rest stays), ``D_f = (1 − f) I + f D``. Its spread (the variance of the displacement of a mass unit)
+        is exactly ``f`` times that of the full step — a narrower Gaussian kernel is not: on a grid as coarse
+        as the kernel (10° here) its neighbour weights ``exp(−θ² / 2σ²)`` fall faster than σ², and half the
+        variance per step realised 0.36 of it, a quarter 0.07. Still symmetric and doubly stochastic.
         """
+        if not 0.0 < fraction <= 1.0:
+            raise ValueError(f"diffusion fraction must be in (0, 1], got {fraction!r}")
         support = np.asarray(support, dtype=np.int64)
         nbr = self.neighbours[support]  # (S, W): self first, padding points at self with weight 0
         w = np.exp(self.theta2[support] * (-0.5 / (sigma_rad * sigma_rad)))
-        w *= 1.0 / self.kernel_norm(sigma_rad)
+        w *= fraction / self.kernel_norm(sigma_rad)
         w[w < _FLUSH] = 0.0
         w[:, 0] = 1.0 - w[:, 1:].sum(axis=1)
         mask = np.zeros(self.size, dtype=bool)
@@ -160,13 +171,16 @@ class RotationGraph:
         Dt = sp.csc_matrix((w.ravel(), lut[nbr].ravel(), indptr), shape=(new_support.size, support.size))
         return new_support, Dt
 
-    def diffuse(self, posterior: RotationPosterior, sigma_rad: float, steps: int = 1) -> RotationPosterior:
-        """``posterior`` after ``steps`` diffusion steps of width ``sigma_rad`` each (σ = 0: unchanged)."""
-        if sigma_rad <= 0 or steps < 1:
+    def diffuse(
+        self, posterior: RotationPosterior, sigma_rad: float, steps: int = 1, fraction: float = 1.0
+    ) -> RotationPosterior:
+        """``posterior`` after ``steps`` diffusion steps of width ``sigma_rad`` each, lazy by ``fraction`` (see
+        :meth:`diffusion_operator`; σ = 0 or fraction 0: unchanged)."""
+        if sigma_rad <= 0 or steps < 1 or fraction <= 0:
             return posterior
         support, prob = posterior.support, posterior.prob
         for _ in range(steps):
-            support_new, Dt = self.diffusion_operator(support, sigma_rad)
+            support_new, Dt = self.diffusion_operator(support, sigma_rad, fraction)
             prob = Dt @ prob
             support = support_new
         return RotationPosterior(support, prob)

@@ -6,7 +6,8 @@ pose: the similarity of particle i's RoI to codebook rotation j is a smooth func
 - the rotation error between R_j and the allocentric rotation the particle sees, ``R_ray(t_i)ᵀ R_true``
   (minimised over the object's symmetry rotations, so a symmetric object has several equally similar
   entries),
-- the crop-centre error in units of the particle's crop side, and
+- the crop-centre error in units of the particle's crop side (:func:`rbpose.common.roi.crop_side_px`, the
+  side the crops and the filter use), and
 - the crop-scale error ``log(z_i / z_true)`` (depth is observed through crop scale, docs/algorithm.md §5):
 
     S_ij = b + (a - b) · exp(-θ_ij² / 2σ_R²) · exp(-|Δc_i|² / 2σ_c²) · exp(-log²(z_i / z) / 2σ_s²) + noise,
@@ -36,6 +37,7 @@ from rbpose.common.geometry import (
     project_points,
     quaternion_multiply,
 )
+from rbpose.common.roi import crop_side_px
 
 __all__ = ["SimilarityScores", "SyntheticSimilarity", "scores_from_similarities", "synthetic_codebook"]
 
@@ -125,8 +127,7 @@ class SyntheticSimilarity:
             dots = np.abs(q_sym.reshape(-1, 4).astype(np.float32) @ self.codebook.quaternions.T)
             dots = dots.reshape(n, -1, m).max(axis=1)
             theta = np.arccos(np.clip(dots, 0.0, 1.0, out=dots), out=dots)  # half the rotation angle
-            cb = self.codebook
-            side = cb.crop_side_px * (cb.d_render_m / t[:, 2]) * (self.K[0, 0] / cb.f_ref_px)
+            side = crop_side_px(t[:, 2], self.K, self.codebook)
             offset = project_points(t, self.K) - project_points(T[:3, 3], self.K)
             centre_err = np.linalg.norm(offset, axis=1) / side
             scale_err = np.log(t[:, 2] / T[2, 3])

@@ -29,6 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
+from rbpose.proto.camera import Intrinsics
+
 __all__ = [
     "BopFormatError",
     "BopGt",
@@ -150,11 +152,15 @@ class BopScene:
             yield self.frame(im_id)
 
     def camera(self, im_id: int) -> tuple[np.ndarray, float]:
-        """K (3, 3) and depth_scale (mm per unit) of one image."""
+        """K (3, 3) (validated by :meth:`rbpose.proto.camera.Intrinsics.from_K`; ValueError naming the image)
+        and depth_scale (mm per unit) of one image."""
         cam = self._camera.get(str(im_id))
         if cam is None:
             raise KeyError(f"image {im_id} not in {self.folder / 'scene_camera.json'}")
-        K = np.asarray(cam["cam_K"], dtype=np.float64).reshape(3, 3)
+        try:
+            K = Intrinsics.from_K(np.asarray(cam["cam_K"], dtype=np.float64).reshape(3, 3)).K
+        except (ValueError, TypeError) as exc:
+            raise ValueError(f"image {im_id} of {self.folder / 'scene_camera.json'}: cam_K: {exc}") from None
         return K, float(cam.get("depth_scale", 1.0))
 
     def ground_truth(self, im_id: int) -> list[BopGt]:
@@ -368,9 +374,7 @@ class BopSceneWriter:
         rgb = np.asarray(rgb)
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
             raise ValueError(f"rgb must be (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
-        K = np.asarray(K, dtype=np.float64)
-        if K.shape != (3, 3):
-            raise ValueError(f"K must be (3, 3), got {K.shape}")
+        K = Intrinsics.from_K(K).K
         name = f"{int(im_id):06d}"
         bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
         if self.rgb_ext == "jpg":

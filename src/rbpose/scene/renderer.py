@@ -262,14 +262,9 @@ class Rendered:
 
 
 def _check_K(K: np.ndarray) -> np.ndarray:
-    K = np.asarray(K, dtype=np.float64)
-    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
-        raise ValueError(f"K must be a finite (3, 3) matrix, got shape {K.shape}")
-    if K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise ValueError(f"K must have positive focal lengths, got fx={K[0, 0]}, fy={K[1, 1]}")
-    if abs(K[0, 1]) > 1e-9 or np.any(np.abs(K[2] - [0, 0, 1]) > 1e-9) or abs(K[1, 0]) > 1e-9:
-        raise ValueError("K must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (no skew)")
-    return K
+    from rbpose.proto.camera import Intrinsics  # the one rule for a camera matrix (finite, fx, fy > 0, no skew)
+
+    return Intrinsics.from_K(K).K
 
 
 def _check_pose(T: np.ndarray, i: int) -> np.ndarray:

@@ -23,6 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+from rbpose.proto.camera import Intrinsics
+
 __all__ = [
     "SourceFrame",
     "FrameSource",
@@ -73,10 +75,7 @@ def _guess_K(K: np.ndarray | None, width: int, height: int) -> np.ndarray:
 
     if K is None:
         return default_K(width, height)
-    K = np.asarray(K, dtype=np.float64)
-    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
-        raise ValueError(f"K must be a finite (3, 3) matrix, got {K.shape}")
-    return K
+    return Intrinsics.from_K(K).K  # the one validation of a camera matrix (rbpose.proto.camera)
 
 
 def _stamp0(start_ns: int | None) -> int:
@@ -169,7 +168,7 @@ class ImageFolderSource(FrameSource):
             raise FileNotFoundError(f"no images ({', '.join(IMAGE_SUFFIXES)}) in {self.folder}")
         if fps <= 0:
             raise ValueError(f"fps must be > 0, got {fps}")
-        self.fps, self.start_ns, self._K = fps, start_ns, K
+        self.fps, self.start_ns, self._K = fps, start_ns, None if K is None else Intrinsics.from_K(K).K
 
     def __iter__(self) -> Iterator[SourceFrame]:
         import cv2
@@ -211,6 +210,7 @@ class DeviceSource(FrameSource):
                  height: int | None = None, max_frames: int | None = None) -> None:
         import cv2
 
+        K = None if K is None else Intrinsics.from_K(K).K  # refuse a bad K before opening the device
         cap = cv2.VideoCapture(int(index))
         if not cap.isOpened():
             raise FileNotFoundError(f"camera device {index} cannot be opened (no such device or no permission)")
