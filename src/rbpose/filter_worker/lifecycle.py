@@ -1,0 +1,169 @@
+"""The life of a track, in one place: an explicit state machine (docs/algorithm.md §11).
+
+The filter (:class:`rbpose.filter_worker.rbpf.RBPFTracker`) measures; this machine decides what a measurement
+means for the track. Its states (:class:`Phase`):
+
+- ``EMPTY``: not started (no pose, no box); a global search is all it can do;
+- ``INITIALISING``: started from a pose or a box, or re-initialised from a search find, not yet measured;
+- ``TRACKING``: measured at least once since the start;
+- ``LOST``: ``lost_after_frames`` bad frames in a row (or a rejected find): predicted, not scored, searched every
+  ``search_interval_frames`` frames.
+
+A find of a global search while the track has a reference level (the running mean of its confident frames) is
+on **probation** for ``confirm_frames`` measured frames: it must score at least ``reference − confirm_margin``
+once, or it is rejected as a lookalike (the track is lost again and the caller hides the region). Probation is
+a countdown beside the phase (a find is refined as ``INITIALISING`` and measured as ``TRACKING`` while on it);
+its status is ``initialising`` throughout.
+
+Every measured frame is classified into one :class:`Event` and the next phase looked up in :data:`TRANSITIONS`,
+the one table of the track's life; :meth:`Lifecycle.measured` returns what the filter must do about it
+(:class:`Outcome` s). The machine is pure and tested alone (``tests/filter_worker/test_lifecycle.py``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import Enum
+
+from .params import FilterParams
+
+__all__ = ["Event", "Lifecycle", "Outcome", "Phase", "TRANSITIONS"]
+
+
+class Phase(Enum):
+    """Where a track is in its life (module docstring)."""
+
+    EMPTY = "empty"
+    INITIALISING = "initialising"
+    TRACKING = "tracking"
+    LOST = "lost"
+
+
+class Event(Enum):
+    """What happened to a track."""
+
+    START = "start"  # started (or restarted) from a pose, a box, or a search find
+    CONFIDENT = "confident"  # a measured frame at or above the confidence threshold
+    BAD = "bad"  # a measured frame below it, fewer than lost_after_frames in a row
+    BAD_LIMIT = "bad_limit"  # the lost_after_frames-th bad frame in a row
+    REJECTED = "rejected"  # the last frame of a probation that never reached the reference level
+
+
+class Outcome(Enum):
+    """What the filter must do after a measured frame."""
+
+    CONFIRMED = "confirmed"  # a find on probation scored the reference level: it is the object
+    REJECTED = "rejected"  # a find on probation never did: a lookalike (hide its region); the track is lost
+    LOST = "lost"  # too many bad frames: the track is lost (stop its motion, search at once)
+
+
+#: (phase, event) -> next phase: the one table of the track's life. Lost tracks are not measured (only a search
+#: find, i.e. a START, brings them back); an EMPTY track is only ever started.
+TRANSITIONS: dict[tuple[Phase, Event], Phase] = {
+    **{(p, Event.START): Phase.INITIALISING for p in Phase},
+    (Phase.INITIALISING, Event.CONFIDENT): Phase.TRACKING,
+    (Phase.INITIALISING, Event.BAD): Phase.TRACKING,
+    (Phase.INITIALISING, Event.BAD_LIMIT): Phase.LOST,
+    (Phase.INITIALISING, Event.REJECTED): Phase.LOST,
+    (Phase.TRACKING, Event.CONFIDENT): Phase.TRACKING,
+    (Phase.TRACKING, Event.BAD): Phase.TRACKING,
+    (Phase.TRACKING, Event.BAD_LIMIT): Phase.LOST,
+    (Phase.TRACKING, Event.REJECTED): Phase.LOST,
+}
+
+
+@dataclass
+class Lifecycle:
+    """The state of one track's life and the counters its transitions read (``params``: the thresholds)."""
+
+    params: FilterParams
+    phase: Phase = Phase.EMPTY
+    bad_frames: int = 0  # measured frames below the confidence threshold in a row
+    probation_left: int = 0  # measured frames a find has left to reach ``reference - confirm_margin``
+    reference: float | None = None  # running mean of the confident frames' similarity (the track's level)
+    frames_since_search: int = 0  # predicted frames since the last global search, while lost
+    measured_last: bool = False  # whether the last frame was measured (ok) or only predicted (stale)
+    confidence: float = 0.0  # the last measured frame's best similarity
+
+    # -- what the track shows ------------------------------------------------------------------------------
+    @property
+    def status(self) -> str:
+        """``initialising`` | ``ok`` | ``stale`` | ``lost`` (a find on probation is not a track yet)."""
+        if self.phase in (Phase.EMPTY, Phase.INITIALISING) or self.probation_left > 0:
+            return "initialising"
+        if self.phase is Phase.LOST:
+            return "lost"
+        return "ok" if self.measured_last else "stale"
+
+    @property
+    def search_due(self) -> bool:
+        """Whether a global search should run now: the track never started, or it is lost and
+        ``search_interval_frames`` predicted frames passed since the last search."""
+        if self.phase is Phase.EMPTY:
+            return True
+        return self.phase is Phase.LOST and self.frames_since_search >= self.params.search_interval_frames
+
+    @property
+    def lost(self) -> bool:
+        return self.phase is Phase.LOST
+
+    # -- events --------------------------------------------------------------------------------------------
+    def _go(self, event: Event) -> None:
+        self.phase = TRANSITIONS[(self.phase, event)]
+
+    def start(self, *, from_outside: bool) -> None:
+        """Started from particles: a pose or a box (``from_outside``: no reference level, nothing on probation),
+        or a search find / its refinement (the reference and the probation are kept)."""
+        self._go(Event.START)
+        self.bad_frames = 0
+        self.measured_last = False
+        if from_outside:
+            self.reference = None
+            self.probation_left = 0
+
+    def found(self) -> None:
+        """A global search found a candidate: on probation if the track has a reference level to meet."""
+        if self.reference is not None and self.params.confirm_frames > 0:
+            self.probation_left = self.params.confirm_frames  # the reference stays fixed meanwhile
+
+    def searched(self) -> None:
+        self.frames_since_search = 0
+
+    def predicted(self) -> None:
+        """A frame predicted (measured or not yet): counts towards the next search while lost."""
+        self.measured_last = False
+        if self.phase is Phase.LOST:
+            self.frames_since_search += 1
+
+    def measured(self, confidence: float) -> tuple[Outcome, ...]:
+        """A measured frame of best similarity ``confidence``: classify it, take the transition, and say what
+        the filter must do about it (none, one, or CONFIRMED then LOST: a find confirmed on a bad frame that
+        was the last one allowed)."""
+        p = self.params
+        self.confidence = float(confidence)
+        self.measured_last = True
+        outcomes: tuple[Outcome, ...] = ()
+        if self.probation_left > 0:
+            if confidence >= self.reference - p.confirm_margin:
+                self.probation_left = 0
+                outcomes = (Outcome.CONFIRMED,)
+            else:
+                self.probation_left -= 1
+                if self.probation_left == 0:  # never looked like the object it was: not it
+                    self._go(Event.REJECTED)
+                    self.frames_since_search = p.search_interval_frames  # search again at once
+                    return (Outcome.REJECTED,)
+        elif self.phase is Phase.TRACKING and confidence >= p.confidence_threshold:
+            ref = self.reference
+            self.reference = float(confidence) if ref is None else 0.9 * ref + 0.1 * float(confidence)
+        if confidence >= p.confidence_threshold:
+            self.bad_frames = 0
+            self._go(Event.CONFIDENT)
+            return outcomes
+        self.bad_frames += 1
+        if self.bad_frames >= p.lost_after_frames and self.phase in (Phase.INITIALISING, Phase.TRACKING):
+            self._go(Event.BAD_LIMIT)
+            self.frames_since_search = p.search_interval_frames  # search at once
+            return (*outcomes, Outcome.LOST)
+        self._go(Event.BAD)
+        return outcomes

@@ -1,0 +1,69 @@
+"""The memory of lookalikes a global search found and probation rejected (docs/algorithm.md §11.6).
+
+A rejected find's image region (one crop side around its centre, at any depth: lookalikes are textured regions,
+and finds on one came 30–70 px apart, measured) is hidden from the next :data:`HIDE_SEARCHES` searches, twice
+as many each time the same region is rejected again (a static lookalike), at most :data:`HIDE_MAX_SEARCHES`;
+at most :data:`MEMORY` regions are remembered per track. Pure numpy, no I/O.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["HIDE_MAX_SEARCHES", "HIDE_SEARCHES", "MEMORY", "LookalikeMemory", "RejectedRegion"]
+
+HIDE_SEARCHES = 10  # a rejected find's region is hidden from this many global searches,
+HIDE_MAX_SEARCHES = 80  # doubled each time the same region is rejected again, up to this
+MEMORY = 16  # rejected regions remembered per track
+
+CropSide = Callable[[np.ndarray | float], np.ndarray | float]
+"""Crop side (px) at depth z (m), scalar or array (:func:`rbpose.common.roi.crop_side_px` of the track)."""
+
+
+@dataclass
+class RejectedRegion:
+    """A rejected find: ``centre`` (u px, v px, z m), searches it is still hidden from, times it was rejected."""
+
+    centre: np.ndarray
+    searches_left: int
+    rejections: int = 1
+
+
+@dataclass
+class LookalikeMemory:
+    """Rejected regions of one track (module docstring); ``crop_side`` gives the region size at a depth."""
+
+    crop_side: CropSide
+    regions: list[RejectedRegion] = field(default_factory=list)
+
+    def near(self, uvz: np.ndarray, spot: np.ndarray) -> np.ndarray:
+        """(C,) whether candidates ``uvz`` (C, 3) look at the same patch as ``spot`` (u, v, z), at any depth:
+        centres closer than the smaller of the two crops' sides."""
+        limit = np.minimum(self.crop_side(uvz[:, 2]), self.crop_side(spot[2]))
+        return np.hypot(uvz[:, 0] - spot[0], uvz[:, 1] - spot[1]) < limit
+
+    def reject(self, spot: np.ndarray) -> None:
+        """Remember a rejected find at ``spot`` (u, v, z)."""
+        for region in self.regions:
+            if self.near(spot[None, :], region.centre)[0]:
+                region.centre, region.rejections = spot, region.rejections + 1
+                region.searches_left = min(HIDE_MAX_SEARCHES, HIDE_SEARCHES * 2 ** (region.rejections - 1))
+                return
+        self.regions.append(RejectedRegion(spot, HIDE_SEARCHES))
+        del self.regions[:-MEMORY]
+
+    def hidden(self, uvz: np.ndarray) -> np.ndarray:
+        """(C,) which search candidates ``uvz`` (C, 3) are hidden; each call is one search and uses up one of
+        every region's hidden searches (the object itself may move there)."""
+        hide = np.zeros(uvz.shape[0], dtype=bool)
+        for region in self.regions:
+            if region.searches_left > 0:
+                hide |= self.near(uvz, region.centre)
+                region.searches_left -= 1
+        return hide
+
+    def clear(self) -> None:
+        self.regions = []

@@ -1,0 +1,110 @@
+"""The track's life as a state machine, alone: no filter, no scores, only confidences."""
+
+from __future__ import annotations
+
+import pytest
+
+from rbpose.filter_worker.lifecycle import TRANSITIONS, Event, Lifecycle, Outcome, Phase
+from rbpose.filter_worker.params import FilterParams
+
+P = FilterParams()  # confidence_threshold 0.85, lost_after_frames 5, confirm_frames 5, confirm_margin 0.03
+GOOD, BAD = 0.97, 0.5
+
+
+def started() -> Lifecycle:
+    life = Lifecycle(P)
+    life.start(from_outside=True)
+    return life
+
+
+def test_every_phase_can_be_started_and_lost_tracks_are_never_measured():
+    assert {p for p, e in TRANSITIONS if e is Event.START} == set(Phase)
+    assert not any(p is Phase.LOST and e is not Event.START for p, e in TRANSITIONS)
+    assert not any(p is Phase.EMPTY and e is not Event.START for p, e in TRANSITIONS)
+
+
+def test_empty_searches_then_a_start_initialises():
+    life = Lifecycle(P)
+    assert life.phase is Phase.EMPTY and life.search_due and life.status == "initialising"
+    life.start(from_outside=True)
+    assert life.phase is Phase.INITIALISING and not life.search_due and life.status == "initialising"
+    assert life.measured(GOOD) == ()
+    assert life.phase is Phase.TRACKING and life.status == "ok"
+    life.predicted()
+    assert life.status == "stale"
+
+
+def test_bad_frames_in_a_row_lose_the_track_and_ask_for_a_search_at_once():
+    life = started()
+    life.measured(GOOD)
+    for _ in range(P.lost_after_frames - 1):
+        assert life.measured(BAD) == () and life.phase is Phase.TRACKING
+    life.measured(GOOD)  # one good frame resets the count
+    assert life.bad_frames == 0
+    outcomes = [life.measured(BAD) for _ in range(P.lost_after_frames)]
+    assert outcomes[-1] == (Outcome.LOST,) and set(outcomes[:-1]) == {()}
+    assert life.phase is Phase.LOST and life.status == "lost" and life.search_due
+    life.searched()
+    assert not life.search_due
+    for _ in range(P.search_interval_frames):
+        life.predicted()
+    assert life.search_due
+
+
+def test_the_reference_level_is_a_running_mean_of_confident_frames():
+    life = started()
+    life.measured(0.90)  # the first measurement moves INITIALISING -> TRACKING without setting the level
+    assert life.reference is None
+    life.measured(0.90)
+    life.measured(1.00)
+    life.measured(0.60)  # not confident: not in the level
+    assert life.reference == pytest.approx(0.9 * 0.90 + 0.1 * 1.00)
+
+
+def test_a_find_on_probation_is_confirmed_when_it_scores_the_old_level():
+    life = started()
+    for c in (0.98, 0.98, 0.98):
+        life.measured(c)
+    life.start(from_outside=False)  # a search find: the level and the probation survive the restart
+    life.found()
+    assert life.probation_left == P.confirm_frames and life.status == "initialising"
+    assert life.measured(0.90) == ()  # confident, but below 0.98 - 0.03
+    assert life.status == "initialising"
+    assert life.measured(0.96) == (Outcome.CONFIRMED,)
+    assert life.probation_left == 0 and life.status == "ok"
+
+
+def test_a_find_that_never_scores_the_old_level_is_rejected():
+    life = started()
+    for c in (0.98, 0.98, 0.98):
+        life.measured(c)
+    life.start(from_outside=False)
+    life.found()
+    outcomes = [life.measured(0.90) for _ in range(P.confirm_frames)]
+    assert outcomes[-1] == (Outcome.REJECTED,) and life.phase is Phase.LOST and life.search_due
+
+
+def test_a_start_from_outside_forgets_the_level_and_the_probation():
+    life = started()
+    for c in (0.98, 0.98):
+        life.measured(c)
+    life.found()
+    life.start(from_outside=True)
+    assert life.reference is None and life.probation_left == 0
+    life.found()  # no level to meet: no probation
+    assert life.probation_left == 0
+
+
+def test_a_find_confirmed_on_the_last_bad_frame_allowed_is_confirmed_and_lost():
+    life = started()
+    for c in (0.98, 0.98, 0.98):
+        life.measured(c)
+    life.start(from_outside=False)
+    life.found()
+    for _ in range(P.lost_after_frames - 1):
+        life.measured(0.30)  # bad, below the level: probation counts down, bad frames count up
+    # confirm_frames == lost_after_frames: one frame of probation left; 0.955 meets 0.98 - 0.03, yet is bad
+    # for a threshold of 0.96
+    strict = Lifecycle(P.override(confidence_threshold=0.96), phase=life.phase, bad_frames=life.bad_frames,
+                       probation_left=life.probation_left, reference=life.reference)
+    assert strict.measured(0.955) == (Outcome.CONFIRMED, Outcome.LOST) and strict.lost
