@@ -21,6 +21,10 @@ monitor    subscribe to everything that is published (frames, notices, ground tr
 and each role may declare liveliness tokens under its own ``alive/<role>/*`` only (clients, consumers and
 monitors under ``alive/consumer/*``). Only ``rbpose/@v1`` keys are granted, so other key spaces are closed.
 
+One more role is for links between routers (one router per host, meshed): ``router`` (the common name of the
+router certificate) may send and receive every message kind on every ``rbpose/@v1`` key, both ways. Each
+router checks its own clients against their roles; what another router forwards was checked there.
+
 The ACL lives on the router: a message a role may not send is dropped when it enters the router
 (``ingress``), and a message a role may not receive is dropped when it would leave the router towards that
 role (``egress``). Zenoh filters each declaration, put, query and reply by the key expression it names; a
@@ -126,6 +130,19 @@ ROLE_GRANTS: dict[str, Grants] = {
     ),
 }
 
+PEER_ROUTER = "router"  # access_control role of meshed routers (see the module docstring)
+_ALL_MESSAGES = (
+    "put",
+    "delete",
+    "declare_subscriber",
+    "query",
+    "reply",
+    "declare_queryable",
+    "liveliness_token",
+    "declare_liveliness_subscriber",
+    "liveliness_query",
+)
+
 # How each kind of grant becomes zenoh ACL rules: (flow, messages) pairs, seen from the router. A publisher
 # also needs to *receive* subscriber declarations: a client session sends a put only when it knows of a
 # matching subscriber (and ``matching_status`` reads them); without that egress rule nothing is sent (measured,
@@ -157,8 +174,8 @@ def _roles(value: Any) -> dict[str, tuple[str, ...]]:
     roles: dict[str, tuple[str, ...]] = {}
     seen: dict[str, str] = {}
     for role, names in value.items():
-        if role not in ROLE_GRANTS:
-            known = ", ".join(ROLE_GRANTS)
+        if role not in ROLE_GRANTS and role != PEER_ROUTER:
+            known = ", ".join((*ROLE_GRANTS, PEER_ROUTER))
             raise SecurityConfigError(f"security.access_control: unknown role {role!r}; known: {known}")
         if isinstance(names, str):
             names = [names]
@@ -279,16 +296,30 @@ def tls_settings(spec: SecuritySpec) -> dict[str, Any]:
 def access_control(roles: Mapping[str, Sequence[str]]) -> dict[str, Any]:
     """The zenoh ``access_control`` section: deny by default, each role's :data:`ROLE_GRANTS` allowed.
 
-    ``roles``: role -> certificate common names. Returns one subject and one policy per role and one rule per
-    (role, grant kind, flow); rule ids look like ``camera-publish-ingress``.
+    ``roles``: role -> certificate common names (``router``: the routers of other hosts). Returns one subject
+    and one policy per role and one rule per (role, grant kind, flow); rule ids look like
+    ``camera-publish-ingress`` (meshed routers: one rule, ``router-all``).
     """
     roles = _roles(roles)
     rules: list[dict[str, Any]] = []
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
     for role, names in roles.items():
-        grants = ROLE_GRANTS[role]
         rule_ids: list[str] = []
+        subjects.append({"id": role, "cert_common_names": list(names)})
+        if role == PEER_ROUTER:  # a meshed router: everything in the key space, both ways
+            rules.append(
+                {
+                    "id": "router-all",
+                    "permission": "allow",
+                    "flows": ["ingress", "egress"],
+                    "messages": list(_ALL_MESSAGES),
+                    "key_exprs": [f"{keys.PREFIX}/**"],
+                }
+            )
+            policies.append({"id": role, "rules": ["router-all"], "subjects": [role]})
+            continue
+        grants = ROLE_GRANTS[role]
         for kind, flows in _GRANT_RULES.items():
             key_exprs = list(getattr(grants, kind))
             if not key_exprs:
@@ -305,7 +336,6 @@ def access_control(roles: Mapping[str, Sequence[str]]) -> dict[str, Any]:
                     }
                 )
                 rule_ids.append(rule_id)
-        subjects.append({"id": role, "cert_common_names": list(names)})
         policies.append({"id": role, "rules": rule_ids, "subjects": [role]})
     return {
         "enabled": True,

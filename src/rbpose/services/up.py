@@ -4,6 +4,8 @@ Sections of the file (all optional except what you use; see ``examples/deploy.ya
 
     zenoh: {mode: client, connect: [tcp/127.0.0.1:7447]}   # how every service joins the bus
     router: {listen: [tcp/0.0.0.0:7447]}                   # run a router here first
+    # ... and mesh it with another host's router: router: {listen: [...], connect: [tcp/HOST_A:7447]}
+    # (one router per host; see examples/two_hosts/)
     gpu_worker: {id: gpu0, models: [006_mustard_bottle], device: cuda, max_batch_rois: 800}
     filter: {workers: 2, params: {n_particles: 100}, objects: {005_tomato_soup_can: {...}}}
     cameras: [{id: cam0, source: video, path: clip.mp4, fps: 30, loop: true}]
@@ -44,7 +46,8 @@ def plan(config: dict, config_path: str) -> list[tuple[str, list[str]]]:
     if "router" in config:
         r = config["router"] or {}
         listen = sum((["--listen", e] for e in r.get("listen", ["tcp/127.0.0.1:7447"])), [])
-        procs.append(("router", ["router", *listen]))
+        connect = sum((["--connect", e] for e in r.get("connect", [])), [])
+        procs.append(("router", ["router", *listen, *connect]))
     if "gpu_worker" in config:
         g = config["gpu_worker"] or {}
         procs.append(("gpu", ["gpu-worker", *base, "--id", str(g.get("id", "gpu0"))]))
