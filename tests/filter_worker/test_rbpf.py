@@ -393,7 +393,8 @@ def test_init_from_pose_and_box_geometry():
 def test_a_region_rejected_again_is_hidden_twice_as_long():
     """A static lookalike is found and rejected again and again: each rejection of the same region (within a
     crop side, at any depth) doubles how many searches skip it; another region starts at the base count."""
-    from rbpose.filter_worker import rbpf
+    from rbpose.filter_worker import lookalikes
+    from rbpose.filter_worker.replies import Scores
 
     tracker = _tracker()
     spot = np.array([300.0, 200.0, 0.8])
@@ -402,17 +403,17 @@ def test_a_region_rejected_again_is_hidden_twice_as_long():
     def hidden_searches() -> int:
         n = 0
         while True:
-            scores = rbpf._Scores(np.zeros((2, 0)), np.zeros((2, 1), np.int64), np.full((2, 1), 0.9, np.float16),
-                                  np.full(2, 0.9, np.float32), 0.9)
-            out = tracker._suppress(cand, scores)
+            scores = Scores(np.zeros((2, 0)), np.zeros((2, 1), np.int64), np.full((2, 1), 0.9, np.float16),
+                            np.full(2, 0.9, np.float32), 0.9)
+            out = tracker.lookalikes.suppressed(cand, scores)
             if out.best[0] > 0:
                 return n
             assert out.best[1] > 0  # the far candidate is never hidden
             n += 1
 
-    tracker._remember_rejection(spot)
-    assert hidden_searches() == rbpf._SUPPRESS_SEARCHES
-    tracker._remember_rejection(spot + [20.0, -10.0, 0.3])  # the same patch again
-    assert hidden_searches() == 2 * rbpf._SUPPRESS_SEARCHES
-    tracker._remember_rejection(np.array([600.0, 50.0, 0.8]))  # a new region: the base count
-    assert tracker._suppressed[-1][1] == rbpf._SUPPRESS_SEARCHES
+    tracker.lookalikes.reject(spot)
+    assert hidden_searches() == lookalikes.HIDE_SEARCHES
+    tracker.lookalikes.reject(spot + [20.0, -10.0, 0.3])  # the same patch again
+    assert hidden_searches() == 2 * lookalikes.HIDE_SEARCHES
+    tracker.lookalikes.reject(np.array([600.0, 50.0, 0.8]))  # a new region: the base count
+    assert tracker.lookalikes.regions[-1].searches_left == lookalikes.HIDE_SEARCHES

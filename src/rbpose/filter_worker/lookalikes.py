@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .replies import Scores
+
 __all__ = ["HIDE_MAX_SEARCHES", "HIDE_SEARCHES", "MEMORY", "LookalikeMemory", "RejectedRegion"]
 
 HIDE_SEARCHES = 10  # a rejected find's region is hidden from this many global searches,
@@ -64,6 +66,19 @@ class LookalikeMemory:
                 hide |= self.near(uvz, region.centre)
                 region.searches_left -= 1
         return hide
+
+    def suppressed(self, uvz: np.ndarray, scores: Scores) -> Scores:
+        """``scores`` of search candidates ``uvz`` (C, 3) with the hidden ones (:meth:`hidden`) set to
+        similarity -1 (one search used up)."""
+        hide = self.hidden(uvz)
+        if not hide.any():
+            return scores
+        best, top_sims, sims = scores.best.copy(), scores.top_sims.copy(), scores.support_sims.copy()
+        best[hide] = -1.0
+        top_sims[hide] = -1.0
+        sims[hide] = -1.0
+        s_max = max(float(best.max()), float(top_sims.max()) if top_sims.size else -1.0)
+        return Scores(sims, scores.top_idx, top_sims, best, s_max)
 
     def clear(self) -> None:
         self.regions = []

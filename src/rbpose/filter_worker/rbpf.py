@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import math
 import numbers
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -47,10 +47,13 @@ from rbpose.common.geometry import (
     translation_to_uvz,
 )
 from rbpose.common.roi import box_depth, crop_side_px, search_grid
-from rbpose.filter_worker.likelihood import SIMILARITY_LIMIT, log_similarity_likelihood, similarity_likelihood
+from rbpose.filter_worker.lifecycle import Lifecycle, Outcome, Phase
+from rbpose.filter_worker.likelihood import log_similarity_likelihood, similarity_likelihood
+from rbpose.filter_worker.lookalikes import LookalikeMemory
 from rbpose.filter_worker.motion import interval_ratio, motion_noise_std, predict_uvz, velocity_from_means
 from rbpose.filter_worker.params import FilterParams
 from rbpose.filter_worker.particles import TranslationParticles
+from rbpose.filter_worker.replies import FrameOrder, ScoreError, Scores, checked_scores
 from rbpose.filter_worker.resampling import normalise_log_weights, systematic_resample
 from rbpose.filter_worker.rotation import (
     CodebookView,
@@ -88,13 +91,7 @@ COUNTERS = (
     "confirmed_finds",
     "rejected_finds",
 )
-_SUPPRESS_SEARCHES = 10  # a rejected find's image region is hidden from this many global searches,
-_SUPPRESS_MAX_SEARCHES = 80  # doubled each time the same region is rejected again, up to this
-_SUPPRESS_MEMORY = 16  # rejected regions remembered per track
 
-
-class ScoreError(ValueError):
-    """A scoring result that cannot be used (NaN/inf, wrong shape, empty, out of range)."""
 
 
 class TrackStateError(RuntimeError):
@@ -151,15 +148,6 @@ class _Pending:
     jitter: np.ndarray | None = None  # (C, 3) half-widths to spread particles drawn from the candidates
 
 
-@dataclass
-class _Scores:
-    support_sims: np.ndarray
-    top_idx: np.ndarray
-    top_sims: np.ndarray
-    best: np.ndarray
-    s_max: float = field(default=0.0)
-
-
 class RBPFTracker:
     """PoseRBPF track of one object in one camera.
 
@@ -178,42 +166,30 @@ class RBPFTracker:
         graph: RotationGraph | None = None,
     ):
         self.camera = Intrinsics.from_K(K)
-        for name in ("d_render_m", "f_ref_px", "crop_side_px"):
-            v = getattr(codebook, name, None)
-            if not _is_real(v) or v <= 0:
-                raise ValueError(f"codebook.{name} must be a positive number, got {v!r}")
-        self.codebook = codebook
+        self.codebook = _checked_codebook(codebook)
         # The codebook's reference point (object frame, m) that crops are centred on (RotationCodebook.center_m).
         self._center = np.asarray(getattr(codebook, "center_m", (0.0, 0.0, 0.0)), dtype=np.float64).reshape(3)
         self.K = self.camera.K
         self.params = FilterParams() if params is None else params
         self.rng = np.random.default_rng() if rng is None else rng
-        if graph is None:
-            graph = RotationGraph.from_codebook(codebook, self.params.rotation_diffusion_deg)
-        self.graph = graph
-        m = np.asarray(codebook.quaternions).shape[0]
-        if graph.size != m:
-            raise ValueError(f"rotation graph has {graph.size} rotations, the codebook {m}")
+        self.graph = graph or RotationGraph.from_codebook(codebook, self.params.rotation_diffusion_deg)
+        if self.graph.size != np.asarray(codebook.quaternions).shape[0]:
+            raise ValueError(f"rotation graph has {self.graph.size} rotations, the codebook "
+                             f"{len(codebook.quaternions)}")
         spacing = getattr(codebook, "spacing_deg", None)
-        self._spacing_rad = math.radians(spacing) if _is_real(spacing) and spacing > 0 else graph.spacing_rad
+        self._spacing_rad = math.radians(spacing) if _is_real(spacing) and spacing > 0 else self.graph.spacing_rad
         self.particles: TranslationParticles | None = None
         self.rotations: RotationPosterior | None = None
         self.counters: dict[str, int] = dict.fromkeys(COUNTERS, 0)
-        self._state = "empty"  # empty | initialising | tracking | lost
+        self.life = Lifecycle(self.params)  # the track's life: docs/algorithm.md §11, lifecycle.py
+        self.lookalikes = LookalikeMemory(self._crop_side_px)  # rejected finds' regions (lookalikes.py)
         self._pending: _Pending | None = None
         self._pending_search: _Pending | None = None
         self._box_candidates: np.ndarray | None = None
-        self._measured_last = False
-        self._confidence = 0.0
-        self._confidence_ref: float | None = None  # running mean of confident frames' similarity (tracking)
-        self._probation_left = 0  # tracked frames a global-search find has left to score _confidence_ref - margin
-        self._suppressed: list[list] = []  # rejected finds: [(u, v, z), searches left hidden, rejections]
-        self._bad_frames = 0
-        self._frames_since_search = 0
         self._velocity = np.zeros(3)
         self._last_mean_uvz: np.ndarray | None = None
         self._elapsed_s = 0.0
-        self._last_ids: dict[str, int] = {}
+        self._order = FrameOrder(self.counters)  # frame ids of the "track" and "search" streams
         self._frame_id: int | None = None
 
     # ------------------------------------------------------------------------------------------------ state
@@ -224,25 +200,19 @@ class RBPFTracker:
     @property
     def status(self) -> str:
         """ "initialising" | "ok" | "stale" | "lost" (see module docstring)."""
-        if self._state in ("empty", "initialising") or self._probation_left > 0:
-            return "initialising"  # a global-search find on probation is not a track yet
-        if self._state == "lost":
-            return "lost"
-        return "ok" if self._measured_last else "stale"
+        return self.life.status
 
     @property
     def confidence(self) -> float:
         """The last scored frame's best similarity."""
-        return self._confidence
+        return self.life.confidence
 
     @property
     def global_search_due(self) -> bool:
         """True when the caller should run :meth:`global_search_plan`: the track has not started (no box, no
         pose: searching is all it can do), or it is lost and ``search_interval_frames`` frames have passed
         since the last search (a search whose reply never came is then replaced)."""
-        if self._state == "empty":
-            return True
-        return self._state == "lost" and self._frames_since_search >= self.params.search_interval_frames
+        return self.life.search_due
 
     # ------------------------------------------------------------------------------------------------ init
     def init_from_pose(self, T_cam_obj: np.ndarray) -> None:
@@ -262,7 +232,6 @@ class RBPFTracker:
         uvz = np.repeat(translation_to_uvz(t, self.K)[None, :], n, axis=0)
         nearest = int(self.graph.nearest(q_allo))
         self._reset(TranslationParticles.uniform(uvz), RotationPosterior.concentrated(n, nearest))
-        self._state = "initialising"
         self._forget_appearance()
 
     def init_from_box(self, x: float, y: float, w: float, h: float) -> None:
@@ -285,9 +254,8 @@ class RBPFTracker:
 
     def _forget_appearance(self) -> None:
         """A start from outside (pose, box): no reference similarity, no find on probation, nothing hidden."""
-        self._confidence_ref = None
-        self._probation_left = 0
-        self._suppressed = []
+        self.life.start(from_outside=True)
+        self.lookalikes.clear()
 
     def _init_candidates(self, u: float, v: float, z: float, uv_spread_px: float, depth_spread: float) -> None:
         """``n_init`` candidates (u, v) ± U(uv_spread_px), z · U(1 ± depth_spread), scored by the next plan
@@ -300,7 +268,6 @@ class RBPFTracker:
         uvz[:, 2] = np.clip(z * self.rng.uniform(1 - depth_spread, 1 + depth_spread, n), p.min_depth_m, p.max_depth_m)
         self._reset(TranslationParticles.uniform(uvz), None)
         self._box_candidates = uvz
-        self._state = "initialising"
 
     def global_search_plan(self, width: int, height: int, frame_id: int | None = None) -> ScoringPlan | None:
         """A detector-free search: a grid of image centres × ``search_depths_m`` scored against the full
@@ -314,7 +281,7 @@ class RBPFTracker:
         if not integral or min(width, height) < 1:
             raise ValueError(f"image size must be positive integers, got {width!r} × {height!r}")
         width, height = int(width), int(height)
-        if not self._newer(frame_id, "search"):
+        if not self._order.newer(frame_id, "search"):
             return None
         p = self.params
         depths = np.sort(np.asarray(p.search_depths_m, dtype=np.float64))
@@ -323,7 +290,7 @@ class RBPFTracker:
         if self._pending_search is not None:
             self.counters["missed_replies"] += 1
         self._pending_search = _Pending(plan, cand, jit)
-        self._frames_since_search = 0
+        self.life.searched()
         self.counters["global_searches"] += 1
         return plan
 
@@ -334,18 +301,17 @@ class RBPFTracker:
         pending = self._pending_search
         if not self._reply_matches(pending, frame_id):
             return False
-        scores = self._suppress(pending.uvz, self._validated(result, pending.plan))
+        scores = self.lookalikes.suppressed(pending.uvz, self._validated(result, pending.plan))
         threshold = self.params.search_threshold
         if scores.s_max < (self.params.confidence_threshold if threshold is None else threshold):
             self._pending_search = None
             self.counters["search_misses"] += 1
             return False
-        was_lost = self._state == "lost"
+        was_lost = self.life.lost
         self._initialise_from_scores(pending.uvz, pending.jitter, scores, pending.plan.frame_id)
         self._pending_search = None
-        if self._confidence_ref is not None and self.params.confirm_frames > 0:
-            self._probation_left = self.params.confirm_frames  # _confidence_ref stays fixed meanwhile
-        if was_lost and self._state == "tracking":
+        self.life.found()  # on probation when there is a level to meet
+        if was_lost and self.life.phase is Phase.TRACKING:
             self.counters["recoveries"] += 1
         if self.params.search_refine_frac > 0:
             # Coarse to fine: the grid is off by up to half a step in centre and depth; score n_init candidates
@@ -373,7 +339,7 @@ class RBPFTracker:
             self._pending = _Pending(plan, cand, jitter)
             return plan
         self._predict(dt)
-        if self._state == "lost":
+        if self.life.lost:
             # docs/algorithm.md §11.4. Scoring the drifting particles of a lost track lets the relative likelihood pull
             # them to whatever looks most like the object, and revive the track there: measured in the demo,
             # the occluder pushed them to twice the true depth, where a zoomed-in crop of the reappearing
@@ -416,41 +382,15 @@ class RBPFTracker:
             self._initialise_from_scores(pending.uvz, pending.jitter, scores, pending.plan.frame_id)
             self._pending = None
             return True
-        p = self.params
-        prior = self.rotations
-        particles = self.particles
-        if scores.s_max > 1e-6:
-            # (S, N) likelihoods from the (N, S) reply: the posterior is rotation-major.
-            L = similarity_likelihood(scores.support_sims.T, scores.s_max, p.likelihood_sigma)
-            joint, marginal = joint_and_marginal(prior, L)
-            if not np.isfinite(marginal).all():
-                self._reject("support_sims contain NaN/inf or similarities outside [-1, 1]")
-            with np.errstate(divide="ignore"):
-                log_marginal = np.log(marginal)
-            dead = np.flatnonzero(~(marginal > _TINY))
-            if dead.size:  # every likelihood of these particles (nearly) underflowed: redo them in logs
-                log_marginal[dead], post = _log_domain_rows(
-                    scores.support_sims[dead], prior.prob[:, dead].T, scores.s_max, p.likelihood_sigma
-                )
-                joint[:, dead] = post.T
-                marginal[dead] = 1.0
-        if scores.s_max <= 1e-6 or not np.isfinite(log_marginal).any():
-            # Nothing resembles the object: no information, keep the prior (weights and rotations).
+        try:
+            particles, rotations, informative = measurement_update(
+                self.particles, self.rotations, scores, self.params, self.n_rotations
+            )
+        except ScoreError:
+            self.counters["rejected_replies"] += 1
+            raise
+        if not informative:
             self.counters["degenerate_updates"] += 1
-            joint, marginal = prior.prob.copy(), np.ones(prior.n_particles)
-        else:
-            particles = particles.reweighted(log_marginal)
-        rotations = correct_rotations(
-            prior.support,
-            joint,
-            marginal,
-            particles.weights,
-            scores.top_idx,
-            p.topk_floor,
-            p.support_max_size,
-            p.support_min_mass,
-            self.n_rotations,
-        )
         # commit
         self.particles, self.rotations = particles, rotations
         self._pending = None
@@ -460,86 +400,17 @@ class RBPFTracker:
         return True
 
     def estimate(self) -> TrackEstimate:
-        """The current pose estimate (see :class:`TrackEstimate`)."""
+        """The current pose estimate (see :class:`TrackEstimate` and :func:`estimate_pose`)."""
         self._require_started("estimate")
-        p = self.params
-        w = self.particles.weights
-        t_all = self.particles.translations(self.K)
-        t = w @ t_all
-        d = t_all - t
-        cov = np.zeros((6, 6))
-        cov[:3, :3] = (d * w[:, None]).T @ d
-        ess = float(1.0 / np.dot(w, w))
-        if self.rotations is None:  # initialising from a box: rotation unknown
-            cov[3:, 3:] = np.eye(3) * _UNIFORM_ROTATION_VAR
-            T = pose_matrix(np.eye(3), t)
-            return TrackEstimate(
-                T,
-                np.array([1.0, 0.0, 0.0, 0.0]),
-                t,
-                cov,
-                self._confidence,
-                self.status,
-                np.zeros((0, 4)),
-                np.zeros(0),
-                self._frame_id,
-                ess,
-                0,
-            )
-        mass = self.rotations.weighted(w)
-        stats = rotation_statistics(
-            self.graph.quaternions[self.rotations.support],
-            mass,
-            p.estimate_top_k,
-            p.mode_separation_deg,
-            p.mode_min_mass,
-            p.max_modes,
-            self._spacing_rad,
-        )
-        # modes[0] is the dominant mode's mean (the estimate): one batched conversion for all of them.
-        R_allo = quaternion_to_matrix(stats.modes)
-        R_ego = allocentric_to_egocentric(R_allo, t)
-        modes = matrix_to_quaternion(R_ego).reshape(-1, 4)
-        R_ray = R_ego[0] @ R_allo[0].T
-        cov[3:, 3:] = R_ray @ stats.covariance @ R_ray.T
-        cov = 0.5 * (cov + cov.T)
-        # Poses are reported in the mesh's own frame: back from the reference point to the mesh origin.
-        t_origin = t - R_ego[0] @ self._center
-        return TrackEstimate(
-            pose_matrix(R_ego[0], t_origin),
-            modes[0],
-            t_origin,
-            cov,
-            self._confidence,
-            self.status,
-            modes,
-            stats.mode_masses,
-            self._frame_id,
-            ess,
-            self.rotations.size,
-        )
+        return estimate_pose(self.particles, self.rotations, self.graph, self.K, self._center, self.params,
+                             self._spacing_rad, self.life.confidence, self.status, self._frame_id)
 
     # -------------------------------------------------------------------------------------------- internals
     def _require_started(self, what: str) -> None:
-        if self._state == "empty":
+        if self.life.phase is Phase.EMPTY:
             raise TrackStateError(
                 f"{what}: track not initialised; call init_from_pose, init_from_box or accept_global_search"
             )
-
-    def _newer(self, frame_id: int | None, stream: str) -> bool:
-        """Whether ``frame_id`` is newer than the last id of ``stream`` ("track" or "search"); counts and
-        rejects duplicates and older ids. Calls without ids are always accepted."""
-        if frame_id is None:
-            return True
-        last = self._last_ids.get(stream)
-        if last is not None and frame_id == last:
-            self.counters["duplicate_frames"] += 1
-            return False
-        if last is not None and frame_id < last:
-            self.counters["older_frames"] += 1
-            return False
-        self._last_ids[stream] = int(frame_id)
-        return True
 
     def _translations(self, uvz: np.ndarray) -> np.ndarray:
         return TranslationParticles.uniform(uvz).translations(self.K).astype(np.float32)
@@ -548,8 +419,7 @@ class RBPFTracker:
         self.particles, self.rotations = particles, rotations
         self._pending = None
         self._box_candidates = None
-        self._measured_last = False
-        self._bad_frames = 0
+        self.life.start(from_outside=False)
         self._velocity = np.zeros(3)
         self._last_mean_uvz = None
         self._elapsed_s = 0.0
@@ -562,7 +432,7 @@ class RBPFTracker:
             idx = systematic_resample(particles.weights, self.rng)
             particles, rotations = particles.resampled(idx), rotations.resampled(idx)
             self.counters["resamples"] += 1
-        lost = self._state == "lost"
+        lost = self.life.lost
         uvz = predict_uvz(
             particles.uvz, dt, p, self.rng, None if lost else self._velocity, p.lost_noise_factor if lost else 1.0
         )
@@ -578,9 +448,7 @@ class RBPFTracker:
             rotations = self.graph.diffuse(rotations, sigma, 1, fraction)
         self.particles, self.rotations = particles.moved(uvz), rotations
         self._elapsed_s += dt
-        self._measured_last = False
-        if lost:
-            self._frames_since_search += 1
+        self.life.predicted()
         self.counters["predictions"] += 1
 
     def _diffusion_schedule(self, ratio: float) -> tuple[int, float]:
@@ -604,58 +472,34 @@ class RBPFTracker:
         return steps, min(1.0, ratio / steps)
 
     def _after_measurement(self, confidence: float) -> None:
-        p = self.params
-        self._confidence = float(confidence)
-        self._measured_last = True
-        if self._probation_left > 0:
-            if confidence >= self._confidence_ref - p.confirm_margin:
-                self._probation_left = 0
+        """What a measured frame means for the track is the lifecycle's call; the filter acts on it."""
+        for outcome in self.life.measured(confidence):
+            if outcome is Outcome.CONFIRMED:
                 self.counters["confirmed_finds"] += 1
-            else:
-                self._probation_left -= 1
-                if self._probation_left == 0:  # never looked like the object it was: not it
-                    self._remember_rejection(self.particles.weights @ self.particles.uvz)
-                    self.counters["rejected_finds"] += 1
-                    self._state = "lost"
-                    self._velocity = np.zeros(3)
-                    self._frames_since_search = p.search_interval_frames  # search again at once
-                    return
-        elif self._state == "tracking" and confidence >= p.confidence_threshold:
-            ref = self._confidence_ref
-            self._confidence_ref = float(confidence) if ref is None else 0.9 * ref + 0.1 * float(confidence)
-        if confidence >= p.confidence_threshold:
-            self._bad_frames = 0
-            self._state = "tracking"
-            return
-        self._bad_frames += 1
-        if self._state == "initialising":
-            self._state = "tracking"
-        if self._state == "tracking" and self._bad_frames >= p.lost_after_frames:
-            self._state = "lost"
-            self.counters["losses"] += 1
-            self._velocity = np.zeros(3)
-            self._frames_since_search = p.search_interval_frames  # search at once
+            elif outcome is Outcome.REJECTED:  # never looked like the object it was: not it
+                self.lookalikes.reject(self.particles.weights @ self.particles.uvz)
+                self.counters["rejected_finds"] += 1
+                self._velocity = np.zeros(3)
+            elif outcome is Outcome.LOST:
+                self.counters["losses"] += 1
+                self._velocity = np.zeros(3)
 
     def _update_velocity(self) -> None:
         mean = self.particles.weights @ self.particles.uvz
-        if self._state == "lost":
+        if self.life.lost:
             self._last_mean_uvz = None
         elif self._last_mean_uvz is not None and self._elapsed_s > 0:
             self._velocity = velocity_from_means(self._last_mean_uvz, mean, self._elapsed_s, self.params)
-        if self._state != "lost":
+        if not self.life.lost:
             self._last_mean_uvz = mean
         self._elapsed_s = 0.0
-
-    def _reject(self, message: str) -> None:
-        self.counters["rejected_replies"] += 1
-        raise ScoreError(message)
 
     def _begin_frame(self, what: str, dt: float, frame_id: int | None) -> bool:
         """Common start of :meth:`plan` and :meth:`predict_only`: checks, the frame-id order (False for an old
         frame, counted), and dropping a plan whose reply never came (counted)."""
         self._require_started(what)
         interval_ratio(dt, self.params)
-        if not self._newer(frame_id, "track"):
+        if not self._order.newer(frame_id, "track"):
             return False
         self._frame_id = frame_id
         if self._pending is not None:
@@ -673,137 +517,172 @@ class RBPFTracker:
             return False
         return True
 
-    def _validated(self, result: object, plan: ScoringPlan) -> _Scores:
-        """The reply's arrays after shape / dtype / range checks against ``plan`` (NaNs in the support
-        similarities are caught through the likelihood sums, which cost nothing extra)."""
-        arrays = {}
-        for name in ("support_sims", "top_idx", "top_sims", "best"):
-            a = getattr(result, name, None)
-            if a is None:
-                self._reject(f"score result has no {name!r}")
-            arrays[name] = np.asarray(a)
-        sims, top_idx = arrays["support_sims"], arrays["top_idx"]
-        top_sims, best = arrays["top_sims"], arrays["best"]
-        n = plan.translations.shape[0]
-        s = self.n_rotations if plan.support is None else plan.support.shape[0]
-        # A full-codebook plan may be answered with the global top-k alone (support_sims (N, 0)): see
-        # _initialise_from_scores. Any other plan needs its support's similarities.
-        topk_only = plan.support is None and sims.ndim == 2 and sims.shape == (n, 0) and top_idx.size > 0
-        if (sims.size == 0 and not topk_only) or best.size == 0:
-            self._reject(f"empty scores: support_sims {sims.shape}, best {best.shape}; expected ({n}, {s})")
-        if sims.shape != (n, s) and not topk_only:
-            self._reject(f"support_sims has shape {sims.shape}, the {plan.kind} plan expects (N={n}, S={s})")
-        if not np.issubdtype(sims.dtype, np.floating):
-            self._reject(f"support_sims must be floating point, got {sims.dtype}")
-        if best.shape != (n,):
-            self._reject(f"best has shape {best.shape}, expected ({n},)")
-        if top_idx.ndim != 2 or top_idx.shape[0] != n or top_sims.shape != top_idx.shape:
-            self._reject(f"top_idx {top_idx.shape} / top_sims {top_sims.shape} must both be (N={n}, k)")
-        if top_idx.size and not np.issubdtype(top_idx.dtype, np.integer):
-            self._reject(f"top_idx must be integer codebook indices, got {top_idx.dtype}")
-        if top_idx.size and (top_idx.min() < 0 or top_idx.max() >= self.n_rotations):
-            self._reject(f"top_idx outside the codebook [0, {self.n_rotations})")
-        for name, a in (("best", best), ("top_sims", top_sims)):
-            a64 = a.astype(np.float64)
-            if not np.isfinite(a64).all():
-                self._reject(f"{name} contains NaN/inf")
-            if (np.abs(a64) > SIMILARITY_LIMIT).any():
-                self._reject(f"{name} has similarities outside [-1, 1]")
-        s_max = float(best.max())
-        if top_sims.size:
-            s_max = max(s_max, float(top_sims.max()))
-        return _Scores(sims, top_idx.astype(np.int64, copy=False), top_sims, best, s_max)
-
-    def _near(self, uvz: np.ndarray, spot: np.ndarray) -> np.ndarray:
-        """(C,) whether candidates ``uvz`` (C, 3) look at the same patch as ``spot`` (u, v, z), at any depth:
-        centres closer than the smaller of the two crops' sides (lookalikes are textured regions: finds on one
-        came 30-70 px apart, measured)."""
-        limit = np.minimum(self._crop_side_px(uvz[:, 2]), self._crop_side_px(spot[2]))
-        return np.hypot(uvz[:, 0] - spot[0], uvz[:, 1] - spot[1]) < limit
+    def _validated(self, result: object, plan: ScoringPlan) -> Scores:
+        """The reply's arrays checked against ``plan`` (:func:`rbpose.filter_worker.replies.checked_scores`);
+        a refused reply is counted and leaves the track as it was."""
+        try:
+            return checked_scores(result, plan, self.n_rotations)
+        except ScoreError:
+            self.counters["rejected_replies"] += 1
+            raise
 
     def _crop_side_px(self, z):
         """Side (px) of the crop at depth ``z`` (m; scalar or array) in this camera (docs/algorithm.md §5;
         :func:`rbpose.common.roi.crop_side_px`)."""
         return crop_side_px(z, self.camera, self.codebook)
 
-    def _remember_rejection(self, spot: np.ndarray) -> None:
-        """Hide the region of a rejected find from the next searches: :data:`_SUPPRESS_SEARCHES` of them, twice
-        as many each time the same region is rejected again (a static lookalike), at most
-        :data:`_SUPPRESS_MAX_SEARCHES`."""
-        for rec in self._suppressed:
-            if self._near(spot[None, :], rec[0])[0]:
-                rec[0], rec[2] = spot, rec[2] + 1
-                rec[1] = min(_SUPPRESS_MAX_SEARCHES, _SUPPRESS_SEARCHES * 2 ** (rec[2] - 1))
-                return
-        self._suppressed.append([spot, _SUPPRESS_SEARCHES, 1])
-        del self._suppressed[:-_SUPPRESS_MEMORY]
-
-    def _suppress(self, uvz: np.ndarray, scores: _Scores) -> _Scores:
-        """``scores`` with the candidates ``uvz`` (C, 3) near a hidden rejected find (:meth:`_near`) set to
-        similarity -1; each search uses up one of a region's hidden searches (the object may move there)."""
-        hide = np.zeros(uvz.shape[0], dtype=bool)
-        for rec in self._suppressed:
-            if rec[1] > 0:
-                hide |= self._near(uvz, rec[0])
-                rec[1] -= 1
-        if not hide.any():
-            return scores
-        best, top_sims, sims = scores.best.copy(), scores.top_sims.copy(), scores.support_sims.copy()
-        best[hide] = -1.0
-        top_sims[hide] = -1.0
-        sims[hide] = -1.0
-        s_max = max(float(best.max()), float(top_sims.max()) if top_sims.size else -1.0)
-        return _Scores(sims, scores.top_idx, top_sims, best, s_max)
-
     def _initialise_from_scores(
-        self, uvz: np.ndarray, jitter: np.ndarray, scores: _Scores, frame_id: int | None
+        self, uvz: np.ndarray, jitter: np.ndarray, scores: Scores, frame_id: int | None
     ) -> None:
-        """Initialise from candidates ``uvz`` (C, 3) scored against the full codebook: marginal weights under
-        a uniform rotation prior, N particles drawn systematically, spread by U(±jitter), rotation rows the
-        drawn candidates' posteriors on the support that holds their mass."""
-        p = self.params
-        sims, s_max = scores.support_sims, scores.s_max
-        c = sims.shape[0]
-        m = self.n_rotations  # uniform prior over the whole codebook
-        topk_only = sims.shape[1] == 0
-        if topk_only:
-            # Top-k-only reply: the codebook marginal Σ_j L_ij is approximated by its top-k terms (with σ = 0.02
-            # the others' likelihoods are negligible). Only the drawn candidates' posteriors are built, on the
-            # union of their top-k rotations (a dense C × union matrix cost ~0.1-0.2 s per search).
-            sims = scores.top_sims
-        log_marg = np.empty(c)
-        for lo in range(0, c, _INIT_CHUNK_ROWS):
-            rows = slice(lo, min(c, lo + _INIT_CHUNK_ROWS))
-            r = similarity_likelihood(sims[rows], s_max, p.likelihood_sigma).sum(axis=1)
-            if not np.isfinite(r).all():
-                self._reject("support_sims contain NaN/inf or similarities outside [-1, 1]")
-            with np.errstate(divide="ignore"):
-                log_marg[rows] = np.log(r) - math.log(m)
-            dead = np.flatnonzero(r == 0)
-            if dead.size:
-                log_marg[lo + dead] = _log_domain_rows(sims[lo + dead], None, s_max, p.likelihood_sigma)[0]
-        idx = systematic_resample(normalise_log_weights(log_marg), self.rng, p.n_particles)
-        drawn, inverse = np.unique(idx, return_inverse=True)
-        if topk_only:
-            support_idx, inverse_k = np.unique(scores.top_idx[drawn], return_inverse=True)
-            rows_sims = np.full((drawn.size, support_idx.size), -1.0, dtype=np.float32)  # -1: likelihood 0
-            rows_sims[np.arange(drawn.size)[:, None], inverse_k.reshape(drawn.size, -1)] = scores.top_sims[drawn]
-        else:
-            support_idx = np.arange(sims.shape[1], dtype=np.int32)
-            rows_sims = sims[drawn]
-        _, post = _log_domain_rows(rows_sims, None, s_max, p.likelihood_sigma)
-        counts = np.bincount(inverse, minlength=drawn.size) / idx.size
-        full = RotationPosterior(support_idx.astype(np.int32), post.T)
-        rotations = full.pruned(counts, p.support_max_size, p.support_min_mass).resampled(inverse)
-        spread = self.rng.uniform(-1.0, 1.0, (idx.size, 3)) * jitter[idx]
-        new_uvz = uvz[idx] + spread
-        np.clip(new_uvz[:, 2], p.min_depth_m, p.max_depth_m, out=new_uvz[:, 2])
-        self._reset(TranslationParticles.uniform(new_uvz), rotations)
-        self._state = "initialising"
+        """Initialise from candidates ``uvz`` (C, 3) scored against the full codebook
+        (:func:`particles_from_scores`); the find's best similarity is its first measurement."""
+        try:
+            particles, rotations = particles_from_scores(uvz, jitter, scores, self.params, self.n_rotations, self.rng)
+        except ScoreError:
+            self.counters["rejected_replies"] += 1
+            raise
+        self._reset(particles, rotations)
         self._frame_id = frame_id if frame_id is not None else self._frame_id
         self.counters["updates"] += 1
-        self._after_measurement(s_max)
-        self._last_mean_uvz = new_uvz.mean(axis=0)
+        self._after_measurement(scores.s_max)
+        self._last_mean_uvz = particles.uvz.mean(axis=0)
+
+
+def measurement_update(
+    particles: TranslationParticles, prior: RotationPosterior, scores: Scores, p: FilterParams, n_rotations: int
+) -> tuple[TranslationParticles, RotationPosterior, bool]:
+    """The Rao-Blackwellised correction (docs/algorithm.md §8): rotation likelihoods of each particle from the
+    support similarities (N, S), joint and marginal with the prior, particles reweighted by their marginals,
+    rotation posteriors corrected (top-k entries added, support cut). Returns (particles, rotations,
+    informative): not informative when nothing resembles the object (the prior is kept, weights and rotations).
+    Raises :class:`ScoreError` for NaN/inf or out-of-range similarities."""
+    if scores.s_max > 1e-6:
+        # (S, N) likelihoods from the (N, S) reply: the posterior is rotation-major.
+        L = similarity_likelihood(scores.support_sims.T, scores.s_max, p.likelihood_sigma)
+        joint, marginal = joint_and_marginal(prior, L)
+        if not np.isfinite(marginal).all():
+            raise ScoreError("support_sims contain NaN/inf or similarities outside [-1, 1]")
+        with np.errstate(divide="ignore"):
+            log_marginal = np.log(marginal)
+        dead = np.flatnonzero(~(marginal > _TINY))
+        if dead.size:  # every likelihood of these particles (nearly) underflowed: redo them in logs
+            log_marginal[dead], post = _log_domain_rows(
+                scores.support_sims[dead], prior.prob[:, dead].T, scores.s_max, p.likelihood_sigma
+            )
+            joint[:, dead] = post.T
+            marginal[dead] = 1.0
+    informative = scores.s_max > 1e-6 and bool(np.isfinite(log_marginal).any())
+    if not informative:
+        joint, marginal = prior.prob.copy(), np.ones(prior.n_particles)
+    else:
+        particles = particles.reweighted(log_marginal)
+    rotations = correct_rotations(prior.support, joint, marginal, particles.weights, scores.top_idx, p.topk_floor,
+                                  p.support_max_size, p.support_min_mass, n_rotations)
+    return particles, rotations, informative
+
+
+def particles_from_scores(
+    uvz: np.ndarray, jitter: np.ndarray, scores: Scores, p: FilterParams, n_rotations: int, rng: np.random.Generator
+) -> tuple[TranslationParticles, RotationPosterior]:
+    """Particles from candidates ``uvz`` (C, 3) (u, v px, z m) scored against the full codebook of
+    ``n_rotations``: marginal weights under a uniform rotation prior, ``n_particles`` drawn systematically,
+    spread by U(±``jitter``) (C, 3), rotation rows the drawn candidates' posteriors on the support that holds
+    their mass (docs/algorithm.md §11.2). Raises :class:`ScoreError` for NaN/inf similarities."""
+    sims, s_max = scores.support_sims, scores.s_max
+    c = sims.shape[0]
+    topk_only = sims.shape[1] == 0
+    if topk_only:
+        # Top-k-only reply: the codebook marginal Σ_j L_ij is approximated by its top-k terms (with σ = 0.02
+        # the others' likelihoods are negligible). Only the drawn candidates' posteriors are built, on the
+        # union of their top-k rotations (a dense C × union matrix cost ~0.1-0.2 s per search).
+        sims = scores.top_sims
+    log_marg = np.empty(c)
+    for lo in range(0, c, _INIT_CHUNK_ROWS):
+        rows = slice(lo, min(c, lo + _INIT_CHUNK_ROWS))
+        r = similarity_likelihood(sims[rows], s_max, p.likelihood_sigma).sum(axis=1)
+        if not np.isfinite(r).all():
+            raise ScoreError("support_sims contain NaN/inf or similarities outside [-1, 1]")
+        with np.errstate(divide="ignore"):
+            log_marg[rows] = np.log(r) - math.log(n_rotations)  # uniform prior over the whole codebook
+        dead = np.flatnonzero(r == 0)
+        if dead.size:
+            log_marg[lo + dead] = _log_domain_rows(sims[lo + dead], None, s_max, p.likelihood_sigma)[0]
+    idx = systematic_resample(normalise_log_weights(log_marg), rng, p.n_particles)
+    drawn, inverse = np.unique(idx, return_inverse=True)
+    if topk_only:
+        support_idx, inverse_k = np.unique(scores.top_idx[drawn], return_inverse=True)
+        rows_sims = np.full((drawn.size, support_idx.size), -1.0, dtype=np.float32)  # -1: likelihood 0
+        rows_sims[np.arange(drawn.size)[:, None], inverse_k.reshape(drawn.size, -1)] = scores.top_sims[drawn]
+    else:
+        support_idx = np.arange(sims.shape[1], dtype=np.int32)
+        rows_sims = sims[drawn]
+    _, post = _log_domain_rows(rows_sims, None, s_max, p.likelihood_sigma)
+    counts = np.bincount(inverse, minlength=drawn.size) / idx.size
+    full = RotationPosterior(support_idx.astype(np.int32), post.T)
+    rotations = full.pruned(counts, p.support_max_size, p.support_min_mass).resampled(inverse)
+    spread = rng.uniform(-1.0, 1.0, (idx.size, 3)) * jitter[idx]
+    new_uvz = uvz[idx] + spread
+    np.clip(new_uvz[:, 2], p.min_depth_m, p.max_depth_m, out=new_uvz[:, 2])
+    return TranslationParticles.uniform(new_uvz), rotations
+
+
+def estimate_pose(
+    particles: TranslationParticles,
+    rotations: RotationPosterior | None,
+    graph: RotationGraph,
+    K: np.ndarray,
+    center: np.ndarray,
+    p: FilterParams,
+    spacing_rad: float,
+    confidence: float,
+    status: str,
+    frame_id: int | None,
+) -> TrackEstimate:
+    """The pose estimate of a filter state (docs/algorithm.md §10): the weighted mean translation and its
+    covariance, the dominant rotation mode (egocentric) and the rotation covariance about the camera axes, moved
+    from the codebook's reference point ``center`` (object frame, m) back to the mesh origin. ``rotations`` None
+    (a start from a box, not yet scored): rotation unknown, its variance that of a uniform rotation."""
+    w = particles.weights
+    t_all = particles.translations(K)
+    t = w @ t_all
+    d = t_all - t
+    cov = np.zeros((6, 6))
+    cov[:3, :3] = (d * w[:, None]).T @ d
+    ess = float(1.0 / np.dot(w, w))
+    if rotations is None:
+        cov[3:, 3:] = np.eye(3) * _UNIFORM_ROTATION_VAR
+        return TrackEstimate(
+            T_cam_obj=pose_matrix(np.eye(3), t), quaternion=np.array([1.0, 0.0, 0.0, 0.0]), translation=t,
+            covariance=cov, confidence=confidence, status=status, modes=np.zeros((0, 4)), mode_masses=np.zeros(0),
+            frame_id=frame_id, ess=ess, support_size=0,
+        )
+    stats = rotation_statistics(
+        graph.quaternions[rotations.support], rotations.weighted(w), p.estimate_top_k, p.mode_separation_deg,
+        p.mode_min_mass, p.max_modes, spacing_rad,
+    )
+    # modes[0] is the dominant mode's mean (the estimate): one batched conversion for all of them.
+    R_allo = quaternion_to_matrix(stats.modes)
+    R_ego = allocentric_to_egocentric(R_allo, t)
+    modes = matrix_to_quaternion(R_ego).reshape(-1, 4)
+    R_ray = R_ego[0] @ R_allo[0].T
+    cov[3:, 3:] = R_ray @ stats.covariance @ R_ray.T
+    cov = 0.5 * (cov + cov.T)
+    # Poses are reported in the mesh's own frame: back from the reference point to the mesh origin.
+    t_origin = t - R_ego[0] @ center
+    return TrackEstimate(
+        T_cam_obj=pose_matrix(R_ego[0], t_origin), quaternion=modes[0], translation=t_origin, covariance=cov,
+        confidence=confidence, status=status, modes=modes, mode_masses=stats.mode_masses, frame_id=frame_id,
+        ess=ess, support_size=rotations.size,
+    )
+
+
+def _checked_codebook(codebook: CodebookView) -> CodebookView:
+    """``codebook`` if its reference view geometry (``d_render_m``, ``f_ref_px``, ``crop_side_px``) is positive."""
+    for name in ("d_render_m", "f_ref_px", "crop_side_px"):
+        v = getattr(codebook, name, None)
+        if not _is_real(v) or v <= 0:
+            raise ValueError(f"codebook.{name} must be a positive number, got {v!r}")
+    return codebook
 
 
 def _is_real(v: object) -> bool:

@@ -1,6 +1,7 @@
 """Checking a scoring reply against the plan it answers, in one place, before anything in a track changes.
 
-A reply (docs/CONTRACTS.md "Scoring result") has ``support_sims`` (N, S), ``top_idx`` (N, k), ``top_sims``
+:class:`FrameOrder` keeps the frame ids of a track's streams in order (duplicates and older ids refused,
+counted). A reply (docs/CONTRACTS.md "Scoring result") has ``support_sims`` (N, S), ``top_idx`` (N, k), ``top_sims``
 (N, k) and ``best`` (N,). :func:`checked_scores` returns them as :class:`Scores` or raises :class:`ScoreError`
 naming what is wrong (NaN/inf, wrong shape or dtype, empty, out of range). NaNs inside the support similarities
 are caught later through the likelihood sums, which cost nothing extra.
@@ -15,7 +16,7 @@ import numpy as np
 
 from .likelihood import SIMILARITY_LIMIT
 
-__all__ = ["ScoreError", "Scores", "checked_scores"]
+__all__ = ["FrameOrder", "ScoreError", "Scores", "checked_scores"]
 
 
 class ScoreError(ValueError):
@@ -79,3 +80,26 @@ def checked_scores(result: object, plan: _Plan, n_rotations: int) -> Scores:
     if top_sims.size:
         s_max = max(s_max, float(top_sims.max()))
     return Scores(sims, top_idx.astype(np.int64, copy=False), top_sims, best, s_max)
+
+
+class FrameOrder:
+    """The last frame id of each stream of a track ("track" frames, "search" frames): a duplicate or older id is
+    refused and counted in ``counters`` (``duplicate_frames``, ``older_frames``); calls without ids always pass."""
+
+    def __init__(self, counters: dict[str, int]) -> None:
+        self.counters = counters
+        self.last: dict[str, int] = {}
+
+    def newer(self, frame_id: int | None, stream: str) -> bool:
+        """Whether ``frame_id`` is newer than the last id of ``stream`` (and remember it if so)."""
+        if frame_id is None:
+            return True
+        last = self.last.get(stream)
+        if last is not None and frame_id == last:
+            self.counters["duplicate_frames"] += 1
+            return False
+        if last is not None and frame_id < last:
+            self.counters["older_frames"] += 1
+            return False
+        self.last[stream] = int(frame_id)
+        return True
