@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 import time
 from pathlib import Path
@@ -112,107 +113,122 @@ def _recording_target(value: str | None) -> tuple[Path | None, Path | None]:
     return path, None
 
 
+class _Watch:
+    """One ``rbpose watch``: the subscriptions, what it prints, and what it records (JSON lines or MCAP)."""
+
+    def __init__(self, args: argparse.Namespace, s, out_dir: Path | None, recorder) -> None:
+        self.args, self.out_dir, self.recorder = args, out_dir, recorder
+        self.bad = BadInputLog(log)
+        self.stats = _Stats()
+        self.recording = out_dir is not None or recorder is not None
+        self.files = {}
+        if out_dir is not None:
+            out_dir.mkdir(parents=True, exist_ok=True)
+            self.files = {name: open(out_dir / f"{name}.jsonl", "w") for name in ("poses", "gt", "frames")}
+        self.poses = FifoSubscriber(s, keys.pose(args.track) if args.track else keys.ALL_POSES, maxsize=100_000)
+        self.gts = FifoSubscriber(s, keys.ALL_GROUND_TRUTH, maxsize=100_000) if self.recording else None
+        self.infos = FifoSubscriber(s, keys.ALL_FRAME_INFOS, maxsize=100_000) if self.recording else None
+        # MCAP only: the pixels (bounded: ~64 frames wait while the file is written), commands, statuses
+        self.extra = [FifoSubscriber(s, k, maxsize=m) for k, m in (
+            (keys.ALL_FRAMES, 64), (keys.ALL_TRACK_COMMANDS, 10_000), (keys.ALL_WORKER_STATUS, 10_000))
+        ] if recorder is not None else []
+
+    def close(self) -> None:
+        for f in self.files.values():
+            f.close()
+
+    def _record(self, item: tuple[str, bytes]) -> None:
+        try:
+            self.recorder.add(item[0], item[1])
+        except (ProtocolError, ValueError) as exc:
+            self.bad.refuse("recording", f"{item[0]}: {exc}")
+
+    def _wanted(self, p: PoseEstimate) -> bool:
+        a = self.args
+        return not ((a.object and p.object != a.object) or (a.camera and p.camera != a.camera))
+
+    def _drain_poses(self, timeout: float) -> None:
+        item = self.poses.get(timeout=timeout)
+        while item is not None:
+            try:
+                p = PoseEstimate.decode(item[1])
+            except ProtocolError as exc:
+                self.bad.refuse("pose_estimate", str(exc))
+                p = None
+            if p is not None and self._wanted(p):
+                self.stats.add(p)
+                if self.args.json:
+                    print(json.dumps(pose_to_json(p)), flush=True)
+                if self.files:
+                    self.files["poses"].write(json.dumps(pose_to_json(p)) + "\n")
+                if self.recorder is not None:
+                    self._record(item)
+            item = self.poses.get(timeout=0)
+
+    def _drain_frames_and_truth(self) -> None:
+        for sub, name, cls, conv in ((self.gts, "gt", GroundTruth, gt_to_json), (self.infos, "frames", FrameInfo,
+                                                                                 None)):
+            while sub is not None and (it := sub.get(timeout=0)) is not None:
+                try:
+                    m = cls.decode(it[1])
+                except ProtocolError as exc:
+                    self.bad.refuse(cls.KIND, str(exc))
+                    continue
+                if self.recorder is not None:
+                    self._record(it)
+                if conv is None:
+                    self.stats.frames += 1
+                if not self.files:
+                    continue
+                row = conv(m) if conv is not None else {
+                    "camera": m.camera, "frame_id": m.frame_id, "stamp_ns": m.stamp_ns, "publish_ns": m.publish_ns}
+                self.files[name].write(json.dumps(row) + "\n")
+
+    def drain(self, timeout: float) -> None:
+        self._drain_poses(timeout)
+        for sub in self.extra:
+            while (it := sub.get(timeout=0)) is not None:
+                self._record(it)
+        self._drain_frames_and_truth()
+
+    def loop(self, stop: StopFlag, end: float | None) -> None:
+        next_table = time.monotonic() + 1.0
+        while not stop.is_set() and (end is None or time.monotonic() < end):
+            self.drain(0.05)
+            if not self.args.json and not self.args.quiet and time.monotonic() >= next_table:
+                next_table += 1.0
+                head = f"frames seen: {self.stats.frames}  " if self.recording else ""
+                print(f"{head}bad messages: {self.bad.total}\n{self.stats.table()}", file=sys.stderr, flush=True)
+        self.drain(0)  # what arrived before the stop
+
+
 def run(args: argparse.Namespace) -> int:
     out_dir, mcap_path = _recording_target(args.record)
     stop = StopFlag()
-    bad = BadInputLog(log)
-    files = {}
     recorder = None
-    if out_dir is not None:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        files = {name: open(out_dir / f"{name}.jsonl", "w") for name in ("poses", "gt", "frames")}
     if mcap_path is not None:
         from .record import McapRecorder
 
         recorder = McapRecorder(mcap_path)
     recording = out_dir is not None or recorder is not None
-    stats = _Stats()
     end = time.monotonic() + args.duration if args.duration else None
+    watch = None
     try:
         with session(bus_config_from_args(args, role="monitor" if recording else "consumer")) as s:
-            poses = FifoSubscriber(s, keys.pose(args.track) if args.track else keys.ALL_POSES, maxsize=100_000)
-            gts = FifoSubscriber(s, keys.ALL_GROUND_TRUTH, maxsize=100_000) if recording else None
-            infos = FifoSubscriber(s, keys.ALL_FRAME_INFOS, maxsize=100_000) if recording else None
-            # MCAP only: the pixels (bounded: ~64 frames wait while the file is written), commands, statuses
-            extra = [FifoSubscriber(s, k, maxsize=m) for k, m in (
-                (keys.ALL_FRAMES, 64), (keys.ALL_TRACK_COMMANDS, 10_000), (keys.ALL_WORKER_STATUS, 10_000))
-            ] if recorder is not None else []
-            token = s.liveliness().declare_token(keys.alive("consumer", f"watch-{__import__('os').getpid()}"))
+            watch = _Watch(args, s, out_dir, recorder)
+            token = s.liveliness().declare_token(keys.alive("consumer", f"watch-{os.getpid()}"))
             print(f"rbpose watch: listening{f', recording to {mcap_path}' if recorder else ''}", file=sys.stderr,
                   flush=True)
-            next_table = time.monotonic() + 1.0
-
-            def record(item: tuple[str, bytes]) -> None:
-                try:
-                    recorder.add(item[0], item[1])
-                except (ProtocolError, ValueError) as exc:
-                    bad.refuse("recording", f"{item[0]}: {exc}")
-
-            def drain(timeout: float) -> None:
-                item = poses.get(timeout=timeout)
-                while item is not None:
-                    try:
-                        p = PoseEstimate.decode(item[1])
-                    except ProtocolError as exc:
-                        bad.refuse("pose_estimate", str(exc))
-                        p = None
-                    if p is not None and not (
-                        (args.object and p.object != args.object) or (args.camera and p.camera != args.camera)
-                    ):
-                        stats.add(p)
-                        if args.json:
-                            print(json.dumps(pose_to_json(p)), flush=True)
-                        if files:
-                            files["poses"].write(json.dumps(pose_to_json(p)) + "\n")
-                        if recorder is not None:
-                            record(item)
-                    item = poses.get(timeout=0)
-                for sub in extra:
-                    while (it := sub.get(timeout=0)) is not None:
-                        record(it)
-                for sub, name, cls, conv in ((gts, "gt", GroundTruth, gt_to_json), (infos, "frames", FrameInfo, None)):
-                    while sub is not None and (it := sub.get(timeout=0)) is not None:
-                        try:
-                            m = cls.decode(it[1])
-                        except ProtocolError as exc:
-                            bad.refuse(cls.KIND, str(exc))
-                            continue
-                        if recorder is not None:
-                            record(it)
-                        if not files:
-                            stats.frames += conv is None
-                        elif conv is not None:
-                            files[name].write(json.dumps(conv(m)) + "\n")
-                        else:
-                            stats.frames += 1
-                            files[name].write(
-                                json.dumps(
-                                    {
-                                        "camera": m.camera,
-                                        "frame_id": m.frame_id,
-                                        "stamp_ns": m.stamp_ns,
-                                        "publish_ns": m.publish_ns,
-                                    }
-                                )
-                                + "\n"
-                            )
-
-            while not stop.is_set() and (end is None or time.monotonic() < end):
-                drain(0.05)
-                if not args.json and not args.quiet and time.monotonic() >= next_table:
-                    next_table += 1.0
-                    head = f"frames seen: {stats.frames}  " if recording else ""
-                    print(f"{head}bad messages: {bad.total}\n{stats.table()}", file=sys.stderr, flush=True)
-            drain(0)  # what arrived before the stop
+            watch.loop(stop, end)
             token.undeclare()
-            dropped = sum(sub.dropped for sub in extra)
+            dropped = sum(sub.dropped for sub in watch.extra)
     finally:
-        for f in files.values():
-            f.close()
+        if watch is not None:
+            watch.close()
         if recorder is not None:
             recorder.close()
     if recorder is not None:
         print(json.dumps({"recording": str(mcap_path), "messages": dict(recorder.counts),
-                          "frames_dropped_by_subscriber": dropped, "bad_messages": bad.total}),
+                          "frames_dropped_by_subscriber": dropped, "bad_messages": watch.bad.total}),
               file=sys.stderr, flush=True)
     return 0
