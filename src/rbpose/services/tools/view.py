@@ -311,52 +311,91 @@ def _check_args(args: argparse.Namespace) -> None:
         raise ViewInputError("--rerun needs the rerun SDK (pip install rerun-sdk), which is not installed")
 
 
+class _Overlay:
+    """Where matched frames go: the overlay drawn, written to the PNG stream or the video (opened on the first
+    frame, one size), logged to rerun; with the counts the command reports."""
+
+    def __init__(self, args: argparse.Namespace) -> None:
+        self.args = args
+        self.meshes = MeshCache(args.max_texture_px)
+        self.rerun = RerunLog(args.camera, args.rerun_save) if (args.rerun or args.rerun_save) else None
+        self.sink = PngStream(args.png_dir, args.camera) if args.png_dir else None
+        self.video_path = Path(args.out or "overlay.mp4")
+        self.size: tuple[int, int] | None = None
+        self.stats = {"frames_received": 0, "frames_written": 0, "frames_with_poses": 0, "poses_received": 0,
+                      "poses_drawn": 0, "frames_skipped_size": 0}
+
+    def done(self) -> bool:
+        return self.args.frames is not None and self.stats["frames_written"] >= self.args.frames
+
+    def write(self, frames: list[MatchedFrame]) -> None:
+        from rbpose.evaluation.overlay import OverlayVideoWriter
+
+        for f in frames:
+            if self.done():
+                return
+            h, w = f.rgb.shape[:2]
+            if self.size is None:
+                self.size = (w, h)
+                if self.sink is None:
+                    self.sink = OverlayVideoWriter(self.video_path, self.args.fps, self.size)
+            elif (w, h) != self.size:
+                self.stats["frames_skipped_size"] += 1  # a video keeps one size; skip frames of another
+                continue
+            overlay = draw_poses(f.rgb, f.K, list(f.poses.values()), self.meshes)
+            if isinstance(self.sink, PngStream):
+                self.sink.write(f.frame_id, overlay)
+            else:
+                self.sink.write(overlay)
+            if self.rerun is not None:
+                self.rerun.log(f, overlay)
+            self.stats["frames_written"] += 1
+            self.stats["frames_with_poses"] += bool(f.poses)
+            self.stats["poses_drawn"] += len(f.poses)
+
+    def close(self) -> None:
+        if self.sink is not None:
+            self.sink.close()
+
+    @property
+    def output(self) -> str:
+        return str(self.args.png_dir if self.args.png_dir else getattr(self.sink, "path", self.video_path))
+
+
+def _take(poses: FifoSubscriber, frames: FifoSubscriber, matcher: FramePoseMatcher, out: _Overlay,
+          bad: BadInputLog, camera: str) -> None:
+    """Decode what arrived (poses of ``camera``, its frames), match them and write what is complete."""
+    while (item := poses.get(timeout=0)) is not None:
+        try:
+            p = PoseEstimate.decode(item[1])
+        except ProtocolError as exc:
+            bad.refuse(PoseEstimate.KIND, str(exc))
+            continue
+        if p.camera == camera:
+            out.stats["poses_received"] += 1
+            out.write(matcher.add_pose(p, time.monotonic()))
+    while (item := frames.get(timeout=0)) is not None:
+        try:
+            fr = Frame.decode(item[1])
+            rgb = fr.rgb()
+        except ProtocolError as exc:
+            bad.refuse(Frame.KIND, str(exc))
+            continue
+        out.stats["frames_received"] += 1
+        out.write(matcher.add_frame(MatchedFrame(fr.frame_id, fr.stamp_ns, rgb, fr.K), time.monotonic()))
+    out.write(matcher.poll(time.monotonic()))
+
+
 def run(args: argparse.Namespace) -> int:
     if getattr(args, "foxglove", False):
         from .foxglove_bridge import run as run_foxglove
 
         return run_foxglove(args)
     _check_args(args)
-    from rbpose.evaluation.overlay import OverlayVideoWriter
-
     stop = StopFlag()
     bad = BadInputLog(log)
     matcher = FramePoseMatcher(args.keep_frames, args.max_lag_ms / 1e3)
-    meshes = MeshCache(args.max_texture_px)
-    rerun = RerunLog(args.camera, args.rerun_save) if (args.rerun or args.rerun_save) else None
-    sink: PngStream | OverlayVideoWriter | None = PngStream(args.png_dir, args.camera) if args.png_dir else None
-    video_path = Path(args.out or "overlay.mp4")
-    stats = {"frames_received": 0, "frames_written": 0, "frames_with_poses": 0, "poses_received": 0,
-             "poses_drawn": 0, "frames_skipped_size": 0}
-    size: tuple[int, int] | None = None
-
-    def write(frames: list[MatchedFrame]) -> None:
-        nonlocal sink, size
-        for f in frames:
-            if args.frames is not None and stats["frames_written"] >= args.frames:
-                return
-            h, w = f.rgb.shape[:2]
-            if size is None:
-                size = (w, h)
-                if sink is None:
-                    sink = OverlayVideoWriter(video_path, args.fps, size)
-            elif (w, h) != size:
-                stats["frames_skipped_size"] += 1  # a video keeps one size; skip frames of another
-                continue
-            overlay = draw_poses(f.rgb, f.K, list(f.poses.values()), meshes)
-            if isinstance(sink, PngStream):
-                sink.write(f.frame_id, overlay)
-            else:
-                sink.write(overlay)
-            if rerun is not None:
-                rerun.log(f, overlay)
-            stats["frames_written"] += 1
-            stats["frames_with_poses"] += bool(f.poses)
-            stats["poses_drawn"] += len(f.poses)
-
-    def done() -> bool:
-        return args.frames is not None and stats["frames_written"] >= args.frames
-
+    out = _Overlay(args)
     start = time.monotonic()
     end = start + args.duration if args.duration else None
     try:
@@ -367,43 +406,23 @@ def run(args: argparse.Namespace) -> int:
                                    wake=wake)
             token = s.liveliness().declare_token(keys.alive("consumer", f"view-{os.getpid()}"))
             if not args.quiet:
-                print(f"rbpose view: camera {args.camera}, writing to {args.png_dir or video_path}",
+                print(f"rbpose view: camera {args.camera}, writing to {args.png_dir or out.video_path}",
                       file=sys.stderr, flush=True)
             next_progress = time.monotonic() + 2.0
-            while not stop.is_set() and not done() and (end is None or time.monotonic() < end):
+            while not stop.is_set() and not out.done() and (end is None or time.monotonic() < end):
                 wake.wait(0.05)
                 wake.clear()
-                while (item := poses.get(timeout=0)) is not None:
-                    try:
-                        p = PoseEstimate.decode(item[1])
-                    except ProtocolError as exc:
-                        bad.refuse(PoseEstimate.KIND, str(exc))
-                        continue
-                    if p.camera == args.camera:
-                        stats["poses_received"] += 1
-                        write(matcher.add_pose(p, time.monotonic()))
-                while (item := frames.get(timeout=0)) is not None:
-                    try:
-                        fr = Frame.decode(item[1])
-                        rgb = fr.rgb()
-                    except ProtocolError as exc:
-                        bad.refuse(Frame.KIND, str(exc))
-                        continue
-                    stats["frames_received"] += 1
-                    write(matcher.add_frame(MatchedFrame(fr.frame_id, fr.stamp_ns, rgb, fr.K), time.monotonic()))
-                write(matcher.poll(time.monotonic()))
+                _take(poses, frames, matcher, out, bad, args.camera)
                 if not args.quiet and time.monotonic() >= next_progress:
                     next_progress += 2.0
-                    print(f"rbpose view: {stats['frames_written']} frames written, {stats['poses_drawn']} poses "
-                          f"drawn, {matcher.buffered} buffered", file=sys.stderr, flush=True)
+                    print(f"rbpose view: {out.stats['frames_written']} frames written, {out.stats['poses_drawn']} "
+                          f"poses drawn, {matcher.buffered} buffered", file=sys.stderr, flush=True)
             token.undeclare()
-            stats["frames_dropped_by_subscriber"] = frames.dropped
-        write(matcher.flush())
+            out.stats["frames_dropped_by_subscriber"] = frames.dropped
+        out.write(matcher.flush())
     finally:
-        if sink is not None:
-            sink.close()
-    stats.update(late_poses=matcher.late_poses, camera_restarts=matcher.resets, bad_messages=bad.total,
-                 seconds=round(time.monotonic() - start, 2),
-                 output=str(args.png_dir if args.png_dir else getattr(sink, "path", video_path)))
+        out.close()
+    stats = dict(out.stats, late_poses=matcher.late_poses, camera_restarts=matcher.resets, bad_messages=bad.total,
+                 seconds=round(time.monotonic() - start, 2), output=out.output)
     print(json.dumps(stats), flush=True)
     return 0
