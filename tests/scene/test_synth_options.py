@@ -83,7 +83,10 @@ def test_occluder_passes_hide_part_of_the_target_three_times() -> None:
         assert 0.15 < min(vis) < 0.75, (p, vis)  # partly, never fully hidden
     for i in (0, 20, 40):  # between the passes the two are apart
         f = scene.frame(i)
-        assert f.objects[0].visib_fract > 0.95, (i, f.objects[0].visib_fract)
+        assert f.objects[0].visib_fract > 0.9, (i, f.objects[0].visib_fract)
+    for i in range(n):  # the occluder (tracked too) stays inside the image
+        x, y, w, h = scene._projected_bbox(scene._mesh(scene.infos[1]), scene.poses(i)[1])
+        assert x >= 0 and y >= 0 and x + w <= 320 and y + h <= 240, (i, (x, y, w, h))
     scene.close()
     with pytest.raises(ValueError, match="two annotated objects"):
         SyntheticScene(["003_cracker_box"], 10, seed=1, config=cfg)

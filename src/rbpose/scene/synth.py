@@ -389,22 +389,28 @@ class SyntheticScene:
         """Annotated object 1 sweeps sideways across object 0, ``occluder_gap_m`` nearer, crossing it
         ``occluder_passes`` times (away from it at the first and last frame). At each crossing its vertical
         offset is set so that its silhouette (convex hull) covers a fraction drawn from ``occluder_hide`` of the
-        target's; between crossings the offset is interpolated."""
+        target's; between crossings the offset is interpolated. The target's sideways image motion is halved
+        about the image centre so that there is room on both of its sides, and the occluder's silhouette is
+        kept inside the image where it fits (the occluder is tracked too: it should not leave the view)."""
         if len(self.infos) < 2:
             raise ValueError("occluder_passes needs two annotated objects: the target first, the occluder second")
         cfg, K, n, N = self.config, self.K, self.n_frames, self.config.occluder_passes
         tgt, occ = self.infos[0], self.infos[1]
         R0, R1 = self._paths[0][1], self._paths[1][1]
         p0 = self._reference_path(0)
-        z1 = np.maximum(p0[:, 2] - cfg.occluder_gap_m, 0.25)
         uv0 = project_points(p0, K)
+        uv0[:, 0] = K[0, 2] + 0.5 * (uv0[:, 0] - K[0, 2])
+        p0 = self._backproject(uv0[:, 0], uv0[:, 1], p0[:, 2])
+        self._set_reference_path(0, p0)
+        z1 = np.maximum(p0[:, 2] - cfg.occluder_gap_m, 0.25)
         pts0, pts1 = self._hull_points(tgt), self._hull_points(occ)
 
         def hull(points: np.ndarray, R: np.ndarray, p: np.ndarray) -> np.ndarray:
             return project_points(points @ R.T + p, K)
 
         axis_c = self._backproject(np.full(n, K[0, 2]), np.full(n, K[1, 2]), z1)
-        half_w = np.array([np.ptp(hull(pts0, R0[i], p0[i])[:, 0]) / 2 + np.ptp(hull(pts1, R1[i], axis_c[i])[:, 0]) / 2
+        occ_hulls = [hull(pts1, R1[i], axis_c[i]) - K[:2, 2] for i in range(n)]  # about its reference point
+        half_w = np.array([np.ptp(hull(pts0, R0[i], p0[i])[:, 0]) / 2 + np.ptp(occ_hulls[i][:, 0]) / 2
                            for i in range(n)])
         amplitude = 1.05 * half_w + 10.0  # px: the two silhouettes apart at the turning points
         s = (np.arange(n) + 0.5) / n
@@ -420,17 +426,23 @@ class SyntheticScene:
                 return _hull_overlap(h0, hull(pts1, R1[c], p1))
 
             sign = -1.0 if uv0[c, 1] > K[1, 2] else 1.0  # offset towards the image centre
-            lo, hi = 0.0, float(np.ptp(h0[:, 1]) + np.ptp(hull(pts1, R1[c], axis_c[c])[:, 1]))
+            lo, hi = 0.0, float(np.ptp(h0[:, 1]) + np.ptp(occ_hulls[c][:, 1]))
             if hidden(0.0) > h:
                 for _ in range(24):
                     mid = 0.5 * (lo + hi)
                     lo, hi = (mid, hi) if hidden(sign * mid) > h else (lo, mid)
-            dv = sign * (0.5 * (lo + hi) if hidden(0.0) > h else 0.0)
-            offsets.append(dv)
-            self.passes.append({"frame": c, "drawn_hidden": round(float(h), 4),
-                                "planned_hidden": round(hidden(dv), 4)})
+            offsets.append(sign * (0.5 * (lo + hi) if hidden(0.0) > h else 0.0))
         dv_path = np.interp(np.arange(n), crossings, offsets)
-        self._set_reference_path(1, self._backproject(uv0[:, 0] + du, uv0[:, 1] + dv_path, z1))
+        uv1 = np.stack([uv0[:, 0] + du, uv0[:, 1] + dv_path], axis=1)
+        size = np.array([cfg.width - 1, cfg.height - 1], dtype=np.float64)
+        for i in range(n):  # the occluder's silhouette inside the image where it fits
+            lo_i, hi_i = -occ_hulls[i].min(axis=0) + 2, size - occ_hulls[i].max(axis=0) - 2
+            uv1[i] = np.where(lo_i <= hi_i, np.clip(uv1[i], lo_i, hi_i), uv1[i])
+        p1 = self._backproject(uv1[:, 0], uv1[:, 1], z1)
+        self._set_reference_path(1, p1)
+        for c, h in zip(crossings, drawn, strict=True):
+            self.passes.append({"frame": c, "drawn_hidden": round(float(h), 4), "planned_hidden": round(
+                _hull_overlap(hull(pts0, R0[c], p0[c]), hull(pts1, R1[c], p1[c])), 4)})
 
     def _plan_jump(self, rng: np.random.Generator) -> None:
         """In the middle of the full occlusion every annotated object's reference point jumps by

@@ -66,3 +66,43 @@ def test_shipped_models_keep_their_accuracy_on_hard_scenes(tmp_path: Path) -> No
     measured = {name: kind["summary"]["adds_auc"] for name, kind in report["kinds"].items()}
     for name, bar in BARS_ADDS_AUC.items():
         assert measured[name] >= bar, f"{name}: ADD-S AUC {measured[name]} below the bar {bar} (all: {measured})"
+
+
+def _row(kind: str, errors: list[float], status: list[str], visib: list[float], seed: int = 1) -> dict:
+    """A scene row as score_family makes it (diameter 0.2 m: wrong above 2 cm)."""
+    from rbpose.evaluation import metrics
+    from rbpose.evaluation.failures import failure_summary
+
+    fail = failure_summary(status, errors, visib, 0.2, fps=30.0)
+    return {"kind": kind, "scene": 0, "seed": seed, "object": "o", "symmetric": False, "diameter_m": 0.2,
+            "frames": len(errors), "add_auc": metrics.auc_ycb(errors), "adds_auc": metrics.auc_ycb(errors),
+            "add_or_adds_01d": metrics.accuracy_below(errors, 0.02), "min_visib_fract": min(visib),
+            "statuses": {s: status.count(s) for s in set(status)}, "passes": [], "jump": None, **fail,
+            "_err": errors, "_add": errors, "_adds": errors}
+
+
+def test_pooled_figures_and_markdown_section() -> None:
+    from rbpose.evaluation import metrics
+    from rbpose.services.bench.accuracy import machine_info, markdown_section, summarise_rows
+
+    a = _row("plain", [0.01] * 20, ["ok"] * 20, [1.0] * 20)
+    # hidden for 5 frames, back ok and right 3 frames after it is visible again; ok but wrong for 10 frames later
+    err_b = [0.01] * 5 + [0.05] * 8 + [0.01] * 7 + [0.05] * 10
+    st_b = ["ok"] * 5 + ["lost"] * 8 + ["ok"] * 17
+    b = _row("hidden_jump", err_b, st_b, [1.0] * 5 + [0.0] * 5 + [1.0] * 20, seed=2)
+    p = summarise_rows([a, b], lost_within=30)
+    assert p["frames"] == 50 and p["runs"] == 2
+    assert p["adds_auc"] == round(metrics.auc_ycb([0.01] * 20 + err_b), 2)
+    assert p["confidently_wrong_rate"] == round(10 / 50, 4)  # only b's last 10 frames: ok while wrong
+    assert p["occlusions"] == 1 and p["reacquisition_s"] == [0.1] and p["reacquired_within_1s"] == 1.0
+    assert p["slide_offs"] == 1 and p["frames_to_lost"] == [None] and p["lost_within_rate"] == 0.0
+    report = {"command": "rbpose bench accuracy", "date": "today", "fps": 0.0, "frames": 20, "seeds": 1,
+              "particles": 100, "lost_within": 30, "models": None, "machine": machine_info(),
+              "git": {"revision": "abc", "dirty": False}, "wall_s": 60.0, "generation_s": 10.0, "evaluation_s": 50.0,
+              "kinds": {k: {"object": "o", "description": f"{k} scenes", "summary": summarise_rows([r], 30),
+                            "scenes": [r]} for k, r in (("plain", a), ("hidden_jump", b))},
+              "pooled": p, "families": {"f": {"description": "d", "objects": ["o"]}}}
+    md = markdown_section(report)
+    assert "lockstep" in md and "git abc;" in md and "| **pooled** |" in md
+    assert "| hidden_jump | o | hidden_jump scenes |" in md and "100 % (0.10 s)" in md and "0 % of 1 (never)" in md
+    assert isinstance(report["machine"]["amx"], bool) and report["machine"]["cores"] >= 1
