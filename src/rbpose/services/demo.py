@@ -121,8 +121,6 @@ def listen_endpoint(value: str | None) -> tuple[str, str]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rbpose.client import TrackerClient
-
     endpoint, join = listen_endpoint(args.listen)
     folder = model_folder(args.object)
     out = Path(args.out) if args.out else runs_dir() / datetime.now().strftime("%Y%m%d-%H%M%S")
@@ -140,47 +138,9 @@ def run(args: argparse.Namespace) -> int:
           f"--connect {join} --foxglove)", flush=True)
     hub_cfg = BusConfig(mode="peer", listen=(endpoint,), connect=(), multicast=False)
     with session(hub_cfg) as hub, ProcessGroup(env, out / "logs", echo=True) as group:
-        group.start("gpu", ["gpu-worker", "--id", "gpu0", "--model", str(folder), *args.gpu_arg])
-        params = [a for p in args.param for a in ("--param", p)]
-        group.start(
-            "filter",
-            ["filter-worker", "--id", "filter0", "--particles", str(args.particles), "--seed", str(args.seed), *params],
-        )
-        group.start("consumer", ["watch", "--record", str(out / "recording")])
-        group.start(
-            "camera",
-            [
-                "camera",
-                "--source",
-                "synthetic",
-                "--camera",
-                "cam0",
-                *_scene_args(args),
-                "--wait-roles",
-                "gpu,filter,consumer",
-                *(["--lockstep", "5"] if args.lockstep else []),
-            ],
-        )
-        with TrackerClient(session=hub) as client:
-            end = time.monotonic() + 180
-            while not (client.workers() and client.filters()) and time.monotonic() < end and not stop.is_set():
-                if group.failed():
-                    print(
-                        f"rbpose demo: {', '.join(group.failed())} failed to start (see {out / 'logs'})",
-                        file=sys.stderr,
-                    )
-                    return 1
-                time.sleep(0.1)
-            client.wait_ready(timeout=1.0)
-            client.start("demo", args.object, "cam0", pose=T0, image_size=(scene.config.width, scene.config.height))
-            deadline = time.monotonic() + args.timeout
-            while group.alive("camera") and not stop.is_set() and time.monotonic() < deadline:
-                if group.failed():
-                    break
-                time.sleep(0.2)
-            time.sleep(1.0)  # let the last poses arrive
-            client.stop("demo")
-            time.sleep(0.3)
+        _start_processes(group, args, folder, out)
+        if not _track(hub, group, args, scene, T0, stop, out):
+            return 1
     # After Ctrl-C the children were stopped on purpose: their exit codes say nothing.
     failed = [] if stop.is_set() else group.failed()
     if stop.is_set():
@@ -203,6 +163,45 @@ def run(args: argparse.Namespace) -> int:
         print(f"rbpose demo: processes failed: {failed}", file=sys.stderr)
         return 1
     return 0 if not stop.is_set() else 130
+
+
+def _start_processes(group: ProcessGroup, args: argparse.Namespace, folder: Path, out: Path) -> None:
+    """The demo's services, each its own process: GPU worker, filter worker, a recording consumer, the camera."""
+    group.start("gpu", ["gpu-worker", "--id", "gpu0", "--model", str(folder), *args.gpu_arg])
+    params = [a for p in args.param for a in ("--param", p)]
+    group.start(
+        "filter",
+        ["filter-worker", "--id", "filter0", "--particles", str(args.particles), "--seed", str(args.seed), *params],
+    )
+    group.start("consumer", ["watch", "--record", str(out / "recording")])
+    group.start("camera", ["camera", "--source", "synthetic", "--camera", "cam0", *_scene_args(args),
+                           "--wait-roles", "gpu,filter,consumer", *(["--lockstep", "5"] if args.lockstep else [])])
+
+
+def _track(hub, group: ProcessGroup, args: argparse.Namespace, scene, T0, stop: StopFlag, out: Path) -> bool:
+    """Start the demo track once the services are up and follow the camera to its end; False if a service
+    failed to start."""
+    from rbpose.client import TrackerClient
+
+    with TrackerClient(session=hub) as client:
+        end = time.monotonic() + 180
+        while not (client.workers() and client.filters()) and time.monotonic() < end and not stop.is_set():
+            if group.failed():
+                print(f"rbpose demo: {', '.join(group.failed())} failed to start (see {out / 'logs'})",
+                      file=sys.stderr)
+                return False
+            time.sleep(0.1)
+        client.wait_ready(timeout=1.0)
+        client.start("demo", args.object, "cam0", pose=T0, image_size=(scene.config.width, scene.config.height))
+        deadline = time.monotonic() + args.timeout
+        while group.alive("camera") and not stop.is_set() and time.monotonic() < deadline:
+            if group.failed():
+                break
+            time.sleep(0.2)
+        time.sleep(1.0)  # let the last poses arrive
+        client.stop("demo")
+        time.sleep(0.3)
+    return True
 
 
 def write_report(out: Path, args: argparse.Namespace, scene, folder: Path) -> dict:
