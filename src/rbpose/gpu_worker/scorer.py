@@ -284,14 +284,9 @@ class ObjectScorer:
             out[start : start + m] = (chunk @ self.codes_t)[:m]
         return out
 
-    def score(self, jobs: Sequence[ScoreJob], frames: dict | None = None) -> list[ScoreResult]:
-        """Score jobs of this object: crop each, one encoder call and one matmul for all, split per job.
-
-        ``frames`` caches device copies of numpy images by ``(id, device)`` across jobs (filled in here).
-        The caller validates the jobs (:meth:`validate`).
-        """
-        if frames is None:
-            frames = {}
+    def _crop_jobs(self, jobs: Sequence[ScoreJob], frames: dict) -> tuple[np.ndarray | torch.Tensor, list[int],
+                                                                          list[float]]:
+        """Every job's RoI crops, concatenated (B, S, S, 3) uint8; rows per job; crop time per job (ms)."""
         crops_list = []
         crop_ms = []
         for job in jobs:
@@ -310,23 +305,16 @@ class ObjectScorer:
             crops_list.append(crops)
             crop_ms.append(_ms(t0))
         counts = [int(c.shape[0]) for c in crops_list]
-        total = sum(counts)
         if all(isinstance(c, np.ndarray) for c in crops_list):
             crops_all = np.concatenate(crops_list) if len(crops_list) > 1 else crops_list[0]
         else:
             crops_all = torch.cat([torch.as_tensor(c).to(self.device) for c in crops_list])
+        return crops_all, counts, crop_ms
 
-        t0 = time.perf_counter()
-        codes = self.encode(crops_all)
-        _sync(self.device)
-        encode_ms = _ms(t0)
-
-        t0 = time.perf_counter()
-        sims = self.similarities(codes)  # (total, M)
-        best_all = sims.amax(dim=1).float().cpu().numpy() if total else np.zeros(0, np.float32)
-        results = []
-        offsets = np.concatenate([[0], np.cumsum(counts)])
-        # Rows of jobs with the same k share one top-k call (per-row ops: batch-invariant).
+    def _top_k(self, sims: torch.Tensor, jobs: Sequence[ScoreJob], counts: list[int],
+               offsets: np.ndarray) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+        """Per job: (top-k similarities (n, k) float16, indices (n, k) int32). Rows of jobs with the same k share
+        one top-k call (per-row ops: batch-invariant)."""
         by_k: dict[int, list[int]] = {}
         for j, job in enumerate(jobs):
             by_k.setdefault(int(job.top_k), []).append(j)
@@ -349,6 +337,28 @@ class ObjectScorer:
             for j in members:
                 tops[j] = (vals[start : start + counts[j]], idx[start : start + counts[j]])
                 start += counts[j]
+        return tops
+
+    def score(self, jobs: Sequence[ScoreJob], frames: dict | None = None) -> list[ScoreResult]:
+        """Score jobs of this object: crop each, one encoder call and one matmul for all, split per job.
+
+        ``frames`` caches device copies of numpy images by ``(id, device)`` across jobs (filled in here).
+        The caller validates the jobs (:meth:`validate`).
+        """
+        crops_all, counts, crop_ms = self._crop_jobs(jobs, {} if frames is None else frames)
+        total = sum(counts)
+
+        t0 = time.perf_counter()
+        codes = self.encode(crops_all)
+        _sync(self.device)
+        encode_ms = _ms(t0)
+
+        t0 = time.perf_counter()
+        sims = self.similarities(codes)  # (total, M)
+        best_all = sims.amax(dim=1).float().cpu().numpy() if total else np.zeros(0, np.float32)
+        results = []
+        offsets = np.concatenate([[0], np.cumsum(counts)])
+        tops = self._top_k(sims, jobs, counts, offsets)
         for j, job in enumerate(jobs):
             rows = slice(int(offsets[j]), int(offsets[j + 1]))
             if job.support is None or len(job.support) == 0:
