@@ -141,6 +141,59 @@ def _stats(x: list[float]) -> dict:
     return {"median_ms": round(float(np.median(a)), 2), "p90_ms": round(float(np.percentile(a, 90)), 2)}
 
 
+def _latency_vs_particles(s, request, sizes: list[int], repeats: int) -> dict:
+    """Median / p90 round trip and the worker's parts per request size (``request(rid, n)`` builds one)."""
+    latency = {}
+    rid = 1
+    for n in sizes:
+        times, parts = [], []
+        for _ in range(repeats):
+            dt, rep = _get(s, request(rid, n))
+            rid += 1
+            times.append(dt)
+            parts.append(rep.timings_ms)
+        latency[str(n)] = {**_stats(times), "rois_per_s": round(n / float(np.median(times)), 1),
+                           "worker_ms": {k: round(float(np.median([p.get(k, 0) for p in parts])), 2)
+                                         for k in ("queue", "crop", "encode", "compare")}}
+    return latency
+
+
+def _batching(s, request, tracks: int, particles: int, rounds: int) -> dict:
+    """Cross-track batching: ``tracks`` concurrent requests vs the same requests one at a time."""
+    seq, par = [], []
+    rid = 1_000_000
+    batch_sizes: list[int] = []
+    for _ in range(rounds):
+        # one at a time: one track name, so the worker never waits for company (pure unbatched cost)
+        reqs = [request(rid + i, particles) for i in range(tracks)]
+        rid += tracks
+        t0 = time.perf_counter()
+        for r in reqs:
+            _get(s, r)
+        seq.append(time.perf_counter() - t0)
+        reqs = [request(rid + i, particles, f"t{i}") for i in range(tracks)]
+        rid += tracks
+        batch_sizes = []
+
+        def go(r: ScoreRequest, batch_sizes: list[int] = batch_sizes) -> None:
+            batch_sizes.append(_get(s, r)[1].batch_rois)
+
+        threads = [threading.Thread(target=go, args=(r,)) for r in reqs]
+        t0 = time.perf_counter()
+        for th in threads:
+            th.start()
+        for th in threads:
+            th.join()
+        par.append(time.perf_counter() - t0)
+    return {
+        "tracks": tracks, "particles": particles,
+        "one_at_a_time_ms": round(float(np.median(seq)) * 1e3, 2),
+        "concurrent_batched_ms": round(float(np.median(par)) * 1e3, 2),
+        "gain": round(float(np.median(seq) / np.median(par)), 2),
+        "mean_batch_rois": round(float(np.mean(batch_sizes)), 1),
+    }
+
+
 def run(args: argparse.Namespace) -> int:
     from rbpose.client import CameraClient
 
@@ -174,50 +227,9 @@ def run(args: argparse.Namespace) -> int:
 
             for _ in range(5):  # warm up
                 _get(s, request(0, 100))
-            latency = {}
-            rid = 1
-            for n in (int(v) for v in args.sizes.split(",")):
-                times, parts = [], []
-                for _ in range(args.repeats):
-                    dt, rep = _get(s, request(rid, n))
-                    rid += 1
-                    times.append(dt)
-                    parts.append(rep.timings_ms)
-                latency[str(n)] = {**_stats(times), "rois_per_s": round(n / float(np.median(times)), 1),
-                                   "worker_ms": {k: round(float(np.median([p.get(k, 0) for p in parts])), 2)
-                                                 for k in ("queue", "crop", "encode", "compare")}}
-            out["latency_vs_particles"] = latency
-            # Cross-track batching: T concurrent requests vs the same requests one at a time.
-            seq, par = [], []
-            for _ in range(args.rounds):
-                # one at a time: one track name, so the worker never waits for company (pure unbatched cost)
-                reqs = [request(rid + i, args.particles) for i in range(args.tracks)]
-                rid += args.tracks
-                t0 = time.perf_counter()
-                for r in reqs:
-                    _get(s, r)
-                seq.append(time.perf_counter() - t0)
-                reqs = [request(rid + i, args.particles, f"t{i}") for i in range(args.tracks)]
-                rid += args.tracks
-                batch_sizes: list[int] = []
-
-                def go(r: ScoreRequest, batch_sizes: list[int] = batch_sizes) -> None:
-                    batch_sizes.append(_get(s, r)[1].batch_rois)
-
-                threads = [threading.Thread(target=go, args=(r,)) for r in reqs]
-                t0 = time.perf_counter()
-                for th in threads:
-                    th.start()
-                for th in threads:
-                    th.join()
-                par.append(time.perf_counter() - t0)
-            out["batching"] = {
-                "tracks": args.tracks, "particles": args.particles,
-                "one_at_a_time_ms": round(float(np.median(seq)) * 1e3, 2),
-                "concurrent_batched_ms": round(float(np.median(par)) * 1e3, 2),
-                "gain": round(float(np.median(seq) / np.median(par)), 2),
-                "mean_batch_rois": round(float(np.mean(batch_sizes)), 1),
-            }
+            out["latency_vs_particles"] = _latency_vs_particles(s, request, [int(v) for v in args.sizes.split(",")],
+                                                                args.repeats)
+            out["batching"] = _batching(s, request, args.tracks, args.particles, args.rounds)
             time.sleep(1.2)
         if status:
             st = status[-1]
