@@ -30,6 +30,8 @@ def test_confidently_wrong_counts_only_ok_frames_that_are_wrong() -> None:
     status = [OK, OK, OK, LOST, INIT, OK, MISSING, OK]
     error = [R, W, W, W, W, R, math.inf, W]
     assert confidently_wrong_rate(status, error, D) == pytest.approx(3 / 8)
+    assert confidently_wrong_rate(status, error, D, fraction=0.5) == 0.0  # 5 cm is not half the diameter off
+    assert confidently_wrong_rate([OK, OK, LOST], [0.11, 0.09, 0.2], D, fraction=0.5) == pytest.approx(1 / 3)
     assert confidently_wrong_rate([LOST] * 4, [W] * 4, D) == 0.0
     assert confidently_wrong_rate([], [], D) is None
     with pytest.raises(ValueError):

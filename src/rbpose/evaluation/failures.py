@@ -6,7 +6,8 @@ its ADD(-S) error (m; ADD-S for symmetric objects, ADD otherwise; ``inf`` withou
 diameter and the ground-truth visible fraction of the object (BOP ``visib_fract``). A frame is **wrong** when
 its error exceeds ``0.1 x diameter`` (a frame without an estimate is wrong).
 
-- :func:`confidently_wrong_rate` fraction of frames published ``ok`` while wrong;
+- :func:`confidently_wrong_rate` fraction of frames published ``ok`` while wrong (also with the coarser
+  :data:`GROSS_FRACTION`: ``ok`` while more than half a diameter off, the silent failure);
 - :func:`reacquisitions` after each full occlusion, the time from the first frame the object is half visible
   again to the first frame ``ok`` and right;
 - :func:`slide_offs` each episode where the track is wrong for ``min_frames`` frames while the object is visible,
@@ -23,6 +24,7 @@ import numpy as np
 
 __all__ = [
     "WRONG_FRACTION",
+    "GROSS_FRACTION",
     "FULLY_HIDDEN_BELOW",
     "VISIBLE_AGAIN",
     "VISIBLE_FOR_SLIDE",
@@ -38,6 +40,10 @@ __all__ = [
 
 WRONG_FRACTION = 0.1
 """A frame is wrong when its ADD(-S) error exceeds this fraction of the object's diameter."""
+
+GROSS_FRACTION = 0.5
+"""A frame is grossly wrong when its ADD(-S) error exceeds this fraction of the diameter (the estimate hardly
+overlaps the object)."""
 
 FULLY_HIDDEN_BELOW = 0.05
 """A full occlusion: visible fraction below this (a few leaking pixels of an occluder's edge do not end it)."""
@@ -67,12 +73,14 @@ def wrong_frames(error_m: Sequence[float], diameter_m: float, fraction: float = 
     return ~(e <= fraction * diameter_m)
 
 
-def confidently_wrong_rate(status: Sequence[str], error_m: Sequence[float], diameter_m: float) -> float | None:
-    """Fraction (0-1) of all frames published with status ``ok`` while wrong; None for no frames."""
+def confidently_wrong_rate(status: Sequence[str], error_m: Sequence[float], diameter_m: float,
+                           fraction: float = WRONG_FRACTION) -> float | None:
+    """Fraction (0-1) of all frames published with status ``ok`` while wrong (error above ``fraction`` x
+    diameter); None for no frames."""
     st, err = _arrays(status, error_m)
     if len(st) == 0:
         return None
-    return float(np.mean((st == "ok") & wrong_frames(err, diameter_m)))
+    return float(np.mean((st == "ok") & wrong_frames(err, diameter_m, fraction)))
 
 
 @dataclass(frozen=True)
@@ -172,7 +180,8 @@ def _rate(flags: list[bool]) -> float | None:
 
 def failure_summary(status: Sequence[str], error_m: Sequence[float], visib_fract: Sequence[float],
                     diameter_m: float, fps: float, lost_within: int = 30, min_slide_frames: int = 10) -> dict:
-    """The three figures of one track, JSON-ready: ``confidently_wrong_rate`` (0-1), ``reacquisitions`` (list of
+    """The three figures of one track, JSON-ready: ``confidently_wrong_rate`` (0-1; and
+    ``confidently_grossly_wrong_rate`` at :data:`GROSS_FRACTION`), ``reacquisitions`` (list of
     :class:`Reacquisition` dicts) with ``reacquired_within_1s`` (fraction of the occlusions after which the
     object was visible again), ``slide_offs`` (list of :class:`SlideOff` dicts) with ``lost_within_frames``
     (``lost_within``) and ``lost_within_rate`` (fraction of the episodes declared lost within that many frames;
@@ -184,6 +193,7 @@ def failure_summary(status: Sequence[str], error_m: Sequence[float], visib_fract
     return {
         "frames": len(st),
         "confidently_wrong_rate": confidently_wrong_rate(st, err, diameter_m),
+        "confidently_grossly_wrong_rate": confidently_wrong_rate(st, err, diameter_m, GROSS_FRACTION),
         "wrong_rate": float(np.mean(wrong_frames(err, diameter_m))) if len(st) else None,
         "reacquisitions": [asdict(r) for r in reacq],
         "reacquired_within_1s": _rate(within),

@@ -94,6 +94,7 @@ def test_pooled_figures_and_markdown_section() -> None:
     assert p["frames"] == 50 and p["runs"] == 2
     assert p["adds_auc"] == round(metrics.auc_ycb([0.01] * 20 + err_b), 2)
     assert p["confidently_wrong_rate"] == round(10 / 50, 4)  # only b's last 10 frames: ok while wrong
+    assert p["confidently_grossly_wrong_rate"] == 0.0  # 5 cm is not half the diameter
     assert p["occlusions"] == 1 and p["reacquisition_s"] == [0.1] and p["reacquired_within_1s"] == 1.0
     assert p["slide_offs"] == 1 and p["frames_to_lost"] == [None] and p["lost_within_rate"] == 0.0
     report = {"command": "rbpose bench accuracy", "date": "today", "fps": 0.0, "frames": 20, "seeds": 1,
@@ -104,5 +105,5 @@ def test_pooled_figures_and_markdown_section() -> None:
               "pooled": p, "families": {"f": {"description": "d", "objects": ["o"]}}}
     md = markdown_section(report)
     assert "lockstep" in md and "git abc;" in md and "| **pooled** |" in md
-    assert "| hidden_jump | o | hidden_jump scenes |" in md and "100 % (0.10 s)" in md and "0 % of 1 (never)" in md
+    assert "| hidden_jump | o | hidden_jump scenes |" in md and "100 % (0.10 s)" in md and "0 % of 1 (1 never)" in md
     assert isinstance(report["machine"]["amx"], bool) and report["machine"]["cores"] >= 1

@@ -160,6 +160,7 @@ def summarise_rows(rows: list[dict], lost_within: int) -> dict:
     d01 = np.concatenate([np.full(r["frames"], 0.1 * r["diameter_m"]) for r in rows])
     frames = int(sum(r["frames"] for r in rows))
     conf_wrong = sum(r["confidently_wrong_rate"] * r["frames"] for r in rows) / frames
+    gross = sum(r["confidently_grossly_wrong_rate"] * r["frames"] for r in rows) / frames
     reacq = [a for r in rows for a in r["reacquisitions"]]
     slides = [s for r in rows for s in r["slide_offs"]]
     lost = [s["frames_to_lost"] for s in slides]
@@ -168,6 +169,7 @@ def summarise_rows(rows: list[dict], lost_within: int) -> dict:
         "add_auc": _round(metrics.auc_ycb(add)), "adds_auc": _round(metrics.auc_ycb(adds)),
         "add_or_adds_01d": _round(metrics.accuracy_below(err, d01)),
         "confidently_wrong_rate": _round(conf_wrong, 4),
+        "confidently_grossly_wrong_rate": _round(gross, 4),
         "occlusions": len(reacq),
         "reacquired_within_1s": _round(np.mean([a["seconds"] is not None and a["seconds"] <= 1.0 for a in reacq]), 3)
         if reacq else None,
@@ -191,6 +193,10 @@ def _num(x: float | None, nd: int = 1) -> str:
     return "–" if x is None else f"{x:.{nd}f}"
 
 
+def _wrong_cell(s: dict) -> str:
+    return f"{_pct(s['confidently_wrong_rate'])} ({_pct(s['confidently_grossly_wrong_rate'])})"
+
+
 def _reacq_cell(s: dict) -> str:
     if not s.get("occlusions"):
         return "–"
@@ -201,8 +207,10 @@ def _reacq_cell(s: dict) -> str:
 def _slide_cell(s: dict) -> str:
     if not s.get("slide_offs"):
         return "none"
-    frames = ", ".join("never" if x is None else str(x) for x in s["frames_to_lost"])
-    return f"{_pct(s['lost_within_rate'], nd=0)} % of {s['slide_offs']} ({frames})"
+    lost = sorted(x for x in s["frames_to_lost"] if x is not None)
+    never = len(s["frames_to_lost"]) - len(lost)
+    parts = ([f"lost after {', '.join(map(str, lost))} f"] if lost else []) + ([f"{never} never"] if never else [])
+    return f"{_pct(s['lost_within_rate'], nd=0)} % of {s['slide_offs']} ({'; '.join(parts)})"
 
 
 def markdown_section(report: dict) -> str:
@@ -220,7 +228,8 @@ def markdown_section(report: dict) -> str:
         f"per kind, {report['particles']} particles, `--init first-pose`, shipped models"
         f"{'' if not report.get('models') else ' from ' + report['models']}.",
         "",
-        f"Confidently wrong: frames published `ok` while ADD(-S) > 0.1 d (% of all frames). Re-acquired: occlusions "
+        f"Confidently wrong: frames published `ok` while ADD(-S) > 0.1 d (% of all frames; in brackets: while "
+        f"> 0.5 d). Re-acquired: occlusions "
         f"re-acquired within 1 s (times per occlusion). Lost after slide-off: episodes (wrong >= 10 frames while "
         f">= 25 % visible) declared `lost` within {report['lost_within']} frames (frames to `lost` per episode).",
         "",
@@ -231,12 +240,10 @@ def markdown_section(report: dict) -> str:
     for name, k in report["kinds"].items():
         s = k["summary"]
         lines.append(f"| {name} | {k['object']} | {k['description']} | {_num(s['add_auc'])} | {_num(s['adds_auc'])} "
-                     f"| {_num(s['add_or_adds_01d'])} | {_pct(s['confidently_wrong_rate'])} | {_reacq_cell(s)} "
-                     f"| {_slide_cell(s)} |")
+                     f"| {_num(s['add_or_adds_01d'])} | {_wrong_cell(s)} | {_reacq_cell(s)} | {_slide_cell(s)} |")
     p = report["pooled"]
     lines.append(f"| **pooled** | | all kinds, frames pooled | **{_num(p['add_auc'])}** | **{_num(p['adds_auc'])}** "
-                 f"| {_num(p['add_or_adds_01d'])} | {_pct(p['confidently_wrong_rate'])} | {_reacq_cell(p)} "
-                 f"| {_slide_cell(p)} |")
+                 f"| {_num(p['add_or_adds_01d'])} | {_wrong_cell(p)} | {_reacq_cell(p)} | {_slide_cell(p)} |")
     lines += ["", "Per scene:", "",
               "| kind | seed | ADD AUC | ADD-S AUC | confidently wrong % | min visible | statuses "
               "| re-acquisition s | frames to lost after slide-offs |",
@@ -248,7 +255,8 @@ def markdown_section(report: dict) -> str:
             sl = ", ".join("never" if s["frames_to_lost"] is None else str(s["frames_to_lost"])
                            for s in r["slide_offs"])
             lines.append(f"| {name} | {r['seed']} | {_num(r['add_auc'])} | {_num(r['adds_auc'])} "
-                         f"| {_pct(r['confidently_wrong_rate'])} | {_num(r['min_visib_fract'], 2)} | {st} "
+                         f"| {_wrong_cell(r)} "
+                         f"| {_num(r['min_visib_fract'], 2)} | {st} "
                          f"| {re or '–'} | {sl or 'none'} |")
     lines += ["", "Scene families: " + "; ".join(f"**{n}** {f['description']} ({', '.join(f['objects'])})"
                                                  for n, f in report["families"].items()) + ".", ""]
