@@ -69,10 +69,12 @@ def test_track_publishes_poses_then_goes_stale_without_worker(services, frames):
         client.start("t1", "006_mustard_bottle", "cam0", pose=T0)
         assert wait_until(lambda: "t1" in filt.tracks, 10)
         assert cam.wait_for_subscribers(10)
-        for f in frames[:25]:
+        # Paced by the poses (each frame once the previous one's pose is out), so that the count does not depend
+        # on how fast this machine scores.
+        for i, f in enumerate(frames[:12]):
             cam.publish(f.rgb, f.K)
-            time.sleep(1 / 15)
-        assert _drain(poses, got, 10, 20), len(got)
+            assert _drain(poses, got, i + 1, 30), (i, len(got))
+        assert len(got) >= 10, len(got)
         ids = [p.frame_id for p in got]
         assert ids == sorted(ids) and len(set(ids)) == len(ids), "poses must follow frame order, once each"
         ok = [p for p in got if p.status == "ok"]

@@ -186,11 +186,13 @@ def _track(hub, group: ProcessGroup, args: argparse.Namespace, scene, T0, stop: 
     with TrackerClient(session=hub) as client:
         end = time.monotonic() + 180
         while not (client.workers() and client.filters()) and time.monotonic() < end and not stop.is_set():
-            if group.failed():
+            if group.failed() and not stop.is_set():  # after Ctrl-C the children stop on purpose
                 print(f"rbpose demo: {', '.join(group.failed())} failed to start (see {out / 'logs'})",
                       file=sys.stderr)
                 return False
             time.sleep(0.1)
+        if stop.is_set():  # Ctrl-C while the services were still starting
+            return True
         client.wait_ready(timeout=1.0)
         client.start("demo", args.object, "cam0", pose=T0, image_size=(scene.config.width, scene.config.height))
         deadline = time.monotonic() + args.timeout
