@@ -235,7 +235,9 @@ def crop_rois_grid_sample(
     if N == 0:
         return torch.empty((0, S, S, 3), dtype=torch.uint8, device=device)
     levels = pyramid_levels(sides, S, antialias)
-    src = image.permute(2, 0, 1)[None].to(torch.float32)  # (1, 3, H, W)
+    # (1, 3, H, W) contiguous: the uint8 transpose first (cheap), so that the box filters and grid_sample read
+    # planar memory (avg_pool2d of the channels-last view was ~1.4x slower on CPU)
+    src = image.permute(2, 0, 1).contiguous()[None].to(torch.float32)
     out = torch.empty((N, 3, S, S), dtype=torch.float32, device=device)
     for lev in range(int(levels.max()) + 1):
         if lev:
