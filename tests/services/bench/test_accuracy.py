@@ -4,8 +4,8 @@ shipped models measure, so that it fails when tracking accuracy collapses.
 
 It does fail then: run with ``RBPOSE_MODELS`` pointing at copies of the 006_mustard_bottle and 035_power_drill
 model folders whose encoders were re-initialised (the architecture's default init, ``encoder_sha256`` updated)
-and whose codebooks were rebuilt with ``rbpose codebook``, it measured ADD-S AUC 23.4 (plain) and 23.6 (fast)
-and failed on the first bar.
+and whose codebooks were rebuilt with ``rbpose codebook``, it measured ADD-S AUC 23.4 (plain) and 23.6 (fast), and
+36.8 / 19.8 in a second run on a later working tree, and failed on the first bar both times.
 """
 
 from __future__ import annotations
@@ -18,10 +18,11 @@ from pathlib import Path
 
 import pytest
 
-# Bars on ADD-S AUC (0-100). The shipped models measured plain 93.7 and fast 86.8 in these scenes (seed 0 of each
-# kind, 30 frames, lockstep, 2-core AMD EPYC without AMX); the bars sit 30+ points below. A pose frozen at the first
-# frame scores 91.0 in the slow plain scene but 17.6 in the fast one, so the plain bar catches a track that drifts
-# off and the fast one a track that does not follow (checked below against the scenes' own ground truth).
+# Bars on ADD-S AUC (0-100). The shipped models measured plain 93.7 / 95.8 and fast 86.8 / 78.5 in these scenes in
+# two runs (seed 0 of each kind, 30 frames, lockstep, 2-core AMD EPYC without AMX); the bars sit 28+ points below.
+# A pose frozen at the first frame scores 91.0 in the slow plain scene but 17.6 in the fast one, so the plain bar
+# catches a track that drifts off and the fast one a track that does not follow (checked below against the scenes'
+# own ground truth).
 BARS_ADDS_AUC = {"plain": 60.0, "fast": 50.0}
 FRAMES = 30
 
