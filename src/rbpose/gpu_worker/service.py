@@ -269,6 +269,28 @@ class GpuWorker:
                            np.arange(min(8, obj.num_codes), dtype=np.int32), 8)
             self.scorer.score([job])
 
+    def _turn(self, frames_in: FifoSubscriber, dq: DeferredQueryable) -> None:
+        """One turn of the serving loop: wait for work (at most until the batcher's next deadline), take frames
+        and queries in, fail expired requests, score every batch that is due."""
+        deadline = self.batcher.next_deadline()
+        now = time.monotonic()
+        timeout = 0.05 if deadline is None else max(0.0, min(0.05, deadline - now))
+        self._wake.wait(timeout)
+        self._wake.clear()
+        self._ingest_frames(frames_in)
+        self._ingest_queries(dq)
+        now = time.monotonic()
+        for p, reason in self.batcher.expired(now):
+            self._fail(p.reply, p.request.request_id, p.request.track, p.request.frame_id, reason)
+        while True:
+            batch = self.batcher.take_batch(time.monotonic())
+            if not batch:
+                break
+            self._score(batch)
+            # Frames and queries that arrived while scoring join the next batch.
+            self._ingest_frames(frames_in)
+            self._ingest_queries(dq)
+
     def run(self, stop: StopFlag | threading.Event) -> None:
         """Serve until ``stop`` is set. Decode, batch, score and reply run in this thread; the status has a
         timer thread of its own."""
@@ -285,24 +307,11 @@ class GpuWorker:
         status_thread.start()
         try:
             while not stop.is_set():
-                deadline = self.batcher.next_deadline()
-                now = time.monotonic()
-                timeout = 0.05 if deadline is None else max(0.0, min(0.05, deadline - now))
-                self._wake.wait(timeout)
-                self._wake.clear()
-                self._ingest_frames(frames_in)
-                self._ingest_queries(dq)
-                now = time.monotonic()
-                for p, reason in self.batcher.expired(now):
-                    self._fail(p.reply, p.request.request_id, p.request.track, p.request.frame_id, reason)
-                while True:
-                    batch = self.batcher.take_batch(time.monotonic())
-                    if not batch:
-                        break
-                    self._score(batch)
-                    # Frames and queries that arrived while scoring join the next batch.
-                    self._ingest_frames(frames_in)
-                    self._ingest_queries(dq)
+                try:
+                    self._turn(frames_in, dq)
+                except Exception:  # a bug must not silently end the worker (its status thread would go on)
+                    self.counters["loop_errors"] = self.counters.get("loop_errors", 0) + 1
+                    log.exception("gpu worker %s: unexpected error in the serving loop (continuing)", wid)
         finally:
             status_stop.set()
             status_thread.join(5.0)
