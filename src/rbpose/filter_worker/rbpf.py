@@ -34,6 +34,8 @@ from __future__ import annotations
 
 import math
 import numbers
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -382,13 +384,10 @@ class RBPFTracker:
             self._initialise_from_scores(pending.uvz, pending.jitter, scores, pending.plan.frame_id)
             self._pending = None
             return True
-        try:
+        with self._refusals_counted():
             particles, rotations, informative = measurement_update(
                 self.particles, self.rotations, scores, self.params, self.n_rotations
             )
-        except ScoreError:
-            self.counters["rejected_replies"] += 1
-            raise
         if not informative:
             self.counters["degenerate_updates"] += 1
         # commit
@@ -520,8 +519,14 @@ class RBPFTracker:
     def _validated(self, result: object, plan: ScoringPlan) -> Scores:
         """The reply's arrays checked against ``plan`` (:func:`rbpose.filter_worker.replies.checked_scores`);
         a refused reply is counted and leaves the track as it was."""
-        try:
+        with self._refusals_counted():
             return checked_scores(result, plan, self.n_rotations)
+
+    @contextmanager
+    def _refusals_counted(self) -> Iterator[None]:
+        """Count a :class:`ScoreError` raised inside (``rejected_replies``) and let it through."""
+        try:
+            yield
         except ScoreError:
             self.counters["rejected_replies"] += 1
             raise
@@ -536,11 +541,8 @@ class RBPFTracker:
     ) -> None:
         """Initialise from candidates ``uvz`` (C, 3) scored against the full codebook
         (:func:`particles_from_scores`); the find's best similarity is its first measurement."""
-        try:
+        with self._refusals_counted():
             particles, rotations = particles_from_scores(uvz, jitter, scores, self.params, self.n_rotations, self.rng)
-        except ScoreError:
-            self.counters["rejected_replies"] += 1
-            raise
         self._reset(particles, rotations)
         self._frame_id = frame_id if frame_id is not None else self._frame_id
         self.counters["updates"] += 1

@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from rbpose.common.geometry import pose_matrix, quaternion_to_matrix
-from rbpose.proto import FrameInfo, PoseEstimate, ScoreReply, ScoreRequest, TrackCommand, TrackList
+from rbpose.proto import FrameInfo, PoseEstimate, ScoreReply, ScoreRequest, TrackCommand, TrackList, keys
 from rbpose.proto.messages import MAX_TOP_K
 
 from .params import FilterParams
@@ -78,8 +78,6 @@ class FilterOptions:
     seed: int | None = None
 
     def __post_init__(self) -> None:
-        from rbpose.proto import keys
-
         keys.check_id(self.filter_id, "filter id")
 
 

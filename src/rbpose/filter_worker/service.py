@@ -26,7 +26,7 @@ from rbpose.common.bus import (
     StopFlag,
     data_publisher,
 )
-from rbpose.proto import FrameInfo, ProtocolError, ScoreReply, TrackCommand, TrackList, keys
+from rbpose.proto import FrameInfo, ScoreReply, TrackCommand, TrackList, keys
 
 from .scheduler import (
     Action,
@@ -89,12 +89,7 @@ class FilterWorker:
         self._wake.set()
 
     def _handle_reply(self, track: str, request_id: int, payload: bytes | None, err: str | None) -> None:
-        reply = None
-        if payload is not None:
-            try:
-                reply = ScoreReply.decode(payload)
-            except ProtocolError as exc:
-                self.bad.refuse("score_reply", str(exc))
+        reply = None if payload is None else self.bad.decode(ScoreReply, payload)
         self._execute(self.scheduler.on_reply(track, request_id, reply, err))
 
     def _newest_infos(self, infos: FifoSubscriber) -> dict[str, FrameInfo]:

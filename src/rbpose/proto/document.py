@@ -154,7 +154,7 @@ def protocol_markdown() -> str:
         for row in describe(_wire_class(cls)):
             out.append(f"| `{row['name']}` | {row['type']} | {row['unit']} | {row['bounds']} | {row['presence']} | "
                        f"{row['doc']} |")
-        rules = _rules(cls)
+        rules = _RULES.get(cls.KIND, "")
         if rules:
             out += ["", "Rules across fields: " + rules]
     return "\n".join(out) + "\n"
@@ -197,10 +197,6 @@ _RULES = {
                      "and camera when omitted.",
     "pose_estimate": "quaternion unit (norm within 1e-3); covariance symmetric.",
 }
-
-
-def _rules(cls: type[Message]) -> str:
-    return _RULES.get(cls.KIND, "")
 
 
 def write(docs_dir: str) -> list[str]:

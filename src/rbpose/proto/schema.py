@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from .codec import ProtocolError, Reader, array_to_wire
+from .codec import Reader, array_to_wire
 
 __all__ = ["ID_PATTERN", "Spec", "wire", "specs", "encode_fields", "decode_fields", "describe"]
 
@@ -132,7 +132,8 @@ def _list(r: Reader, name: str, spec: Spec, item_ok) -> list | None:
     if v is None and spec.optional:
         return None
     if not isinstance(v, list) or len(v) > (spec.max_len or 1024) or not all(item_ok(x) for x in v):
-        raise r.err(name, spec.doc.split(";")[0] if spec.kind == "records" else "must be a list of names")
+        what = "{" + ", ".join(spec.record_keys) + "}" if spec.kind == "records" else "names"
+        raise r.err(name, f"must be a list of at most {spec.max_len or 1024} {what}")
     return v
 
 
@@ -245,7 +246,3 @@ def describe(cls: type) -> list[dict[str, Any]]:
                      else _JSON_TYPES[s.kind], "spec": s})
     return rows
 
-
-def err(kind: str, field: str, problem: str) -> ProtocolError:
-    """A :class:`ProtocolError` of message ``kind`` (for checks outside a :class:`Reader`)."""
-    return ProtocolError(kind, field, problem)

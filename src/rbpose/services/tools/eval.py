@@ -410,24 +410,31 @@ def hold_frames(fps: float) -> int:
     return int(math.floor(HOLD_LAST_S * fps + 1e-9)) if fps > 0 else 0
 
 
-def score_run(plan: EvalPlan, out: Path, bop_metrics: bool = True, hold: int = 0) -> tuple[list, list]:
-    """Estimates (BOP rows) and scored frames of the recording in ``out/recording``; ``hold`` frames: see
-    :func:`rbpose.evaluation.bop_eval.estimates_from_poses`."""
-    from tqdm import tqdm
-
-    from rbpose.evaluation.bop_eval import estimates_from_poses, score_scene
+def score_run(plan: EvalPlan, out: Path, bop_metrics: bool = True, hold: int = 0) -> tuple[list, list, dict]:
+    """Estimates (BOP rows), scored frames and the estimates' statuses of the recording in ``out/recording``;
+    ``hold`` frames: see :func:`rbpose.evaluation.bop_eval.estimates_from_poses`."""
+    from rbpose.evaluation.bop_eval import estimates_from_poses
     from rbpose.evaluation.tracking import Recording
 
     rec = Recording.load(out / "recording")
     tracks = {tp.track: (sp.scene_id, tp.obj_id) for sp in plan.scenes for tp in sp.tracks}
     image_ids = {sp.scene_id: sp.image_ids for sp in plan.scenes}
     estimates, statuses = estimates_from_poses(rec.poses, tracks, image_ids, hold_frames=hold)
+    return estimates, score_estimates(plan, estimates, statuses, bop_metrics), statuses
+
+
+def score_estimates(plan: EvalPlan, estimates: list, statuses: dict, bop_metrics: bool = True) -> list:
+    """The scored frames of every scene of ``plan`` given ``estimates`` (a frame without one is a miss)."""
+    from tqdm import tqdm
+
+    from rbpose.evaluation.bop_eval import score_scene
+
     frames = []
     for sp in tqdm(plan.scenes, desc="scoring", unit="scene", file=sys.stderr, disable=len(plan.scenes) < 2):
         tracked = {tp.obj_id: plan.objects[tp.obj_id] for tp in sp.tracks}
         frames += score_scene(sp.scene_id, sp.ground_truth, sp.cameras, estimates, tracked, statuses,
                               image_width=sp.width, bop_metrics=bop_metrics)
-    return estimates, frames
+    return frames
 
 
 def real_time_figures(strict_frames: list, frames: list) -> dict:
@@ -552,10 +559,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"rbpose eval: processes failed: {failed} (see {out / 'logs'})", file=sys.stderr)
         return 1
     hold = hold_frames(args.fps)
-    estimates, frames = score_run(plan, out, args.bop_metrics, hold=hold)
+    estimates, frames, statuses = score_run(plan, out, args.bop_metrics, hold=hold)
     report = write_outputs(plan, args, out, estimates, frames)
-    if hold:  # real time: the held-pose figure above, the strict one beside it
-        _, strict_frames = score_run(plan, out, bop_metrics=False, hold=0)
+    if hold:  # real time: the held-pose figure above, the strict one beside it (held estimates left out)
+        own = [e for e in estimates if statuses[(e.scene_id, e.im_id, e.obj_id)] != "held"]
+        strict_frames = score_estimates(plan, own, statuses, bop_metrics=False)
         report["real_time"] = real_time_figures(strict_frames, frames)
     report["wall_s"] = round(time.monotonic() - t0, 1)
     (out / "metrics.json").write_text(json.dumps(report, indent=2))

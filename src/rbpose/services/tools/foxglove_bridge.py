@@ -278,12 +278,8 @@ def run(args: argparse.Namespace) -> int:
                 wake.wait(0.05)
                 wake.clear()
                 while (item := poses.get(timeout=0)) is not None:
-                    try:
-                        p = PoseEstimate.decode(item[1])
-                    except ProtocolError as exc:
-                        bad.refuse(PoseEstimate.KIND, str(exc))
-                        continue
-                    if not args.camera or p.camera == args.camera:
+                    p = bad.decode(PoseEstimate, item[1])
+                    if p is not None and (not args.camera or p.camera == args.camera):
                         bridge.on_pose(p)
                 for _, payload in frames.take(timeout=0).items():
                     try:

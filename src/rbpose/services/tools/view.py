@@ -366,12 +366,8 @@ def _take(poses: FifoSubscriber, frames: FifoSubscriber, matcher: FramePoseMatch
           bad: BadInputLog, camera: str) -> None:
     """Decode what arrived (poses of ``camera``, its frames), match them and write what is complete."""
     while (item := poses.get(timeout=0)) is not None:
-        try:
-            p = PoseEstimate.decode(item[1])
-        except ProtocolError as exc:
-            bad.refuse(PoseEstimate.KIND, str(exc))
-            continue
-        if p.camera == camera:
+        p = bad.decode(PoseEstimate, item[1])
+        if p is not None and p.camera == camera:
             out.stats["poses_received"] += 1
             out.write(matcher.add_pose(p, time.monotonic()))
     while (item := frames.get(timeout=0)) is not None:

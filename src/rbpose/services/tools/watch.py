@@ -150,11 +150,7 @@ class _Watch:
     def _drain_poses(self, timeout: float) -> None:
         item = self.poses.get(timeout=timeout)
         while item is not None:
-            try:
-                p = PoseEstimate.decode(item[1])
-            except ProtocolError as exc:
-                self.bad.refuse("pose_estimate", str(exc))
-                p = None
+            p = self.bad.decode(PoseEstimate, item[1])
             if p is not None and self._wanted(p):
                 self.stats.add(p)
                 if self.args.json:
@@ -169,10 +165,8 @@ class _Watch:
         for sub, name, cls, conv in ((self.gts, "gt", GroundTruth, gt_to_json), (self.infos, "frames", FrameInfo,
                                                                                  None)):
             while sub is not None and (it := sub.get(timeout=0)) is not None:
-                try:
-                    m = cls.decode(it[1])
-                except ProtocolError as exc:
-                    self.bad.refuse(cls.KIND, str(exc))
+                m = self.bad.decode(cls, it[1])
+                if m is None:
                     continue
                 if self.recorder is not None:
                     self._record(it)
