@@ -6,6 +6,7 @@ from __future__ import annotations
 import hashlib
 import json
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,12 +16,16 @@ from rbpose.scene.assets import ensure_assets
 from rbpose.scene.synth import SynthConfig, SyntheticScene, write_synthetic_dataset
 
 # Hashes computed with the generator as it was before these options (scene/synth.py of commit 40d9497), by the
-# same code as _scene_hashes below. Poses are plain numpy; the pixels depend on the OpenGL implementation, so
-# they are compared only on the one the hashes were taken with.
+# same code as _scene_hashes below. The pixels depend on the OpenGL implementation, so they are compared only on
+# the one the hashes were taken with. The poses are compared as numbers (fixtures/synth_default_poses.npz, to
+# 1e-9): their last bits depend on the CPU's vector instructions (the default scene's pose hash was 0b7104cc…
+# on the AMD EPYC AVX2 machine and is 15f00c67… on the Intel Xeon AVX-512 one, with the same pixel hashes).
 HASHES_GL = "llvmpipe (LLVM 15.0.6, 256 bits)"
-DEFAULT_HASHES = {"poses": "0b7104cc4c804cb0", "frame0": "5117ad96b24ed313", "frame17": "baaa9f9af10f3b24"}
-BUSY_HASHES = {"poses": "2fcb956a07b6c77a", "frame0": "c54f96163b286f0e", "frame5": "a0929e3ca8060498",
+DEFAULT_HASHES = {"frame0": "5117ad96b24ed313", "frame17": "baaa9f9af10f3b24"}
+BUSY_HASHES = {"frame0": "c54f96163b286f0e", "frame5": "a0929e3ca8060498",
                "frame7": "c1836394c9f2262c", "frame11": "685cb0acef9f559d"}
+POSES = Path(__file__).parent / "fixtures" / "synth_default_poses.npz"
+POSE_TOLERANCE = 1e-9  # m and rotation-matrix entries
 BUSY = SynthConfig(width=320, height=240, occlusion_start=6, occlusion_frames=3, occlusion_transition=3,
                    passing_planes=1, distractors=1, margin_px=30)
 K_HALF_YCBV = np.array([[533.389, 0.0, 156.49], [0.0, 533.744, 120.66], [0.0, 0.0, 1.0]])  # YCB-V at 320x240
@@ -38,7 +43,7 @@ def _digest(*arrays: np.ndarray) -> str:
 
 def _scene_hashes(objects: list[str], n: int, seed: int, cfg: SynthConfig, frames: list[int]) -> tuple[dict, str]:
     scene = SyntheticScene(objects, n, seed=seed, config=cfg)
-    out = {"poses": _digest(np.array([scene.poses(i) for i in range(n)]))}
+    out = {"poses": np.array([scene.poses(i) for i in range(n)])}
     for i in frames:
         f = scene.frame(i)
         out[f"frame{i}"] = _digest(f.rgb, f.depth, f.mask, *[o.mask_visib for o in f.objects], np.array(
@@ -61,7 +66,9 @@ def test_default_scenes_are_unchanged_pixel_for_pixel() -> None:
     ensure_assets()
     default, gl = _scene_hashes(["006_mustard_bottle"], 30, 0, SynthConfig(), [0, 17])
     busy, _ = _scene_hashes(["006_mustard_bottle", "005_tomato_soup_can"], 14, 5005, BUSY, [0, 5, 7, 11])
-    assert default["poses"] == DEFAULT_HASHES["poses"] and busy["poses"] == BUSY_HASHES["poses"]
+    expected = np.load(POSES)
+    np.testing.assert_allclose(default.pop("poses"), expected["default"], rtol=0, atol=POSE_TOLERANCE)
+    np.testing.assert_allclose(busy.pop("poses"), expected["busy"], rtol=0, atol=POSE_TOLERANCE)
     if gl != HASHES_GL:
         pytest.skip(f"pixel hashes were taken with {HASHES_GL}, this machine renders with {gl}")
     assert default == DEFAULT_HASHES
