@@ -41,6 +41,7 @@ __all__ = [
     "write_models",
     "models_info_entry",
     "read_ply_points",
+    "orthonormalised",
 ]
 
 DEFAULT_DEPTH_SCALE = 0.1  # mm per depth-png unit: 0.1 mm resolution, 6.5 m range
@@ -104,13 +105,37 @@ class BopFrame:
 # Reading
 
 
-def _pose_from_gt(entry: dict) -> np.ndarray:
+GT_ROTATION_EXACT = 1e-6
+"""Largest max |R Rᵀ − I| (and |det R − 1|) of a ground-truth rotation taken as it is stored (our own writer's
+output stays far below it)."""
+GT_ROTATION_REPAIRABLE = 2e-2
+"""Largest deviation repaired by :func:`orthonormalised`: real BOP ground truth is stored with limited
+precision (LM-O scene 2: max |R Rᵀ − I| 4.8e-3, det up to 1.0067). Beyond it the file is broken: ValueError."""
+
+
+def orthonormalised(R: np.ndarray) -> tuple[np.ndarray, float]:
+    """The rotation nearest to ``R`` (3, 3) in the Frobenius norm (SVD, det +1) and the deviation of ``R``
+    from a rotation (max of |R Rᵀ − I| and |det R − 1|)."""
+    R = np.asarray(R, dtype=np.float64)
+    dev = max(float(np.abs(R @ R.T - np.eye(3)).max()), abs(float(np.linalg.det(R)) - 1.0))
+    U, _, Vt = np.linalg.svd(R)
+    D = np.diag([1.0, 1.0, float(np.sign(np.linalg.det(U @ Vt)))])
+    return U @ D @ Vt, dev
+
+
+def _pose_from_gt(entry: dict) -> tuple[np.ndarray, bool]:
+    """T_cam_obj (4, 4) m of one ``scene_gt`` entry and whether its rotation had to be re-orthonormalised."""
     R = np.asarray(entry["cam_R_m2c"], dtype=np.float64).reshape(3, 3)
     t = np.asarray(entry["cam_t_m2c"], dtype=np.float64).reshape(3) / 1000.0
+    if not (np.isfinite(R).all() and np.isfinite(t).all()):
+        raise ValueError("cam_R_m2c / cam_t_m2c contain NaN or inf")
+    repaired, dev = orthonormalised(R)
+    if dev > GT_ROTATION_REPAIRABLE:
+        raise ValueError(f"cam_R_m2c is not a rotation (deviation {dev:.3g} > {GT_ROTATION_REPAIRABLE})")
     T = np.eye(4)
-    T[:3, :3] = R
+    T[:3, :3] = repaired if dev > GT_ROTATION_EXACT else R
     T[:3, 3] = t
-    return T
+    return T, dev > GT_ROTATION_EXACT
 
 
 def _read_image(path: Path) -> np.ndarray:
@@ -134,6 +159,8 @@ class BopScene:
         self._gt = _read_json(self.folder / "scene_gt.json", mandatory=False) or {}
         self._gt_info = _read_json(self.folder / "scene_gt_info.json", mandatory=False) or {}
         self._names = names or {}
+        # (image id, instance) of the ground-truth rotations re-orthonormalised on reading (real data)
+        self.reorthonormalised: set[tuple[int, int]] = set()
         self.rgb_dir = next((self.folder / d for d in ("rgb", "gray") if (self.folder / d).is_dir()), None)
         if self.rgb_dir is None:
             raise BopFormatError(f"BOP scene {self.folder} has no rgb/ (or gray/) image folder")
@@ -170,7 +197,13 @@ class BopScene:
         out = []
         for k, e in enumerate(entries):
             oid = int(e["obj_id"])
-            out.append(BopGt(oid, self._names.get(oid), _pose_from_gt(e), infos[k] if k < len(infos) else None))
+            try:
+                T, repaired = _pose_from_gt(e)
+            except ValueError as exc:
+                raise ValueError(f"{self.folder / 'scene_gt.json'}, image {im_id}, instance {k}: {exc}") from None
+            if repaired:
+                self.reorthonormalised.add((im_id, k))
+            out.append(BopGt(oid, self._names.get(oid), T, infos[k] if k < len(infos) else None))
         return out
 
     def frame(self, im_id: int, load_depth: bool = True) -> BopFrame:
