@@ -2,7 +2,10 @@
 
 This module is **numpy only** (the filter process loads it; it must never import torch).
 
-A codebook lives in a model folder as two files:
+A codebook lives in a model folder, or, for a model folder that ships only its encoder (to keep the shipped
+models small), in the codebook cache (``rbpose.common.paths.codebook_cache_dir``), where
+``rbpose.aae.codebook_build.ensure_codebook`` builds it from the encoder and the mesh on first use
+(:func:`codebook_location`). Two files:
 
 - ``codebook.npz``: ``quaternions`` (M, 4) float32 wxyz allocentric rotations (unit, ``w >= 0``),
   ``codes`` (M, D) float16 unit rows (the encoder's embedding of each rotation's rendered view),
@@ -36,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["ModelFolderError", "RotationCodebook", "CODEBOOK_NPZ", "CODEBOOK_JSON", "Symmetry"]
+__all__ = ["ModelFolderError", "RotationCodebook", "CODEBOOK_NPZ", "CODEBOOK_JSON", "Symmetry", "codebook_location"]
 
 CODEBOOK_NPZ = "codebook.npz"
 CODEBOOK_JSON = "codebook.json"
@@ -65,6 +68,23 @@ def _check_symmetry(sym: object, where: str) -> dict:
             raise ModelFolderError(f"{where}: continuous symmetry needs a 3-vector axis, got {sym.get('axis')!r}")
         sym = {"type": "continuous", "axis": (axis / np.linalg.norm(axis)).tolist()}
     return sym
+
+
+def codebook_location(folder: str | os.PathLike) -> Path:
+    """The folder holding the codebook files of the model folder ``folder``: ``folder`` itself when it ships
+    them, else its entry in the codebook cache, named by the folder and the encoder checksum of its
+    ``model.json`` (so a retrained encoder never meets an old codebook). The entry may not exist yet."""
+    from rbpose.common.paths import codebook_cache_dir
+
+    folder = Path(folder)
+    ships = (folder / CODEBOOK_NPZ).is_file() or (folder / CODEBOOK_JSON).is_file()  # half of one: damaged
+    if ships or not (folder / "model.json").is_file():
+        return folder
+    try:
+        sha = str(json.loads((folder / "model.json").read_text())["encoder_sha256"])
+    except (OSError, json.JSONDecodeError, KeyError, TypeError) as e:
+        raise ModelFolderError(f"{folder / 'model.json'} is unreadable or lacks encoder_sha256: {e}") from e
+    return codebook_cache_dir() / f"{folder.resolve().name}-{sha[:16]}"
 
 
 @dataclass
@@ -199,15 +219,18 @@ class RotationCodebook:
 
     @classmethod
     def load(cls, folder: str | os.PathLike) -> RotationCodebook:
-        """Read and validate the codebook of a model folder; :class:`ModelFolderError` names any problem."""
-        folder = Path(folder)
-        if not folder.is_dir():
-            raise ModelFolderError(f"model folder {folder} does not exist")
+        """Read and validate the codebook of a model folder (in it, or in the codebook cache:
+        :func:`codebook_location`); :class:`ModelFolderError` names any problem."""
+        model = Path(folder)
+        if not model.is_dir():
+            raise ModelFolderError(f"model folder {model} does not exist")
+        folder = codebook_location(model)
         npz_path, json_path = folder / CODEBOOK_NPZ, folder / CODEBOOK_JSON
         for p in (npz_path, json_path):
             if not p.is_file():
                 raise ModelFolderError(
-                    f"model folder {folder} has no {p.name} (run `rbpose codebook --model {folder}`)")
+                    f"model folder {model} has no codebook ({p} missing; run `rbpose codebook --model {model}`, "
+                    "or start a GPU worker with it, which builds it)")
         try:
             meta = json.loads(json_path.read_text())
         except (OSError, json.JSONDecodeError) as e:

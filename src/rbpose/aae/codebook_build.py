@@ -15,14 +15,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from rbpose.aae.codebook import RotationCodebook
+from rbpose.aae.codebook import CODEBOOK_JSON, RotationCodebook, codebook_location
 from rbpose.aae.model import Encoder, load_encoder, read_model_json
 from rbpose.aae.model_folder import geometry_from_meta, git_revision
 from rbpose.aae.so3_grid import make_rotation_grid, nearest_neighbours
 from rbpose.aae.target_object import TargetObject, object_from_meta
 from rbpose.aae.views import ViewRenderer, inplane_warp
 
-__all__ = ["build_codebook", "encode_grid_views", "DEFAULT_NEIGHBOURS"]
+__all__ = ["build_codebook", "ensure_codebook", "encode_grid_views", "DEFAULT_NEIGHBOURS"]
 
 DEFAULT_NEIGHBOURS = 26
 
@@ -46,8 +46,10 @@ def encode_grid_views(view_renderer: ViewRenderer, encoder: Encoder, spacing_deg
 
 def build_codebook(folder: str | os.PathLike, spacing_deg: float = 10.0, k_neighbours: int = DEFAULT_NEIGHBOURS,
                    device: str | torch.device | None = None, progress: bool = True,
-                   target: TargetObject | None = None, renderer=None) -> RotationCodebook:
-    """Render, encode and save (``codebook.npz`` / ``.json``) the codebook of the model folder ``folder``.
+                   target: TargetObject | None = None, renderer=None, out: str | os.PathLike | None = None,
+                   ) -> RotationCodebook:
+    """Render, encode and save (``codebook.npz`` / ``.json``) the codebook of the model folder ``folder``
+    (into ``out``, default the model folder itself).
 
     ``spacing_deg``: grid spacing (10° → 14,868 rotations); ``k_neighbours``: neighbours per rotation for the
     filter's rotation diffusion; ``target`` / ``renderer``: reuse an already opened object / renderer.
@@ -80,5 +82,33 @@ def build_codebook(folder: str | os.PathLike, spacing_deg: float = 10.0, k_neigh
         git_revision=git_revision(),
         center_m=tuple(geometry.center_m),
     )
-    cb.save(folder)
+    dest = folder if out is None else Path(out)
+    dest.mkdir(parents=True, exist_ok=True)
+    cb.save(dest)
     return cb
+
+
+def ensure_codebook(folder: str | os.PathLike, device: str | torch.device | None = None,
+                    progress: bool = True) -> RotationCodebook:
+    """The codebook of a model folder, built from its encoder and mesh into the codebook cache when the folder
+    does not ship one and the cache has none yet (:func:`rbpose.aae.codebook.codebook_location`; a minute or
+    two on a CPU, once). Processes building the same codebook at once wait for each other (a file lock)."""
+    import fcntl
+    import logging
+
+    folder = Path(folder)
+    where = codebook_location(folder)
+    if where == folder or (where / CODEBOOK_JSON).is_file():
+        return RotationCodebook.load(folder)
+    where.parent.mkdir(parents=True, exist_ok=True)
+    with open(where.parent / f".{where.name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not (where / CODEBOOK_JSON).is_file():
+            meta = read_model_json(folder)
+            spacing = float(meta.get("training", {}).get("spacing_deg", 10.0))
+            logging.getLogger("rbpose.codebook").warning(
+                "%s ships no codebook: building it from its encoder into %s (once)", folder, where)
+            tmp = where.with_name(where.name + ".part")
+            build_codebook(folder, spacing_deg=spacing, device=device, progress=progress, out=tmp)
+            os.replace(tmp, where)
+    return RotationCodebook.load(folder)

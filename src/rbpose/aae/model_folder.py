@@ -128,9 +128,11 @@ def load_model(folder: str | os.PathLike, device: str | torch.device | None = No
     Raises :class:`ModelFolderError` naming the problem: missing / corrupt files, weights not matching
     ``model.json``, a codebook built by another encoder (``encoder_sha256``), or an input-size mismatch.
     """
+    from rbpose.aae.codebook_build import ensure_codebook
+
     folder = Path(folder)
     encoder = load_encoder(folder, device=device)
-    codebook = RotationCodebook.load(folder)
+    codebook = ensure_codebook(folder, device=device)
     if codebook.encoder_sha256 != encoder.sha256:
         raise ModelFolderError(
             f"{folder}: the codebook was built by encoder {codebook.encoder_sha256[:16]}… but encoder.pt is "

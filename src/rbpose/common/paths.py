@@ -50,13 +50,20 @@ def models_dir() -> Path:
     return Path(os.environ.get("RBPOSE_MODELS", PACKAGE / "models"))
 
 
+def codebook_cache_dir() -> Path:
+    """Where codebooks that a model folder does not ship are built on first use and kept:
+    ``<assets>/codebooks/<model folder name>-<encoder sha256[:16]>/`` (see ``rbpose.aae.codebook``)."""
+    return assets_dir() / "codebooks"
+
+
 def shipped_model_folders() -> dict[str, Path]:
-    """``{object name: model folder}`` for every model folder with a codebook under :func:`models_dir`."""
+    """``{object name: model folder}`` for every model folder (``model.json`` + ``encoder.pt``) under
+    :func:`models_dir`; its codebook is in the folder or built on first use (:func:`codebook_cache_dir`)."""
     root = models_dir()
     if not root.is_dir():
         return {}
     return {
-        p.name: p for p in sorted(root.iterdir()) if (p / "model.json").is_file() and (p / "codebook.npz").is_file()
+        p.name: p for p in sorted(root.iterdir()) if (p / "model.json").is_file() and (p / "encoder.pt").is_file()
     }
 
 

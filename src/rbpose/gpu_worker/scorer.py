@@ -411,13 +411,13 @@ class Scorer:
         Keyword arguments go to :class:`ObjectScorer`. Missing or corrupt files raise
         ``rbpose.aae.codebook.ModelFolderError`` (a ValueError) naming the file.
         """
-        from rbpose.aae.codebook import RotationCodebook
+        from rbpose.aae.codebook_build import ensure_codebook
         from rbpose.aae.model import load_encoder
 
         objects = []
         for path in paths:
             encoder = load_encoder(path, device=device)
-            codebook = RotationCodebook.load(path)
+            codebook = ensure_codebook(path, device=device)  # built once when the folder ships none
             if codebook.encoder_sha256 != encoder.sha256:
                 raise ValueError(
                     f"{path}: the codebook was built with encoder {codebook.encoder_sha256[:12]}… but "

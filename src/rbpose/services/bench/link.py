@@ -337,9 +337,10 @@ def shrink_estimates(reply: ScoreReply, payload: bytes, sigma: float = 0.02) -> 
 def _nearest_rotations(obj: str, centre: int, count: int) -> np.ndarray:
     """The ``count`` codebook rotations closest to rotation ``centre`` (a support like the filter's: a
     neighbourhood of the posterior's mode)."""
+    from rbpose.aae.codebook import RotationCodebook
     from rbpose.common.paths import model_folder
 
-    q = np.load(model_folder(obj) / "codebook.npz")["quaternions"].astype(np.float64)
+    q = RotationCodebook.load(model_folder(obj)).quaternions.astype(np.float64)
     angle = np.abs(q @ q[centre])
     return np.sort(np.argsort(-angle)[: min(count, len(q))]).astype(np.int32)
 

@@ -88,7 +88,7 @@ def object_cycle(n_objects: int, names: Sequence[str]) -> tuple[str, ...]:
     if n_objects < 1:
         raise LoadError(f"--objects must be >= 1, got {n_objects}")
     if not names:
-        raise LoadError("no objects to track: no shipped model folders (models/*/ with codebook.npz)")
+        raise LoadError("no objects to track: no shipped model folders (models/*/ with model.json and encoder.pt)")
     return tuple(names[i % len(names)] for i in range(n_objects))
 
 
@@ -97,7 +97,8 @@ def resolve_object_names(requested: str | None, shipped: Sequence[str]) -> list[
     ones. Raises :class:`LoadError` naming an unknown object."""
     if not requested:
         if not shipped:
-            raise LoadError("no shipped model folders found (models/*/ with codebook.npz): train one first")
+            raise LoadError("no shipped model folders found (models/*/ with model.json and encoder.pt): "
+                            "train one first")
         return list(shipped)
     names = [n.strip() for n in requested.split(",") if n.strip()]
     if not names:
