@@ -47,9 +47,11 @@ def _diameter(vertices: np.ndarray) -> float:
 
 
 def resolve_object(name: str | None = None, mesh_path: str | os.PathLike | None = None, units: str = "m",
-                   ) -> TargetObject:
+                   mesh_name: str | None = None) -> TargetObject:
     """The object called ``name`` in ``rbpose.scene.objects`` (YCB objects fetched on demand), or the mesh
-    file ``mesh_path`` in ``units`` (``mm``, ``m``, ...). Exactly one of the two must be given."""
+    file ``mesh_path`` in ``units`` (``mm``, ``m``, ...), called ``mesh_name`` (default: the file's stem).
+    Exactly one of ``name`` and ``mesh_path`` must be given. A mesh inside the assets folder is also recorded
+    by its path relative to that folder, so a model folder re-opens it on another machine."""
     from rbpose.scene.objects import UNIT_SCALE, get_object, load_mesh
     from rbpose.scene.renderer import RenderMesh
 
@@ -84,15 +86,25 @@ def resolve_object(name: str | None = None, mesh_path: str | os.PathLike | None 
     v = np.asarray(mesh.vertices, np.float64)
     if not np.isfinite(v).all():
         raise ValueError(f"{path}: vertices contain NaN or infinite values")
-    return TargetObject(path.stem, _diameter(v), {"type": "none"}, v, RenderMesh.from_trimesh(mesh, path.stem),
-                        {"kind": "mesh", "path": str(path.resolve()), "units": units})
+    from rbpose.scene.assets import assets_root
+
+    source = {"kind": "mesh", "path": str(path.resolve()), "units": units}
+    if path.resolve().is_relative_to(assets_root()):
+        source["asset"] = path.resolve().relative_to(assets_root()).as_posix()
+    label = mesh_name or path.stem
+    return TargetObject(label, _diameter(v), {"type": "none"}, v, RenderMesh.from_trimesh(mesh, label), source)
 
 
 def object_from_meta(obj: dict) -> TargetObject:
     """Re-open the object described by model.json's ``object`` entry."""
     src = obj.get("source", {})
     if src.get("kind") == "mesh":
-        t = resolve_object(mesh_path=src["path"], units=src.get("units", "m"))
+        path = Path(src["path"])
+        if not path.is_file() and src.get("asset"):
+            from rbpose.scene.assets import assets_root
+
+            path = assets_root() / src["asset"]
+        t = resolve_object(mesh_path=path, units=src.get("units", "m"), mesh_name=obj.get("name"))
     else:
         t = resolve_object(name=src.get("name", obj.get("name")))
     t.symmetry = obj.get("symmetry", t.symmetry)

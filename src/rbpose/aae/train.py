@@ -53,6 +53,7 @@ class TrainConfig:
 
     object_name: str | None = None
     mesh_path: str | None = None
+    mesh_name: str | None = None  # the object's name for a mesh file (default: the file's stem)
     units: str = "m"
     profile: str = "fast"
     iters: int = 3000
@@ -106,11 +107,18 @@ def _preview_png(path: Path, x: torch.Tensor, y: torch.Tensor, out: torch.Tensor
 
 
 def background_pool(size: int, seed: int) -> BackgroundPool:
-    """Patches of the images in ``assets/backgrounds/`` (random noise textures when there are none)."""
-    from rbpose.scene.assets import background_images
+    """Training backgrounds: patches of the photos in ``assets/backgrounds/`` and of the surface textures in
+    ``assets/textures/`` (wood, stone, metal, fabric), plus procedural noise textures (a quarter of the pool), so
+    that no one photo collection's look is learnt as "background"; noise textures alone when no image is there."""
+    from rbpose.scene.assets import background_images, texture_images
 
-    paths = background_images()
-    return BackgroundPool.from_images(paths, size, seed=seed) if paths else BackgroundPool.noise(size, seed=seed)
+    paths = background_images() + texture_images()
+    if not paths:
+        return BackgroundPool.noise(size, seed=seed)
+    photos = BackgroundPool.from_images(paths, size, seed=seed)
+    noise = BackgroundPool.noise(size, n=max(4, photos.patches.shape[0] // 3), seed=seed + 1)
+    return BackgroundPool(torch.cat([photos.patches, noise.patches]),
+                          f"{len(background_images())} photos + {len(texture_images())} textures + noise")
 
 
 def _checkpoint_compatible(ck: dict, cfg: TrainConfig) -> None:
@@ -268,7 +276,7 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = False, pr
         raise CheckpointExistsError(f"{ck_path} exists: pass --resume to continue it, or choose another --out")
     torch.set_num_threads(max(1, cfg.threads))
     profile = get_profile(cfg.profile)
-    target = resolve_object(cfg.object_name, cfg.mesh_path, cfg.units) if target is None else target
+    target = resolve_object(cfg.object_name, cfg.mesh_path, cfg.units, cfg.mesh_name) if target is None else target
     out.mkdir(parents=True, exist_ok=True)
     geometry = choose_geometry(target.vertices, target.diameter_m, profile.input_size, cfg.f_ref_px)
     view_renderer = ViewRenderer(target.render_mesh, geometry)

@@ -22,6 +22,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     src.add_argument("--object", help="object name from the registry (e.g. 006_mustard_bottle)")
     src.add_argument("--mesh", help="mesh file (OBJ/PLY/GLB/STL...) to train for")
     parser.add_argument("--units", default="m", help="units of --mesh (m, mm, cm, ...); default m")
+    parser.add_argument("--name", default=None,
+                        help="object name of --mesh (default: the file's stem); poses and tracks use it")
     parser.add_argument("--profile", default="fast", choices=["fast", "full"], help="network profile")
     parser.add_argument("--out", required=True, help="output model folder")
     parser.add_argument("--iters", type=int, default=6000, help="total training iterations (default 6000)")
@@ -43,10 +45,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from rbpose.aae.train import TrainConfig, train
 
+    if args.name is not None and args.mesh is None:
+        raise ValueError("--name names a --mesh; an --object keeps its registry name")
     if args.iters < 1 or args.views < 1 or args.batch < 1:
         raise ValueError("--iters, --views and --batch must be positive")
     cfg = TrainConfig(
-        object_name=args.object, mesh_path=args.mesh, units=args.units, profile=args.profile, iters=args.iters,
+        object_name=args.object, mesh_path=args.mesh, mesh_name=args.name, units=args.units, profile=args.profile,
+        iters=args.iters,
         batch_size=args.batch, lr=args.lr, seed=args.seed, n_views=args.views, spacing_deg=args.spacing,
         checkpoint_every=args.checkpoint_every, threads=args.threads, save_decoder=not args.no_decoder,
     )
