@@ -26,6 +26,7 @@ import math
 import sys
 import tempfile
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
@@ -40,7 +41,9 @@ from rbpose.services.launcher import ProcessGroup, bus_env, free_port
 
 log = logging.getLogger("rbpose.eval")
 
-INIT_MODES = ("first-pose", "first-box")
+INIT_MODES = ("first-pose", "first-box", "perturbed")
+"""How tracks start: a sequence starts from its first image's ground-truth pose or box; ``perturbed`` (the
+ground-truth pose moved by --perturb-cm / --perturb-deg) is for ``--per-frame``."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -61,6 +64,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-plots", dest="plots", action="store_false", help="skip the plots")
     parser.add_argument("--json", action="store_true", help="print metrics.json to stdout")
     parser.add_argument("--start-timeout", type=float, default=180.0, help="wait this long for the services (s)")
+    still = parser.add_argument_group("still camera (--per-frame; rbpose.services.tools.eval_still)")
+    still.add_argument("--per-frame", action="store_true",
+                       help="every annotated instance on its own: a fresh track per image, the image held still "
+                            "for --steps frames (--init first-box or perturbed)")
+    still.add_argument("--steps", type=int, default=10, help="frames of the same image per instance (default 10)")
+    still.add_argument("--max-images", type=int, default=None, help="an evenly spaced subset of the images")
+    still.add_argument("--perturb-cm", type=float, default=2.0, help="--init perturbed: shift (cm, default 2)")
+    still.add_argument("--perturb-deg", type=float, default=15.0, help="--init perturbed: rotation (°, default 15)")
+    still.add_argument("--twin", action="store_true",
+                       help="also play each image's synthetic twin (objects rendered at their ground truth over "
+                            "the real image) and report the sim-to-real gap per object")
 
 
 # ------------------------------------------------------------------------------------------------- planning
@@ -105,6 +119,7 @@ class EvalPlan:
     models: dict[int, Path]
     scenes: list[ScenePlan]
     skipped_objects: dict[int, str]
+    gt_reorthonormalised: int = 0  # ground-truth rotations repaired on reading (rbpose.scene.bop.orthonormalised)
 
 
 def _int_list(value: str | None, flag: str) -> list[int] | None:
@@ -127,11 +142,11 @@ def _model_overrides(values: list[str]) -> dict[int, Path]:
 
 
 def _model_object_name(folder: Path) -> str:
-    """The object a model folder was trained for (``codebook.json``'s ``object_name``)."""
-    path = folder / "codebook.json"
+    """The object a model folder was trained for (``model.json``'s ``object.name``)."""
+    path = folder / "model.json"
     if not path.is_file():
-        raise FileNotFoundError(f"model folder {folder} has no codebook.json (build it with `rbpose codebook`)")
-    return str(json.loads(path.read_text())["object_name"])
+        raise FileNotFoundError(f"model folder {folder} has no model.json")
+    return str(json.loads(path.read_text())["object"]["name"])
 
 
 def _object_spec(dataset, obj_id: int, name: str) -> ObjectSpec:
@@ -264,6 +279,13 @@ def plan_evaluation(args: argparse.Namespace) -> EvalPlan:
         raise EvalInputError(f"--fps must be >= 0 (0: as fast as possible), got {args.fps}")
     if args.particles < 1:
         raise EvalInputError(f"--particles must be >= 1, got {args.particles}")
+    per_frame = getattr(args, "per_frame", False)
+    if args.init == "perturbed" and not per_frame:
+        raise EvalInputError("--init perturbed starts every instance of every image: use it with --per-frame")
+    if per_frame and args.init == "first-pose":
+        raise EvalInputError("--per-frame starts from a box (--init first-box) or a perturbed pose (--init perturbed)")
+    if per_frame and (args.steps < 1 or (args.max_images is not None and args.max_images < 1)):
+        raise EvalInputError(f"--steps and --max-images must be >= 1, got {args.steps} and {args.max_images}")
     path = Path(args.dataset)
     if not path.exists():
         raise FileNotFoundError(f"dataset folder {path} not found")
@@ -278,12 +300,17 @@ def plan_evaluation(args: argparse.Namespace) -> EvalPlan:
     models, skipped = _chosen_models(dataset, annotated, args)
     names = _object_names(models)
     objects = {oid: _object_spec(dataset, oid, names[oid]) for oid in models}
-    plans = [_scene_plan(sc, gts[sc.scene_id], names, objects, args.init) for sc in scenes]
+    plans = [_scene_plan(sc, gts[sc.scene_id], names, objects, "first-pose" if per_frame else args.init)
+             for sc in scenes]
     if not any(p.tracks for p in plans):
         raise EvalInputError("nothing to track: " + "; ".join(f"{o}: {w}" for p in plans for o, w in p.skipped.items()))
     for oid, spec in objects.items():
         _check_model_frame(dataset, oid, spec)
-    return EvalPlan(path.resolve(), dataset.split_dir, dataset.split, objects, models, plans, skipped)
+    repaired = sum(len(sc.reorthonormalised) for sc in scenes)
+    if repaired:
+        log.warning("%d ground-truth rotations were re-orthonormalised on reading (stored with limited precision)",
+                    repaired)
+    return EvalPlan(path.resolve(), dataset.split_dir, dataset.split, objects, models, plans, skipped, repaired)
 
 
 def _check_model_frame(dataset, obj_id: int, spec: ObjectSpec) -> None:
@@ -319,15 +346,14 @@ def _models_dir(plan: EvalPlan, root: Path) -> Path:
     return root
 
 
-def play(plan: EvalPlan, args: argparse.Namespace, out: Path) -> list[str]:
-    """Run the services and play every scene; the recording lands in ``out/recording``. Returns the names of
-    the processes that failed (empty when all went well)."""
-    from tqdm import tqdm
-
+@contextmanager
+def running_services(plan: EvalPlan, args: argparse.Namespace, out: Path, recorder: bool = True):
+    """A GPU worker and a filter worker (and, with ``recorder``, ``rbpose watch --record out/recording``), each
+    its own process on a fresh loopback endpoint, serving the plan's models; yields ``(hub session, process
+    group, TrackerClient)`` once the workers are up. Logs land in ``out/logs``."""
     from rbpose.client import TrackerClient
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    stop = StopFlag()
     with tempfile.TemporaryDirectory(prefix="rbpose-eval-models-") as tmp:
         env = bus_env(endpoint)
         env["RBPOSE_MODELS"] = str(_models_dir(plan, Path(tmp)))
@@ -340,61 +366,83 @@ def play(plan: EvalPlan, args: argparse.Namespace, out: Path) -> list[str]:
             group.start("gpu", gpu_args)
             group.start("filter", ["filter-worker", "--id", "filter0", "--particles", str(args.particles),
                                    "--seed", str(args.seed)])
-            group.start("consumer", ["watch", "--record", str(out / "recording"), "--quiet"])
+            if recorder:
+                group.start("consumer", ["watch", "--record", str(out / "recording"), "--quiet"])
             with TrackerClient(session=hub) as client:
-                last_frame: dict[str, int] = {}
-                last_pose_s = [time.monotonic()]
-
-                def on_pose(est) -> None:
-                    last_frame[est.track] = max(last_frame.get(est.track, -1), est.frame_id)
-                    last_pose_s[0] = time.monotonic()
-
-                sub = client.on_pose(on_pose)
                 end = time.monotonic() + args.start_timeout
-                while not (client.workers() and client.filters()) and not stop.is_set():
+                while not (client.workers() and client.filters()):
                     if group.failed():
-                        return group.failed()
+                        raise ServicesFailed(group.failed())
                     if time.monotonic() > end:
                         raise TimeoutError(f"the services did not start in {args.start_timeout:.0f} s "
                                            f"(see {out / 'logs'})")
                     time.sleep(0.1)
-                for sp in plan.scenes:
-                    if stop.is_set() or group.failed():
-                        break
-                    if not sp.tracks:
-                        continue
-                    for tp in sp.tracks:
-                        client.start(tp.track, tp.object, sp.camera, pose=tp.pose, bbox=tp.bbox,
-                                     image_size=(sp.width, sp.height))
-                    name = f"camera-{sp.scene_id}"
-                    group.start(name, ["camera", "--source", "bop", "--path", str(plan.camera_path), "--scene",
-                                       str(sp.scene_id), "--camera", sp.camera, "--fps", str(args.fps),
-                                       "--wait-roles", "gpu,filter,consumer",
-                                       # as fast as possible = each frame once its poses are out (lockstep)
-                                       *(["--lockstep", "10"] if args.fps == 0 else [])])
-                    n = len(sp.image_ids)
-                    with tqdm(total=n, desc=f"scene {sp.scene_id}", unit="frame", file=sys.stderr) as bar:
-                        while group.alive(name) and not stop.is_set() and not group.failed():
-                            time.sleep(0.2)
-                            done = max((last_frame.get(tp.track, -1) for tp in sp.tracks), default=-1) + 1
-                            bar.update(done - bar.n)
-                        # Let the last poses arrive: until every track answered the last frame, or 1 s of quiet.
-                        settle = time.monotonic() + 10.0
-                        while time.monotonic() < settle and not stop.is_set():
-                            if all(last_frame.get(tp.track, -1) >= n - 1 for tp in sp.tracks):
-                                break
-                            if time.monotonic() - last_pose_s[0] > 1.0:
-                                break
-                            time.sleep(0.05)
+                yield hub, group, client
+
+
+class ServicesFailed(RuntimeError):
+    """Service processes of an evaluation exited early (``names``; their logs are in ``<out>/logs``)."""
+
+    def __init__(self, names: list[str]) -> None:
+        super().__init__(f"processes failed: {names}")
+        self.names = names
+
+
+def play(plan: EvalPlan, args: argparse.Namespace, out: Path) -> list[str]:
+    """Run the services and play every scene; the recording lands in ``out/recording``. Returns the names of
+    the processes that failed (empty when all went well)."""
+    from tqdm import tqdm
+
+    stop = StopFlag()
+    try:
+        with running_services(plan, args, out) as (_, group, client):
+            last_frame: dict[str, int] = {}
+            last_pose_s = [time.monotonic()]
+
+            def on_pose(est) -> None:
+                last_frame[est.track] = max(last_frame.get(est.track, -1), est.frame_id)
+                last_pose_s[0] = time.monotonic()
+
+            sub = client.on_pose(on_pose)
+            for sp in plan.scenes:
+                if stop.is_set() or group.failed():
+                    break
+                if not sp.tracks:
+                    continue
+                for tp in sp.tracks:
+                    client.start(tp.track, tp.object, sp.camera, pose=tp.pose, bbox=tp.bbox,
+                                 image_size=(sp.width, sp.height))
+                name = f"camera-{sp.scene_id}"
+                group.start(name, ["camera", "--source", "bop", "--path", str(plan.camera_path), "--scene",
+                                   str(sp.scene_id), "--camera", sp.camera, "--fps", str(args.fps),
+                                   "--wait-roles", "gpu,filter,consumer",
+                                   # as fast as possible = each frame once its poses are out (lockstep)
+                                   *(["--lockstep", "10"] if args.fps == 0 else [])])
+                n = len(sp.image_ids)
+                with tqdm(total=n, desc=f"scene {sp.scene_id}", unit="frame", file=sys.stderr) as bar:
+                    while group.alive(name) and not stop.is_set() and not group.failed():
+                        time.sleep(0.2)
                         done = max((last_frame.get(tp.track, -1) for tp in sp.tracks), default=-1) + 1
                         bar.update(done - bar.n)
-                    for tp in sp.tracks:
-                        client.stop(tp.track)
-                sub.close()
-                time.sleep(0.5)  # let the recorder write the last poses
+                    # Let the last poses arrive: until every track answered the last frame, or 1 s of quiet.
+                    settle = time.monotonic() + 10.0
+                    while time.monotonic() < settle and not stop.is_set():
+                        if all(last_frame.get(tp.track, -1) >= n - 1 for tp in sp.tracks):
+                            break
+                        if time.monotonic() - last_pose_s[0] > 1.0:
+                            break
+                        time.sleep(0.05)
+                    done = max((last_frame.get(tp.track, -1) for tp in sp.tracks), default=-1) + 1
+                    bar.update(done - bar.n)
+                for tp in sp.tracks:
+                    client.stop(tp.track)
+            sub.close()
+            time.sleep(0.5)  # let the recorder write the last poses
             if stop.is_set():
                 raise KeyboardInterrupt
             return group.failed()
+    except ServicesFailed as exc:
+        return exc.names
 
 
 # ------------------------------------------------------------------------------------------------- scoring
@@ -477,6 +525,7 @@ def write_outputs(plan: EvalPlan, args: argparse.Namespace, out: Path, estimates
             **{f"scene_{sp.scene_id}/obj_{oid}": why for sp in plan.scenes for oid, why in sp.skipped.items()},
         },
         "estimates": len(estimates),
+        "ground_truth_reorthonormalised": plan.gt_reorthonormalised,
         **metrics,
         "timing": {k: tm[k] for k in ("frames", "frame_rate_hz", "poses", "pose_rate_hz", "latency_ms",
                                       "poses_by_status")},
@@ -547,9 +596,22 @@ def _table(report: dict) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    from rbpose.aae.codebook_build import ensure_codebook
+
     plan = plan_evaluation(args)
     out = Path(args.out) if args.out else runs_dir() / datetime.now().strftime("eval-%Y%m%d-%H%M%S")
     out.mkdir(parents=True, exist_ok=True)
+    for folder in plan.models.values():  # a model that ships no codebook gets it now, not in the worker's start
+        ensure_codebook(folder)
+    if args.per_frame:
+        from rbpose.services.tools import eval_still
+
+        print(f"rbpose eval --per-frame: {plan.dataset_path}, init {args.init}, {args.steps} steps per instance "
+              f"-> {out}", file=sys.stderr, flush=True)
+        report = eval_still.run(plan, args, out)
+        print(json.dumps(report, indent=2) if args.json else eval_still.table(report))
+        print(f"rbpose eval: wrote {out}", file=sys.stderr, flush=True)
+        return 0
     n_tracks = sum(len(sp.tracks) for sp in plan.scenes)
     print(f"rbpose eval: {plan.dataset_path} ({plan.split}), {len(plan.scenes)} scene(s), {n_tracks} track(s), "
           f"init {args.init}, {args.fps:g} fps -> {out}", file=sys.stderr, flush=True)
