@@ -39,6 +39,7 @@ def test_bad_frames_in_a_row_lose_the_track_and_ask_for_a_search_at_once():
     life.measured(GOOD)
     for _ in range(P.lost_after_frames - 1):
         assert life.measured(BAD) == () and life.phase is Phase.TRACKING
+        assert life.status == "stale"  # measured, but not confirmed: never "ok" below the threshold
     life.measured(GOOD)  # one good frame resets the count
     assert life.bad_frames == 0
     outcomes = [life.measured(BAD) for _ in range(P.lost_after_frames)]

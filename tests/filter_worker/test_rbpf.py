@@ -61,7 +61,9 @@ def test_closed_loop_tracking_converges(motion_model):
     for k in range(40):
         T = obj.pose(k)
         est = step(tracker, model, T, rng, k)
-        assert est.status == "ok"
+        # "ok" exactly when this frame's measurement confirms the pose; converging from the box it is not yet
+        assert est.status == ("ok" if est.confidence >= tracker.params.confidence_threshold else "stale")
+        assert est.status == "ok" or k < 2
         t_err.append(np.linalg.norm(est.translation - T[:3, 3]))
         r_err.append(rotation_angle_deg(est.T_cam_obj[:3, :3], T[:3, :3]))
         cov = est.covariance
@@ -169,7 +171,7 @@ def test_nan_in_a_full_codebook_init_reply_is_rejected():
     with pytest.raises(ScoreError, match="NaN/inf"):
         tracker.update(SimilarityScores(sims, good.top_idx, good.top_sims, good.best), 0)
     assert tracker.status == "initialising" and tracker.rotations is None
-    assert tracker.update(good, 0) and tracker.status == "ok" and tracker.particles.n == 100
+    assert tracker.update(good, 0) and tracker.status in ("ok", "stale") and tracker.particles.n == 100
 
 
 def test_loss_and_recovery_by_global_search_without_ground_truth():
@@ -198,6 +200,9 @@ def test_loss_and_recovery_by_global_search_without_ground_truth():
         est = step(tracker, model, T, rng, k)
         statuses.append(est.status)
     assert all(s == "ok" for s in statuses[:15])
+    # Gone from frame 15: the frames before the track is declared lost are measured but not confirmed, so
+    # they are never "ok" (the silent failure: a robot acting on a pose the image no longer supports).
+    assert all(s in ("stale", "lost") for s in statuses[15:30])
     assert "lost" in statuses[15:30] and statuses[29] == "lost"
     assert tracker.counters["losses"] == 1 and tracker.counters["search_misses"] >= 2
     assert found_at is not None and 30 <= found_at <= 36
@@ -205,7 +210,8 @@ def test_loss_and_recovery_by_global_search_without_ground_truth():
     confirmed_at = next(i for i in range(found_at + 1, 60) if statuses[i] == "ok")
     assert confirmed_at <= found_at + 1 + params.confirm_frames and tracker.counters["confirmed_finds"] == 1
     assert all(s == "initialising" for s in statuses[found_at:confirmed_at])
-    assert all(s == "ok" for s in statuses[confirmed_at:])
+    after = statuses[confirmed_at:]
+    assert set(after) <= {"ok", "stale"} and after.count("ok") >= 0.9 * len(after)
     final = tracker.estimate()
     assert np.linalg.norm(final.translation - second.pose(59)[:3, 3]) < 0.01
     spacing = grid_codebook().spacing_deg

@@ -88,12 +88,15 @@ class Lifecycle:
     # -- what the track shows ------------------------------------------------------------------------------
     @property
     def status(self) -> str:
-        """``initialising`` | ``ok`` | ``stale`` | ``lost`` (a find on probation is not a track yet)."""
+        """``initialising`` | ``ok`` | ``stale`` | ``lost`` (a find on probation is not a track yet). ``ok`` only
+        for a frame whose own measurement confirms the pose (scored at or above the confidence threshold); a
+        frame only predicted, or measured below the threshold, is ``stale``: a consumer must not act on it."""
         if self.phase in (Phase.EMPTY, Phase.INITIALISING) or self.probation_left > 0:
             return "initialising"
         if self.phase is Phase.LOST:
             return "lost"
-        return "ok" if self.measured_last else "stale"
+        confirmed = self.measured_last and self.confidence >= self.params.confidence_threshold
+        return "ok" if confirmed else "stale"
 
     @property
     def search_due(self) -> bool:
