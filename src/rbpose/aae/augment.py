@@ -49,7 +49,10 @@ class AugmentConfig:
     p_dropout: float = 0.3
     brightness: float = 0.15
     contrast: tuple[float, float] = (0.6, 1.4)
-    gain: tuple[float, float] = (0.6, 1.4)
+    # Exposure: the renderer's light is one fixed choice, a real camera's exposure and white balance are not
+    # (about ±1 stop). Was (0.6, 1.4) for the YCB models; LM-O's real frames show the development objects at
+    # 0.45-0.65 of the render's brightness (scene/lmo.py data, `docs/algorithm.md` §3).
+    gain: tuple[float, float] = (0.45, 1.5)
     gain_per_channel: float = 0.15  # extra per-channel gain ±, on 30 % of the images (coloured light)
     hue_deg: float = 12.0
     saturation: tuple[float, float] = (0.6, 1.4)

@@ -175,10 +175,16 @@ def _augmented_queries(clean: np.ndarray, input_size: int, seed: int) -> tuple[t
     fit in 30 % of the object), lighting (gain 0.6-1.4, contrast 0.6-1.4, brightness ±0.15) and mild sensor
     noise; no colour shift, no blur, no geometric jitter. Returns (N, S, S, 3) uint8 and the occluded fraction
     (N,) of each."""
-    from rbpose.aae.train import background_pool
+    from rbpose.aae.augment import BackgroundPool
+    from rbpose.scene.assets import background_images
 
-    pool = background_pool(input_size, seed + 1)
-    acfg = AugmentConfig(scale_min=1.0, scale_max=1.0, shift_frac=0.0, p_occlusion=1.0, min_occlusion=0.3,
+    # The report's protocol is fixed (photos only, gain 0.6-1.4), whatever the training's augmentation is now,
+    # so that reports of models trained at different times compare.
+    photos = background_images()
+    pool = BackgroundPool.from_images(photos, input_size, seed=seed + 1) if photos else BackgroundPool.noise(
+        input_size, seed=seed + 1)
+    acfg = AugmentConfig(gain=(0.6, 1.4), scale_min=1.0, scale_max=1.0, shift_frac=0.0, p_occlusion=1.0,
+                         min_occlusion=0.3,
                          max_occlusion=0.3, n_occluders=6, p_dropout=0.0, hue_deg=0.0, saturation=(1.0, 1.0),
                          p_blur=0.0, noise_sigma=0.02)
     g = torch.Generator().manual_seed(seed + 2)
