@@ -5,16 +5,12 @@ from __future__ import annotations
 
 import json
 import shutil
-import sys
-from pathlib import Path
 
 import numpy as np
 
 from rbpose.aae.target_object import object_from_meta, resolve_object
 from rbpose.aae.views import ViewRenderer, choose_geometry
-
-sys.path.insert(0, str(Path(__file__).parents[1] / "scene"))
-from lmo_fixtures import l_shape  # noqa: E402
+from tests.scene.lmo_fixtures import l_shape
 
 
 def test_vertex_colours_reach_the_training_renders(tmp_path):

@@ -7,7 +7,6 @@ import json
 
 import numpy as np
 import pytest
-from lmo_fixtures import K, l_shape, plain_box, write_fake_wheel
 
 from rbpose.scene.bop import BopDataset
 from rbpose.scene.lmo import (
@@ -18,6 +17,7 @@ from rbpose.scene.lmo import (
     object_name,
 )
 from rbpose.scene.objects import get_object
+from tests.scene.lmo_fixtures import K, l_shape, plain_box, write_fake_wheel
 
 
 @pytest.fixture(scope="module")

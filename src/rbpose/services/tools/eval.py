@@ -12,6 +12,9 @@ the shipped YCB models); ``--model OBJ_ID=DIR`` overrides. Errors use the datase
 (``models/obj_*.ply``, mm) and ``models_info.json`` (diameter, symmetries: an object with symmetries is
 scored with ADD-S for ADD(-S)); without them, the registry's mesh.
 
+``--per-frame`` is the still-camera mode instead (every instance of every image on its own, the image held for
+``--steps`` frames; :mod:`rbpose.services.tools.eval_still`).
+
 ``--out DIR`` receives ``metrics.json`` (per object, all frames pooled, mean over objects), ``results.csv``
 (BOP challenge format), ``scene_<id>/frame_errors.csv`` with error and trajectory plots per tracked object,
 ``accuracy.png`` (ADD / ADD-S accuracy curves), ``recording/`` and ``logs/``. ``--json`` prints the metrics.

@@ -22,7 +22,8 @@ sim-to-real gap of each object's model, one number per object.
 summarise_eval` on the final estimates (ADD(-S) < 0.1 d recall, BOP MSSD / MSPD recalls, AUCs, medians) and
 ``still``: per object the median ADD(-S) / diameter after each step, the fraction of instances whose final error
 is below 0.1 d, and the confidently wrong rate over every published pose (status ``ok`` while ADD(-S) > 0.1 d);
-``gap`` real − synthetic per object. ``convergence.png`` plots the median error against the step.
+``gap`` real − synthetic per object. ``convergence.png`` plots the median error against the step;
+``<pass>_poses.jsonl`` holds every published pose.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ import math
 import sys
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -44,6 +45,7 @@ STEP_STRIDE = 1000
 """Scored pseudo-image id of step k of image i: ``i * STEP_STRIDE + k`` (so every step is scored like an image)."""
 FRAME_PERIOD_NS = 33_333_333  # a still camera at 30 Hz
 POSE_TIMEOUT_S = 20.0
+STEP_POINTS = 2000
 
 
 @dataclass
@@ -187,10 +189,14 @@ def play_still(plan, args: argparse.Namespace, out: Path, passes: list[str]) -> 
 
 
 def _twin_renderer(plan):
-    from rbpose.scene.objects import get_object
+    from rbpose.scene.objects import UnknownObjectError, get_object
     from rbpose.scene.renderer import Renderer, RenderMesh
+    from rbpose.services.tools.eval import EvalInputError
 
-    meshes = {oid: RenderMesh.from_object(get_object(spec.name)) for oid, spec in plan.objects.items()}
+    try:
+        meshes = {oid: RenderMesh.from_object(get_object(spec.name)) for oid, spec in plan.objects.items()}
+    except UnknownObjectError as exc:
+        raise EvalInputError(f"--twin renders the tracked objects' meshes: {exc} (rbpose object import)") from None
     return Renderer(640, 480), meshes
 
 
@@ -251,7 +257,11 @@ def score_pass(plan, res: dict, steps: int, bop_metrics: bool) -> dict:
         tracked = dict(plan.objects)
         final_frames += score_scene(sp.scene_id, gt_final, cams_final, est_final, tracked, st_final,
                                     image_width=sp.width, bop_metrics=bop_metrics)
-        step_frames += score_scene(sp.scene_id, gt_steps, cams_steps, est_steps, tracked, st_steps,
+        # Every step is scored on a subsample of the model (STEP_POINTS points: ADD-S over a scan's tens of
+        # thousands of vertices, for each of --steps poses of every instance, took minutes).
+        coarse = {o: replace(spec, points=spec.points[:: max(1, len(spec.points) // STEP_POINTS)])
+                  for o, spec in tracked.items()}
+        step_frames += score_scene(sp.scene_id, gt_steps, cams_steps, est_steps, coarse, st_steps,
                                    image_width=sp.width, bop_metrics=False)
     summary = summarise_eval(final_frames)
     still: dict[str, dict] = {}
@@ -315,11 +325,24 @@ def plot_convergence(path: Path, figures: dict[str, dict]) -> None:
     plt.close(fig)
 
 
+def _write_poses(out: Path, results: dict[str, dict]) -> None:
+    """``<pass>_poses.jsonl``: every published pose (scene, image, object, step; null when none came)."""
+    for kind, res in results.items():
+        with (out / f"{kind}_poses.jsonl").open("w") as fh:
+            for (s, im, oid, k), est in sorted(res["poses"].items()):
+                row = {"scene": s, "image": im, "obj_id": oid, "step": k}
+                if est is not None:
+                    row.update(q=[float(v) for v in est.quaternion_wxyz], t=[float(v) for v in est.translation_m],
+                               confidence=float(est.confidence), status=est.status)
+                fh.write(json.dumps(row) + "\n")
+
+
 def run(plan, args: argparse.Namespace, out: Path) -> dict:
     """Play, score and write ``metrics.json`` / ``convergence.png``; returns the report."""
     passes = ["real", "synthetic"] if args.twin else ["real"]
     t0 = time.monotonic()
     results = play_still(plan, args, out, passes)
+    _write_poses(out, results)
     figures = {kind: score_pass(plan, results[kind], args.steps, args.bop_metrics) for kind in passes}
     report = {
         "dataset": str(plan.dataset_path),
