@@ -9,7 +9,7 @@ demo's seed 0 and from every scene used to tune the filter before.
 
 :func:`ensure_dataset` writes (once) a family's scenes as a BOP dataset under ``cache``
 (default ``assets_dir() / "bench_accuracy"``), in a folder named by a hash of the definition and of the
-generator's code (this module and ``scene/synth.py``), so that a changed definition regenerates. Scene ``s`` of
+generator's code (this module, ``scene/synth.py`` and ``scene/motion_plans.py``), so that a changed definition regenerates. Scene ``s`` of
 the dataset is seed ``s``; scenes missing from a cached dataset are added (more seeds), each written to a staging
 folder first and moved into place when complete.
 """
@@ -51,7 +51,7 @@ YCBV_K = np.array([[1066.778, 0.0, 312.9869], [0.0, 1067.487, 241.3109], [0.0, 0
 GENERATOR_VERSION = 1
 """Bumped by hand when generation changes in a way the code hash would not show (e.g. an asset change)."""
 
-_SOURCES = (Path(__file__), Path(__file__).with_name("synth.py"))
+_SOURCES = (Path(__file__), Path(__file__).with_name("synth.py"), Path(__file__).with_name("motion_plans.py"))
 
 
 def _base(**changes) -> SynthConfig:
