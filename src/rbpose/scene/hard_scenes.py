@@ -10,8 +10,8 @@ demo's seed 0 and from every scene used to tune the filter before.
 :func:`ensure_dataset` writes (once) a family's scenes as a BOP dataset under ``cache``
 (default ``assets_dir() / "bench_accuracy"``), in a folder named by a hash of the definition and of the
 generator's code (this module, ``scene/synth.py`` and ``scene/motion_plans.py``), so that a changed definition
-regenerates. Scene ``s`` of the dataset is seed ``s``; scenes missing from a cached dataset are added (more seeds), each written to a staging
-folder first and moved into place when complete.
+regenerates. Scene ``s`` of the dataset is seed ``s``; scenes missing from a cached dataset are added (more
+seeds), each written to a staging folder first and moved into place when complete.
 """
 
 from __future__ import annotations
