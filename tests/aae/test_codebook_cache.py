@@ -57,3 +57,14 @@ def test_a_folder_that_ships_its_codebook_is_read_in_place(tiny_run):
     _, result = tiny_run
     assert codebook_location(result.out_dir) == result.out_dir
     assert (result.out_dir / CODEBOOK_JSON).is_file()
+
+
+def test_a_damaged_cache_entry_is_rebuilt(encoder_only):
+    folder, _ = encoder_only
+    size = load_model(folder).codebook.size
+    where = codebook_location(folder)
+    (where / CODEBOOK_NPZ).write_bytes(b"not an npz")  # e.g. a disk filled up while it was written
+    with pytest.raises(ModelFolderError, match="truncated or not an npz"):
+        RotationCodebook.load(folder)
+    assert load_model(folder).codebook.size == size
+    assert RotationCodebook.load(folder).size == size

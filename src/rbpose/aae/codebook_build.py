@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from rbpose.aae.codebook import CODEBOOK_JSON, RotationCodebook, codebook_location
+from rbpose.aae.codebook import CODEBOOK_JSON, ModelFolderError, RotationCodebook, codebook_location
 from rbpose.aae.model import Encoder, load_encoder, read_model_json
 from rbpose.aae.model_folder import geometry_from_meta, git_revision
 from rbpose.aae.so3_grid import make_rotation_grid, nearest_neighbours
@@ -95,11 +95,18 @@ def ensure_codebook(folder: str | os.PathLike, device: str | torch.device | None
     two on a CPU, once). Processes building the same codebook at once wait for each other (a file lock)."""
     import fcntl
     import logging
+    import shutil
 
     folder = Path(folder)
     where = codebook_location(folder)
-    if where == folder or (where / CODEBOOK_JSON).is_file():
+    if where == folder:
         return RotationCodebook.load(folder)
+    if (where / CODEBOOK_JSON).is_file():
+        try:
+            return RotationCodebook.load(folder)
+        except ModelFolderError as exc:  # a damaged cache entry is rebuilt, not an error
+            logging.getLogger("rbpose.codebook").warning("rebuilding the cached codebook of %s: %s", folder, exc)
+            shutil.rmtree(where, ignore_errors=True)
     where.parent.mkdir(parents=True, exist_ok=True)
     with open(where.parent / f".{where.name}.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
