@@ -6,9 +6,10 @@ import json
 import shutil
 
 import numpy as np
+import pytest
 
 from rbpose.aae.codebook import RotationCodebook
-from rbpose.aae.report import rotation_errors_deg
+from rbpose.aae.report import confidence_calibration, rotation_errors_deg
 from rbpose.common.geometry import axis_angle_to_matrix, random_rotations
 from rbpose.services.cli import main as rbpose_main
 
@@ -46,6 +47,18 @@ def test_model_report_command(tmp_path, tiny_run, capsys):
     d = rep["depth_cue"]
     assert len(d["crop_scales"]) == len(d["mean_best_similarity"]) == 15 and 0.7 <= d["peak_scale"] <= 1.4
     assert rep["throughput"]["batch100_rois_per_s"] > 0 and set(rep["bars"]) >= {"depth_peak_within_5pct"}
+    c = rep["confidence"]
+    assert -1.01 <= c["threshold"] <= 1.01 and 0.0 <= c["recall"] <= 1.0  # bf16 cosines may pass 1 slightly
+    assert set(c["negatives"]) == {"off_target", "background"}
+
+
+def test_confidence_calibration_bounds_the_false_rate():
+    rng = np.random.default_rng(0)
+    negative, positive = rng.uniform(0.2, 0.8, 10_000), rng.uniform(0.7, 1.0, 1000)
+    c = confidence_calibration(positive, negative, false_rate=0.05)
+    assert np.mean(negative >= c["threshold"]) == pytest.approx(0.05, abs=2e-3)
+    assert c["threshold"] == pytest.approx(0.77, abs=0.01)
+    assert c["recall"] == pytest.approx(np.mean(positive >= c["threshold"]))
 
 
 def test_bench_encoder_prints_json(capsys):

@@ -123,6 +123,12 @@ def model_report(folder: str | os.PathLike, n_queries: int = 300, n_depth: int =
     idx_a, sim_a = retrieve(aug_u8)
     err_a = rotation_errors_deg(R_cb[idx_a], R_q, sym)
     floor = _nearest_grid_error(R_q, R_cb, sym)
+    off_u8, _ = _augmented_queries(_off_target(clean, rng), geometry.input_size, seed + 10)
+    _, sim_off = retrieve(off_u8)
+    blank = np.zeros_like(clean)  # alpha 0: the augmentation draws background (and occluders) only
+    bg_u8, _ = _augmented_queries(blank, geometry.input_size, seed + 20)
+    _, sim_bg = retrieve(bg_u8)
+    confidence = confidence_calibration(sim_a, np.concatenate([sim_off, sim_bg]))
     depth_curve = [float(retrieve(np.ascontiguousarray(depth_views[k][..., :3]))[1].mean()) for k in DEPTH_SCALES]
     peak = _depth_peak(depth_curve)
 
@@ -146,6 +152,12 @@ def model_report(folder: str | os.PathLike, n_queries: int = 300, n_depth: int =
                                       "(gain/contrast/brightness), noise 0.02"},
             "grid_floor": {"median_deg": float(np.median(floor)), "p90_deg": float(np.percentile(floor, 90))},
         },
+        "confidence": {**confidence, "negatives": {"off_target": _quantiles(sim_off), "background": _quantiles(sim_bg)},
+                       "protocol": "single crops. positives: the augmented queries; negatives: the same views "
+                                   "moved half a crop side off the crop centre (a track slid off), and background-"
+                                   "only crops, augmented alike; best similarity over the codebook. Not yet the "
+                                   "filter's threshold: its confidence is the best over all its particles, so its "
+                                   "wrong frames score higher than one wrong crop"},
         "depth_cue": {"crop_scales": list(DEPTH_SCALES), "mean_best_similarity": [round(s, 5) for s in depth_curve],
                       "peak_scale": round(float(peak), 4), "n_rotations": n_depth},
         "throughput": {"device": str(enc.device), "dtype": str(enc.dtype).replace("torch.", ""),
@@ -162,6 +174,37 @@ def model_report(folder: str | os.PathLike, n_queries: int = 300, n_depth: int =
     _plot(png, res, err_c, err_a, floor, clean, aug_u8.numpy(), R_cb, idx_a)
     res["png"] = str(png)
     return res
+
+
+CONFIDENCE_FALSE_RATE = 0.01
+"""The model's confidence threshold lets at most this fraction of the report's wrong crops (off target or
+background only) through (:func:`confidence_calibration`)."""
+
+
+def confidence_calibration(positive: np.ndarray, negative: np.ndarray,
+                           false_rate: float = CONFIDENCE_FALSE_RATE) -> dict:
+    """The similarity threshold above which at most ``false_rate`` of the ``negative`` best similarities lie (the
+    filter's per-model ``confidence_threshold``), and the fraction of ``positive`` ones it keeps (recall)."""
+    thr = float(np.quantile(np.asarray(negative, np.float64), 1.0 - false_rate))
+    return {"threshold": round(thr, 4), "false_rate": false_rate,
+            "recall": round(float(np.mean(np.asarray(positive) >= thr)), 4), "positives": _quantiles(positive)}
+
+
+def _quantiles(x: np.ndarray) -> dict:
+    q = np.quantile(np.asarray(x, np.float64), [0.01, 0.1, 0.5, 0.9, 0.99])
+    return {f"p{int(round(100 * k))}": round(float(v), 4) for k, v in zip((0.01, 0.1, 0.5, 0.9, 0.99), q, strict=True)}
+
+
+def _off_target(views: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """The RGBA views (N, S, S, 4) moved by half their side in a random direction (black, transparent fill)."""
+    n, size = views.shape[0], views.shape[1]
+    out = np.zeros_like(views)
+    for i in range(n):
+        a = rng.uniform(0, 2 * np.pi)
+        dx, dy = (int(round(0.5 * size * np.cos(a))), int(round(0.5 * size * np.sin(a))))
+        src = views[i, max(0, -dy):size - max(0, dy), max(0, -dx):size - max(0, dx)]
+        out[i, max(0, dy):max(0, dy) + src.shape[0], max(0, dx):max(0, dx) + src.shape[1]] = src
+    return out
 
 
 def _retrieval_stats(err_deg: np.ndarray, best_sim: np.ndarray) -> dict:
