@@ -59,6 +59,18 @@ def first_pose(poses, proc, timeout: float):
     return None
 
 
+def run_rbpose(*args: str, timeout: float = 120):
+    """``rbpose ARGS`` (the console script's module) as a child process with the tests' environment (EGL, passive
+    OpenMP waits); returns the ``subprocess.CompletedProcess`` with its output captured as text."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, PYOPENGL_PLATFORM="egl", OMP_WAIT_POLICY="PASSIVE")
+    return subprocess.run([sys.executable, "-m", "rbpose.services.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, env=env)
+
+
 @contextmanager
 def rbpose_up(config, env: dict, logs=None) -> Iterator[UpProcess]:
     """``rbpose up --config config`` as a child process; on exit SIGTERM it and assert that none of the

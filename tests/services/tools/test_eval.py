@@ -7,32 +7,24 @@ from __future__ import annotations
 
 import csv
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import trimesh
+from busutil import run_rbpose
 from scipy.spatial import cKDTree
 
 OBJ_ID = 5  # 006_mustard_bottle in YCB-V numbering
 N_FRAMES = 30
 
 
-def rbpose(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
-    env = dict(os.environ, PYOPENGL_PLATFORM="egl", OMP_WAIT_POLICY="PASSIVE")
-    return subprocess.run([sys.executable, "-m", "rbpose.services.cli", *args], capture_output=True, text=True,
-                          timeout=timeout, env=env)
-
-
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory) -> Path:
     """1 scene, 30 frames of the mustard bottle at 320x240, written by `rbpose synth`."""
     out = tmp_path_factory.mktemp("bop") / "synth"
-    r = rbpose("synth", "--objects", "006_mustard_bottle", "--frames", str(N_FRAMES), "--width", "320",
-               "--height", "240", "--seed", "3", "--out", str(out), "--quiet")
+    r = run_rbpose("synth", "--objects", "006_mustard_bottle", "--frames", str(N_FRAMES), "--width", "320",
+                   "--height", "240", "--seed", "3", "--out", str(out), "--quiet")
     assert r.returncode == 0, r.stderr
     return out
 
@@ -67,8 +59,8 @@ def read_results_csv(path: Path) -> dict[tuple[int, int, int], tuple[np.ndarray,
 
 def test_eval_metrics_match_hand_computed(dataset: Path, mustard_model: Path, tmp_path: Path) -> None:
     out = tmp_path / "eval"
-    r = rbpose("eval", "--dataset", str(dataset), "--model", f"{OBJ_ID}={mustard_model}", "--init", "first-pose",
-               "--fps", "10", "--particles", "50", "--out", str(out), "--json")
+    r = run_rbpose("eval", "--dataset", str(dataset), "--model", f"{OBJ_ID}={mustard_model}", "--init", "first-pose",
+                   "--fps", "10", "--particles", "50", "--out", str(out), "--json")
     assert r.returncode == 0, r.stderr[-3000:]
     printed = json.loads(r.stdout)
     metrics = json.loads((out / "metrics.json").read_text())
@@ -132,18 +124,18 @@ def test_eval_metrics_match_hand_computed(dataset: Path, mustard_model: Path, tm
 
 
 def test_eval_missing_dataset_is_a_clear_error(tmp_path: Path) -> None:
-    r = rbpose("eval", "--dataset", str(tmp_path / "nope"), "--out", str(tmp_path / "out"))
+    r = run_rbpose("eval", "--dataset", str(tmp_path / "nope"), "--out", str(tmp_path / "out"))
     assert r.returncode == 2
     assert "nope" in r.stderr and "not found" in r.stderr
     assert "Traceback" not in r.stderr
 
 
 def test_eval_unknown_object_id_is_a_clear_error(dataset: Path, mustard_model: Path, tmp_path: Path) -> None:
-    r = rbpose("eval", "--dataset", str(dataset), "--objects", "99", "--model", f"{OBJ_ID}={mustard_model}",
-               "--out", str(tmp_path / "out"))
+    r = run_rbpose("eval", "--dataset", str(dataset), "--objects", "99", "--model", f"{OBJ_ID}={mustard_model}",
+                   "--out", str(tmp_path / "out"))
     assert r.returncode == 2
     assert "99" in r.stderr and "not annotated" in r.stderr and "[5]" in r.stderr
-    r = rbpose("eval", "--dataset", str(dataset), "--model", f"42={mustard_model}", "--out", str(tmp_path / "out"))
+    r = run_rbpose("eval", "--dataset", str(dataset), "--model", f"42={mustard_model}", "--out", str(tmp_path / "out"))
     assert r.returncode == 2
     assert "42" in r.stderr and "not annotated" in r.stderr
     assert not (tmp_path / "out" / "metrics.json").exists()

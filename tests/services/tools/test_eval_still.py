@@ -5,32 +5,25 @@ twin; and the pure parts (the perturbation, the image subset)."""
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from busutil import run_rbpose
 
 from rbpose.common.geometry import rotation_angle_deg
 from rbpose.services.tools.eval_still import chosen_images, perturbed_pose
 
 OBJ_ID = 5  # 006_mustard_bottle in YCB-V numbering
 STEPS = 4
-
-
-def rbpose(*args: str, timeout: float = 180) -> subprocess.CompletedProcess:
-    env = dict(os.environ, PYOPENGL_PLATFORM="egl", OMP_WAIT_POLICY="PASSIVE")
-    return subprocess.run([sys.executable, "-m", "rbpose.services.cli", *args], capture_output=True, text=True,
-                          timeout=timeout, env=env)
+TIMEOUT_S = 180.0  # per rbpose command
 
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("bop") / "synth"
-    r = rbpose("synth", "--objects", "006_mustard_bottle", "--frames", "12", "--width", "320", "--height", "240",
-               "--seed", "3", "--out", str(out), "--quiet")
+    r = run_rbpose("synth", "--objects", "006_mustard_bottle", "--frames", "12", "--width", "320", "--height", "240",
+                   "--seed", "3", "--out", str(out), "--quiet", timeout=TIMEOUT_S)
     assert r.returncode == 0, r.stderr
     return out
 
@@ -54,9 +47,9 @@ def test_chosen_images_are_evenly_spaced_and_keep_both_ends() -> None:
 
 def test_per_frame_mode_tracks_every_instance_on_its_own(dataset: Path, mustard_model: Path, tmp_path: Path) -> None:
     out = tmp_path / "pf"
-    r = rbpose("eval", "--dataset", str(dataset), "--model", f"{OBJ_ID}={mustard_model}", "--per-frame",
-               "--init", "perturbed", "--steps", str(STEPS), "--max-images", "3", "--twin", "--particles", "50",
-               "--out", str(out), "--json")
+    r = run_rbpose("eval", "--dataset", str(dataset), "--model", f"{OBJ_ID}={mustard_model}", "--per-frame",
+                   "--init", "perturbed", "--steps", str(STEPS), "--max-images", "3", "--twin", "--particles", "50",
+                   "--out", str(out), "--json", timeout=TIMEOUT_S)
     assert r.returncode == 0, r.stderr[-3000:]
     m = json.loads((out / "metrics.json").read_text())
     assert json.loads(r.stdout)["gap"] == m["gap"]
@@ -77,11 +70,12 @@ def test_per_frame_mode_tracks_every_instance_on_its_own(dataset: Path, mustard_
 
 def test_per_frame_flags_are_checked(dataset: Path, mustard_model: Path, tmp_path: Path) -> None:
     model = f"{OBJ_ID}={mustard_model}"
-    r = rbpose("eval", "--dataset", str(dataset), "--model", model, "--init", "perturbed", "--out", str(tmp_path))
+    r = run_rbpose("eval", "--dataset", str(dataset), "--model", model, "--init", "perturbed", "--out", str(tmp_path),
+                       timeout=TIMEOUT_S)
     assert r.returncode == 2 and "--per-frame" in r.stderr and "Traceback" not in r.stderr
-    r = rbpose("eval", "--dataset", str(dataset), "--model", model, "--per-frame", "--init", "first-pose",
-               "--out", str(tmp_path))
+    r = run_rbpose("eval", "--dataset", str(dataset), "--model", model, "--per-frame", "--init", "first-pose",
+                   "--out", str(tmp_path), timeout=TIMEOUT_S)
     assert r.returncode == 2 and "first-box" in r.stderr
-    r = rbpose("eval", "--dataset", str(dataset), "--model", model, "--per-frame", "--init", "first-box",
-               "--steps", "0", "--out", str(tmp_path))
+    r = run_rbpose("eval", "--dataset", str(dataset), "--model", model, "--per-frame", "--init", "first-box",
+                   "--steps", "0", "--out", str(tmp_path), timeout=TIMEOUT_S)
     assert r.returncode == 2 and "--steps" in r.stderr
