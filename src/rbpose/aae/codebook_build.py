@@ -44,18 +44,22 @@ def encode_grid_views(view_renderer: ViewRenderer, encoder: Encoder, spacing_deg
     return grid.quaternions.astype(np.float32), codes
 
 
-def build_codebook(folder: str | os.PathLike, spacing_deg: float = 10.0, k_neighbours: int = DEFAULT_NEIGHBOURS,
+def build_codebook(folder: str | os.PathLike, spacing_deg: float | None = None,
+                   k_neighbours: int = DEFAULT_NEIGHBOURS,
                    device: str | torch.device | None = None, progress: bool = True,
                    target: TargetObject | None = None, renderer=None, out: str | os.PathLike | None = None,
                    ) -> RotationCodebook:
     """Render, encode and save (``codebook.npz`` / ``.json``) the codebook of the model folder ``folder``
     (into ``out``, default the model folder itself).
 
-    ``spacing_deg``: grid spacing (10° → 14,868 rotations); ``k_neighbours``: neighbours per rotation for the
+    ``spacing_deg``: grid spacing (10° → 14,868 rotations; None: the training's, ``model.json``
+    ``training.spacing_deg``, else 10°); ``k_neighbours``: neighbours per rotation for the
     filter's rotation diffusion; ``target`` / ``renderer``: reuse an already opened object / renderer.
     """
     folder = Path(folder)
     meta = read_model_json(folder)
+    if spacing_deg is None:
+        spacing_deg = float(meta.get("training", {}).get("spacing_deg", 10.0))
     geometry = geometry_from_meta(meta)
     target = object_from_meta(meta["object"]) if target is None else target
     encoder = load_encoder(folder, device=device)
@@ -111,11 +115,9 @@ def ensure_codebook(folder: str | os.PathLike, device: str | torch.device | None
     with open(where.parent / f".{where.name}.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         if not (where / CODEBOOK_JSON).is_file():
-            meta = read_model_json(folder)
-            spacing = float(meta.get("training", {}).get("spacing_deg", 10.0))
             logging.getLogger("rbpose.codebook").warning(
                 "%s ships no codebook: building it from its encoder into %s (once)", folder, where)
             tmp = where.with_name(where.name + ".part")
-            build_codebook(folder, spacing_deg=spacing, device=device, progress=progress, out=tmp)
+            build_codebook(folder, device=device, progress=progress, out=tmp)
             os.replace(tmp, where)
     return RotationCodebook.load(folder)

@@ -26,14 +26,10 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from rbpose.aae.codebook_build import build_codebook
-    from rbpose.aae.model import read_model_json
 
     torch.set_num_threads(max(1, args.threads))
-    spacing = args.spacing
-    if spacing is None:
-        spacing = float(read_model_json(args.model).get("training", {}).get("spacing_deg", 10.0))
     t0 = time.perf_counter()
-    cb = build_codebook(args.model, spacing_deg=spacing, k_neighbours=args.neighbours, device=args.device,
+    cb = build_codebook(args.model, spacing_deg=args.spacing, k_neighbours=args.neighbours, device=args.device,
                         progress=not args.no_progress)
     print(json.dumps({"model": args.model, "object": cb.object_name, "size": cb.size, "spacing_deg": cb.spacing_deg,
                       "neighbours_k": int(cb.neighbours.shape[1]), "encoder_sha256": cb.encoder_sha256,
