@@ -146,23 +146,17 @@ def discrete_symmetries(mesh, diameter: float, n_points: int = 4000) -> tuple[li
     return out, evidence
 
 
-def _models_info_entry(mesh) -> dict:
+def _symmetry_entries(mesh) -> dict:
+    """The ``models_info.json`` entries our symmetry search adds (mesh in mm): ``symmetries_discrete`` when one
+    was found, and ``rbpose_symmetry`` (the rule and the best candidates) always."""
     from rbpose.scene.objects import _diameter
 
-    v = np.asarray(mesh.vertices, dtype=np.float64)
-    diameter = _diameter(v)
-    mn, ext = v.min(axis=0), v.max(axis=0) - v.min(axis=0)
-    syms, evidence = discrete_symmetries(mesh, diameter)
-    entry = {
-        "diameter": round(diameter, 4),
-        "min_x": float(mn[0]), "min_y": float(mn[1]), "min_z": float(mn[2]),
-        "size_x": float(ext[0]), "size_y": float(ext[1]), "size_z": float(ext[2]),
-        "rbpose_symmetry": {"rule": f"mean surface distance < {SYMMETRY_MAX_SURFACE_DISTANCE} diameter",
-                            "best_candidates": evidence},
-    }
+    syms, evidence = discrete_symmetries(mesh, _diameter(np.asarray(mesh.vertices, dtype=np.float64)))
+    out: dict = {"rbpose_symmetry": {"rule": f"mean surface distance < {SYMMETRY_MAX_SURFACE_DISTANCE} diameter",
+                                     "best_candidates": evidence}}
     if syms:
-        entry["symmetries_discrete"] = [[round(float(x), 8) for x in T.reshape(-1)] for T in syms]
-    return entry
+        out["symmetries_discrete"] = [[round(float(x), 8) for x in T.reshape(-1)] for T in syms]
+    return out
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -233,6 +227,7 @@ def fetch_lmo(dest: str | os.PathLike | None = None, progress: bool = True) -> P
     """
     import trimesh
 
+    from rbpose.scene.bop import models_info_entry
     from rbpose.scene.objects import import_object
     from rbpose.scene.renderer import RenderMesh
 
@@ -252,13 +247,15 @@ def fetch_lmo(dest: str | os.PathLike | None = None, progress: bool = True) -> P
     scene = base / "test" / f"{SCENE_ID:06d}"
     scene_gt = json.loads((scene / "scene_gt.json").read_text())
 
-    _log(progress, "lmo: model facts (diameters, symmetries)")
+    _log(progress, "lmo: model facts (diameters, symmetries); objects registered")
     meshes, info = {}, {}
     for oid in LMO_OBJECTS:
-        mesh = trimesh.load(str(base / "models" / f"obj_{oid:06d}.ply"), process=False)
-        info[str(oid)] = _models_info_entry(mesh)
-        rm = trimesh.Trimesh(mesh.vertices / 1000.0, mesh.faces, visual=mesh.visual, process=False)
-        meshes[oid] = RenderMesh.from_trimesh(rm, object_name(oid))
+        ply = base / "models" / f"obj_{oid:06d}.ply"
+        extra = _symmetry_entries(trimesh.load(str(ply), process=False))
+        registered = import_object(ply, object_name(oid), units="mm", root=root, overwrite=True,
+                                   symmetry="discrete" if "symmetries_discrete" in extra else "none")
+        info[str(oid)] = {**models_info_entry(registered), **extra}  # diameter and box from the registry's facts
+        meshes[oid] = RenderMesh.from_object(registered)
     derived = {
         "lmo/models/models_info.json": _json_bytes(info),
         "lmo/rbpose_objects.json": _json_bytes({str(o): object_name(o) for o in LMO_OBJECTS}),
@@ -272,10 +269,6 @@ def fetch_lmo(dest: str | os.PathLike | None = None, progress: bool = True) -> P
         _write_bytes(root, rel, data, manifest)
         files.append(rel)
 
-    for oid in LMO_OBJECTS:
-        sym = "discrete" if "symmetries_discrete" in info[str(oid)] else "none"
-        import_object(base / "models" / f"obj_{oid:06d}.ply", object_name(oid), units="mm", root=root,
-                      symmetry=sym, overwrite=True)
     manifest["groups"][_GROUP] = {"status": "complete", "source": LMO_SPEC, "files": sorted(files)}
     _write_manifest(root, manifest)
     _log(progress, f"lmo: {len(files)} files ready in {base}")
