@@ -119,14 +119,15 @@ def model_report(folder: str | os.PathLike, n_queries: int = 300, n_depth: int =
     idx_c, sim_c = retrieve(np.ascontiguousarray(clean[..., :3]))
     err_c = rotation_errors_deg(R_cb[idx_c], R_q, sym)
 
-    aug_u8, occlusion = _augmented_queries(clean, geometry.input_size, seed)
+    pool = _report_backgrounds(geometry.input_size, seed + 1)  # built once: reading the photos is the slow part
+    aug_u8, occlusion = _augmented_queries(clean, pool, seed)
     idx_a, sim_a = retrieve(aug_u8)
     err_a = rotation_errors_deg(R_cb[idx_a], R_q, sym)
     floor = _nearest_grid_error(R_q, R_cb, sym)
-    off_u8, _ = _augmented_queries(_off_target(clean, rng), geometry.input_size, seed + 10)
+    off_u8, _ = _augmented_queries(_off_target(clean, rng), pool, seed + 10)
     _, sim_off = retrieve(off_u8)
     blank = np.zeros_like(clean)  # alpha 0: the augmentation draws background (and occluders) only
-    bg_u8, _ = _augmented_queries(blank, geometry.input_size, seed + 20)
+    bg_u8, _ = _augmented_queries(blank, pool, seed + 20)
     _, sim_bg = retrieve(bg_u8)
     confidence = confidence_calibration(sim_a, np.concatenate([sim_off, sim_bg]))
     depth_curve = [float(retrieve(np.ascontiguousarray(depth_views[k][..., :3]))[1].mean()) for k in DEPTH_SCALES]
@@ -213,19 +214,23 @@ def _retrieval_stats(err_deg: np.ndarray, best_sim: np.ndarray) -> dict:
             "mean_best_similarity": float(best_sim.mean())}
 
 
-def _augmented_queries(clean: np.ndarray, input_size: int, seed: int) -> tuple[torch.Tensor, np.ndarray]:
-    """The clean query crops (N, S, S, 4) uint8 augmented: random real background, occluders (as many shapes as
-    fit in 30 % of the object), lighting (gain 0.6-1.4, contrast 0.6-1.4, brightness ±0.15) and mild sensor
-    noise; no colour shift, no blur, no geometric jitter. Returns (N, S, S, 3) uint8 and the occluded fraction
-    (N,) of each."""
+def _report_backgrounds(input_size: int, seed: int):
+    """The report's background pool: the photos only (noise textures without them), whatever the training uses
+    now, so that reports of models trained at different times compare."""
     from rbpose.aae.augment import BackgroundPool
     from rbpose.scene.assets import background_images
 
-    # The report's protocol is fixed (photos only, gain 0.6-1.4), whatever the training's augmentation is now,
-    # so that reports of models trained at different times compare.
     photos = background_images()
-    pool = BackgroundPool.from_images(photos, input_size, seed=seed + 1) if photos else BackgroundPool.noise(
-        input_size, seed=seed + 1)
+    if not photos:
+        return BackgroundPool.noise(input_size, seed=seed)
+    return BackgroundPool.from_images(photos, input_size, seed=seed)
+
+
+def _augmented_queries(clean: np.ndarray, pool, seed: int) -> tuple[torch.Tensor, np.ndarray]:
+    """The clean query crops (N, S, S, 4) uint8 augmented over ``pool`` (:func:`_report_backgrounds`): random
+    real background, occluders (as many shapes as fit in 30 % of the object), lighting (gain 0.6-1.4, contrast
+    0.6-1.4, brightness ±0.15; fixed, like the pool) and mild sensor noise; no colour shift, no blur, no geometric
+    jitter. Returns (N, S, S, 3) uint8 and the occluded fraction (N,) of each."""
     acfg = AugmentConfig(gain=(0.6, 1.4), scale_min=1.0, scale_max=1.0, shift_frac=0.0, p_occlusion=1.0,
                          min_occlusion=0.3,
                          max_occlusion=0.3, n_occluders=6, p_dropout=0.0, hue_deg=0.0, saturation=(1.0, 1.0),
