@@ -95,3 +95,31 @@ def test_the_import_walker_sees_every_form(tmp_path, code, expected):
     f = tmp_path / "m.py"
     f.write_text(code)
     assert _imports(f) == expected
+
+
+MAX_CLASS_LINES = 400
+MAX_FUNCTION_LINES = 80
+
+
+def _too_long(path: Path) -> list[str]:
+    where = path.relative_to(REPO) if path.is_relative_to(REPO) else path.name
+    out = []
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        limit = (MAX_CLASS_LINES if isinstance(node, ast.ClassDef)
+                 else MAX_FUNCTION_LINES if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef) else None)
+        if limit is not None and node.end_lineno - node.lineno + 1 > limit:
+            out.append(f"{where}:{node.lineno} {node.name} ({node.end_lineno - node.lineno + 1} lines)")
+    return out
+
+
+def test_no_class_over_400_lines_and_no_function_over_80():
+    """Issue 16's size bar, over the whole package (decorators and docstrings included)."""
+    long = [entry for path in sorted(PACKAGE.rglob("*.py")) for entry in _too_long(path)]
+    assert not long, "split these:\n" + "\n".join(long)
+
+
+def test_the_size_check_sees_a_long_function(tmp_path):
+    f = tmp_path / "probe.py"
+    body = "\n".join(f"    x{i} = {i}" for i in range(MAX_FUNCTION_LINES))
+    f.write_text(f"def short():\n    pass\n\n\ndef long():\n{body}\n")
+    assert _too_long(f) == [f"probe.py:5 long ({MAX_FUNCTION_LINES + 1} lines)"]

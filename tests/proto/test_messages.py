@@ -203,3 +203,78 @@ def test_messages_encoded_by_the_first_codec_still_decode(name):
     assert _same(got, expected), name
     assert _same(type(expected).decode(got.encode()), expected)
     assert msgpack.unpackb(got.encode(), raw=False).keys() == msgpack.unpackb(old, raw=False).keys()
+
+
+def _tracking_sims(n: int = 100, s: int = 2100, seed: int = 0) -> np.ndarray:
+    """(n, s) float16 similarities shaped like a tracking reply: most far below the best, a few near it."""
+    rng = np.random.default_rng(seed)
+    sims = rng.uniform(0.2, 0.8, (n, s))
+    near = rng.random((n, s)) < 0.01
+    sims[near] = rng.uniform(0.85, 0.97, near.sum())
+    return sims.astype(np.float16)
+
+
+def _sparse_reply(sims: np.ndarray, keep_within: float = 0.15) -> ScoreReply:
+    from rbpose.proto import compact_support
+
+    n = sims.shape[0]
+    best = sims.max(axis=1).astype(np.float32)
+    fields = compact_support(sims, float(best.max()), keep_within)
+    assert fields is not None
+    return ScoreReply(7, "t", 3, ok=True, **fields, top_idx=np.zeros((n, 8), np.int32),
+                      top_sims=np.sort(sims, axis=1)[:, ::-1][:, :8].copy(), best=best)
+
+
+def test_a_sparse_reply_keeps_what_is_within_reach_and_each_rows_best():
+    from rbpose.proto.messages import DROPPED_SIMILARITY, KEPT_PER_ROW
+
+    sims = _tracking_sims()
+    sparse = _sparse_reply(sims)
+    dense = dataclasses.replace(sparse, support_size=None, kept_counts=None, kept_cols=None, kept_sims=None,
+                                support_sims=sims)
+    payload = sparse.encode()
+    assert len(payload) * 10 < len(dense.encode())  # ~1 % of the entries within reach
+    back = ScoreReply.decode(payload)
+    assert back.support_sims.shape == sims.shape and back.kept_cols is None
+    within = sims >= np.float16((1 - 0.15) * float(sims.max()))
+    assert np.array_equal(back.support_sims[within], sims[within])
+    kept = back.support_sims != np.float16(DROPPED_SIMILARITY)
+    assert (kept.sum(axis=1) >= KEPT_PER_ROW).all()
+    order = np.sort(sims, axis=1)
+    assert np.array_equal(np.sort(back.support_sims, axis=1)[:, -KEPT_PER_ROW:], order[:, -KEPT_PER_ROW:])
+    assert (back.support_sims[~kept] == np.float16(DROPPED_SIMILARITY)).all() and kept.sum() < within.sum() + 500
+    # A decoded sparse reply is an ordinary dense one: encoding it again gives the dense form.
+    assert ScoreReply.decode(back.encode()).support_sims.shape == sims.shape
+
+
+def test_compact_support_gives_up_when_it_would_not_be_smaller():
+    from rbpose.proto import compact_support
+
+    sims = np.full((10, 300), 0.95, np.float16)
+    assert compact_support(sims, 0.95, 0.15) is None
+
+
+@pytest.mark.parametrize(
+    ("change", "field"),
+    [
+        (lambda d: d.pop("kept_cols"), "kept_cols"),
+        (lambda d: d.update(support_sims=array_to_wire(np.zeros((100, 2100)), "<f2")), "support_sims"),
+        (lambda d: d.update(kept_counts=array_to_wire(np.ones(100), "<u2")), "kept_counts"),
+        (lambda d: d.update(kept_counts=array_to_wire(np.ones(99), "<u2")), "kept_counts"),
+        (lambda d: d.update(support_size=5), "kept_cols"),
+        (lambda d: d.update(kept_sims=array_to_wire(np.full(d["kept_cols"]["shape"][0], 1.5), "<f2")), "support_sims"),
+    ],
+    ids=["piece-missing", "both-forms", "counts-wrong-sum", "counts-wrong-length", "column-outside",
+         "similarity-above-1"],
+)
+def test_broken_sparse_replies_are_refused_naming_the_field(change, field):
+    d = _wire(_sparse_reply(_tracking_sims()))
+    change(d)
+    _refused(ScoreReply, d, field)
+
+
+def test_a_sparse_reply_may_not_describe_more_than_a_dense_one_could_carry():
+    """600 particles x 65,536 columns (78 MB dense) from a few bytes: refused before anything is allocated."""
+    d = _wire(_sparse_reply(_tracking_sims(n=600, s=300)))
+    d.update(support_size=65536)
+    assert "exceed" in str(_refused(ScoreReply, d, "support_size"))

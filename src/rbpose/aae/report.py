@@ -124,12 +124,7 @@ def model_report(folder: str | os.PathLike, n_queries: int = 300, n_depth: int =
     idx_a, sim_a = retrieve(aug_u8)
     err_a = rotation_errors_deg(R_cb[idx_a], R_q, sym)
     floor = _nearest_grid_error(R_q, R_cb, sym)
-    off_u8, _ = _augmented_queries(_off_target(clean, rng), pool, seed + 10)
-    _, sim_off = retrieve(off_u8)
-    blank = np.zeros_like(clean)  # alpha 0: the augmentation draws background (and occluders) only
-    bg_u8, _ = _augmented_queries(blank, pool, seed + 20)
-    _, sim_bg = retrieve(bg_u8)
-    confidence = confidence_calibration(sim_a, np.concatenate([sim_off, sim_bg]))
+    confidence = _confidence_section(lambda u8: retrieve(u8)[1], clean, pool, sim_a, rng, seed)
     depth_curve = [float(retrieve(np.ascontiguousarray(depth_views[k][..., :3]))[1].mean()) for k in DEPTH_SCALES]
     peak = _depth_peak(depth_curve)
 
@@ -153,12 +148,7 @@ def model_report(folder: str | os.PathLike, n_queries: int = 300, n_depth: int =
                                       "(gain/contrast/brightness), noise 0.02"},
             "grid_floor": {"median_deg": float(np.median(floor)), "p90_deg": float(np.percentile(floor, 90))},
         },
-        "confidence": {**confidence, "negatives": {"off_target": _quantiles(sim_off), "background": _quantiles(sim_bg)},
-                       "protocol": "single crops. positives: the augmented queries; negatives: the same views "
-                                   "moved half a crop side off the crop centre (a track slid off), and background-"
-                                   "only crops, augmented alike; best similarity over the codebook. Not yet the "
-                                   "filter's threshold: its confidence is the best over all its particles, so its "
-                                   "wrong frames score higher than one wrong crop"},
+        "confidence": confidence,
         "depth_cue": {"crop_scales": list(DEPTH_SCALES), "mean_best_similarity": [round(s, 5) for s in depth_curve],
                       "peak_scale": round(float(peak), 4), "n_rotations": n_depth},
         "throughput": {"device": str(enc.device), "dtype": str(enc.dtype).replace("torch.", ""),
@@ -175,6 +165,23 @@ def model_report(folder: str | os.PathLike, n_queries: int = 300, n_depth: int =
     _plot(png, res, err_c, err_a, floor, clean, aug_u8.numpy(), R_cb, idx_a)
     res["png"] = str(png)
     return res
+
+
+def _confidence_section(best_sims, clean: np.ndarray, pool, sim_a: np.ndarray, rng: np.random.Generator,
+                        seed: int) -> dict:
+    """The report's single-crop calibration: ``best_sims(u8 crops) -> (n,)`` best similarities over the codebook,
+    ``clean`` the query views, ``sim_a`` the augmented queries' best similarities (the positives)."""
+    off_u8, _ = _augmented_queries(_off_target(clean, rng), pool, seed + 10)
+    sim_off = best_sims(off_u8)
+    blank = np.zeros_like(clean)  # alpha 0: the augmentation draws background (and occluders) only
+    bg_u8, _ = _augmented_queries(blank, pool, seed + 20)
+    sim_bg = best_sims(bg_u8)
+    return {**confidence_calibration(sim_a, np.concatenate([sim_off, sim_bg])),
+            "negatives": {"off_target": _quantiles(sim_off), "background": _quantiles(sim_bg)},
+            "protocol": "single crops. positives: the augmented queries; negatives: the same views moved half a "
+                        "crop side off the crop centre (a track slid off), and background-only crops, augmented "
+                        "alike; best similarity over the codebook. Not yet the filter's threshold: its confidence "
+                        "is the best over all its particles, so its wrong frames score higher than one wrong crop"}
 
 
 CONFIDENCE_FALSE_RATE = 0.01

@@ -24,6 +24,7 @@ __all__ = [
     "likelihood_table",
     "similarity_likelihood",
     "log_similarity_likelihood",
+    "likelihood_reach",
 ]
 
 SIMILARITY_LIMIT = 1.001  # cosine similarities beyond ±this are invalid (float16 rounding allowed)
@@ -72,6 +73,14 @@ def similarity_likelihood(sims: np.ndarray, s_max: float, sigma: float) -> np.nd
     if bad.any():
         out[bad] = np.nan
     return out
+
+
+def likelihood_reach(sigma: float, floor: float) -> float:
+    """The relative drop w = 1 − S/S_max beyond which L < ``floor`` (docs/algorithm.md §8.1):
+    w = σ √(2 ln(1/floor)); 0 when ``floor`` is 0 (nothing is out of reach)."""
+    if floor <= 0:
+        return 0.0
+    return float(sigma * np.sqrt(2.0 * np.log(1.0 / floor)))
 
 
 def log_similarity_likelihood(sims: np.ndarray, s_max: float, sigma: float) -> np.ndarray:

@@ -42,6 +42,9 @@ class FilterParams:
     likelihood_sigma: float = 0.02
     global_top_k: int = 8  # per-particle global top-k codebook entries requested with every scoring plan
     topk_floor: float = 1e-3  # minimum probability given to a particle's global top-k entries (new modes)
+    # Tracking replies leave out the support similarities whose likelihood is below this fraction of the
+    # frame's best (they change no particle's marginal by more than this; docs/algorithm.md §8.1); 0: every one.
+    reply_likelihood_floor: float = 1e-12
 
     # --- translation motion (§7), per reference frame interval
     motion_model: str = "random_walk"  # "random_walk" | "constant_velocity"
@@ -135,7 +138,7 @@ class FilterParams:
                 raise ParamsError(f"{name} must be a non-negative number, got {v!r}")
         unit = (("velocity_damping", 0.0, 1.0), ("ess_threshold", 0.0, 1.0), ("topk_floor", 0.0, 0.5),
                 ("support_min_mass", 0.0, 0.1), ("mode_min_mass", 0.0, 1.0), ("box_depth_spread", 0.0, 0.95),
-                ("confidence_threshold", -1.0, 1.0))
+                ("confidence_threshold", -1.0, 1.0), ("reply_likelihood_floor", 0.0, 0.5))
         for name, lo, hi in unit:
             v = getattr(self, name)
             if not _is_real(v) or not (lo <= v <= hi):

@@ -36,6 +36,7 @@ from rbpose.common.geometry import pose_matrix, quaternion_to_matrix
 from rbpose.proto import FrameInfo, PoseEstimate, ScoreReply, ScoreRequest, TrackCommand, TrackList, keys
 from rbpose.proto.messages import MAX_TOP_K
 
+from .likelihood import likelihood_reach
 from .params import FilterParams
 from .rbpf import RBPFTracker, ScoreError, ScoringPlan
 from .rotation import RotationGraph
@@ -350,6 +351,7 @@ class FilterScheduler:
         # Full-codebook plans (box initialisation, global search) ask for the global top-k only: the (N, M)
         # similarity matrix of a 2048-RoI search would be a 60 MB reply.
         full = plan.support is None
+        params = tr.tracker.params
         req = ScoreRequest(
             rid,
             track,
@@ -361,6 +363,7 @@ class FilterScheduler:
             all_rotations=False,
             top_k=MAX_TOP_K if full else plan.top_k,
             sent_ns=self.wall_ns(),
+            keep_within=0.0 if full else likelihood_reach(params.likelihood_sigma, params.reply_likelihood_floor),
         )
         tr.outstanding = Outstanding(rid, worker, plan, info, self.clock(), lost_search or plan.kind == "search")
         self.counters["requests"] += 1

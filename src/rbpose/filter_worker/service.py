@@ -110,11 +110,15 @@ class FilterWorker:
         for action in actions:
             if isinstance(action, SendScore):
                 track, rid = action.track, action.request.request_id
+                # DROP: a query that cannot leave now (the link to the worker's host is down or full) is useless
+                # by the time it could; waiting for it would hold back this host's poses queued behind it
+                # (zenoh#2584). The scheduler's reply limit then fails it like any lost reply.
                 self.session.get(
                     keys.score(action.worker),
                     handler=lambda reply, track=track, rid=rid: self._on_reply(track, rid, reply),
                     payload=action.request.encode(),
                     timeout=action.query_timeout_s,
+                    congestion_control=zenoh.CongestionControl.DROP,
                 )
             elif isinstance(action, PublishPose):
                 track = action.estimate.track

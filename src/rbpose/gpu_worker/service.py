@@ -22,7 +22,7 @@ import numpy as np
 import zenoh
 
 from rbpose.common.bus import BadInputLog, DeferredQueryable, FifoSubscriber, StopFlag, data_publisher
-from rbpose.proto import Frame, ProtocolError, ScoreReply, ScoreRequest, WorkerStatus, keys
+from rbpose.proto import Frame, ProtocolError, ScoreReply, ScoreRequest, WorkerStatus, compact_support, keys
 
 from .batcher import Batcher, BatchPolicy, Pending
 from .frames import FrameStore, StoredFrame
@@ -187,14 +187,19 @@ class GpuWorker:
         timings = {k: float(v) for k, v in res.timings.items()}
         timings["queue"] = (t0 - p.arrival_s) * 1e3
         timings["worker_total"] = (time.monotonic() - p.arrival_s) * 1e3
+        sims = res.support_sims if r.reduction != "best" else np.zeros((r.translations.shape[0], 0), np.float16)
+        # A sparse reply when asked for: only the similarities the filter's likelihood can tell from zero.
+        s_max = float(res.best.max()) if res.best.size else 0.0
+        sparse = None
+        if r.keep_within > 0 and sims.shape[1] > 0 and s_max > 0 and not r.all_rotations:
+            sparse = compact_support(sims, s_max, r.keep_within)
         reply = ScoreReply(
             r.request_id,
             r.track,
             r.frame_id,
             ok=True,
-            support_sims=res.support_sims
-            if r.reduction != "best"
-            else np.zeros((r.translations.shape[0], 0), np.float16),
+            support_sims=None if sparse else sims,
+            **(sparse or {}),
             top_idx=res.top_idx,
             top_sims=res.top_sims,
             best=res.best,

@@ -20,6 +20,7 @@ from .messages import (
     TrackCommand,
     TrackList,
     WorkerStatus,
+    compact_support,
 )
 
 __all__ = [
@@ -38,4 +39,5 @@ __all__ = [
     "TrackCommand",
     "TrackList",
     "WorkerStatus",
+    "compact_support",
 ]

@@ -84,7 +84,7 @@ def json_schema(cls: type[Message]) -> dict[str, Any]:
             if s.hi is not None:
                 p["maximum"] = s.hi
         p["description"] = row["doc"] + (f" [{s.unit}]" if s.unit else "")
-        if s.optional or s.when:
+        if s.optional or s.when or s.since > 1:
             p = {"anyOf": [p, {"type": "null"}]} if s.optional else p
         else:
             required.append(row["name"])
@@ -190,8 +190,11 @@ _RULES = {
     "frame_info": "`K` as for `frame`.",
     "ground_truth": "quaternions unit (norm within 1e-3); visib_fract in [0, 1]; one entry per name.",
     "score_request": "at least one particle; every z > 0; support indices in [0, 2^20).",
-    "score_reply": "with `ok` true the four arrays share N (rows) and top_idx / top_sims share k; similarities in "
-                   "[-1, 1]; with `ok` false `error` is required and the arrays are absent.",
+    "score_reply": "with `ok` true the arrays share N (rows) and top_idx / top_sims share k; similarities in "
+                   "[-1, 1]; with `ok` false `error` is required and the arrays are absent. The support "
+                   "similarities come either dense (`support_sims`) or sparse (all four of `support_size`, "
+                   "`kept_counts`, `kept_cols`, `kept_sims`: row i keeps `kept_counts[i]` entries, their columns "
+                   "and values listed row after row; left-out entries read as -1; N · S ≤ 2^25), never both.",
     "track_command": "`start` needs object and camera; a pose needs both quaternion_wxyz (unit) and translation_m "
                      "(z > 0); bbox w, h > 0 and inside image_size when given; `reset` keeps the track's object "
                      "and camera when omitted.",

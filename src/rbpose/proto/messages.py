@@ -32,6 +32,8 @@ __all__ = [
     "MAX_SUPPORT",
     "MAX_TOP_K",
     "TRACK_STATUSES",
+    "compact_support",
+    "expand_support",
     "Frame",
     "FrameInfo",
     "GroundTruth",
@@ -50,6 +52,8 @@ MAX_PARTICLES = 4096
 MAX_SUPPORT = 65536
 MAX_TOP_K = 64
 MAX_CODEBOOK = 1 << 20
+MAX_SPARSE = 1 << 22  # kept entries of a sparse score reply
+MAX_SPARSE_CELLS = 1 << 25  # N · S a sparse score reply may describe (what a 64 MiB dense one could carry)
 TRACK_STATUSES = ("initialising", "ok", "stale", "lost")
 QUAT_TOL = 1e-3
 
@@ -342,6 +346,9 @@ class ScoreRequest(Message):
     top_k: int = wire("int", "per-particle global top-k entries wanted", lo=0, hi=MAX_TOP_K, default=8)
     reduction: str = wire("text", "what the reply carries", choices=("support_topk", "best"), default="support_topk")
     sent_ns: int = _stamp("when the request was sent", default=0)
+    keep_within: float = wire("float", "reply only the support similarities within this fraction of the best one "
+                              "(S ≥ (1 − keep_within) · S_max; each particle's best few always): a sparse reply; "
+                              "0: all of them", lo=0.0, hi=2.0, default=0.0, since=2)
 
     @classmethod
     def check(cls, v: dict[str, Any], r: Reader) -> dict[str, Any]:
@@ -355,6 +362,42 @@ class ScoreRequest(Message):
         return v
 
 
+KEPT_PER_ROW = 4
+"""A sparse reply keeps at least this many of each particle's best support similarities."""
+
+DROPPED_SIMILARITY = -1.0
+"""What a support similarity left out of a sparse reply reads back as (likelihood 0 under any σ)."""
+
+
+def compact_support(sims: np.ndarray, s_max: float, keep_within: float) -> dict[str, Any] | None:
+    """The sparse form of support similarities ``sims`` (N, S) float16 for a :class:`ScoreReply`: the entries
+    with S ≥ (1 − ``keep_within``) · ``s_max`` and each row's :data:`KEPT_PER_ROW` best, row by row in column
+    order. Returns the reply fields ``support_size``, ``kept_counts`` (N,) uint16, ``kept_cols`` (nnz,) uint16,
+    ``kept_sims`` (nnz,) float16; None when that would not be smaller than ``sims`` itself (half kept or more)."""
+    sims = np.asarray(sims)
+    n, s = sims.shape
+    if s > MAX_SUPPORT:
+        raise ValueError(f"a support of {s} columns is beyond the sparse form's {MAX_SUPPORT}")
+    keep = sims >= np.float16((1.0 - keep_within) * s_max)
+    k = min(KEPT_PER_ROW, s)
+    if k:
+        best = np.argpartition(sims, s - k, axis=1)[:, s - k:] if k < s else np.broadcast_to(np.arange(s), (n, s))
+        keep[np.arange(n)[:, None], best] = True
+    rows, cols = np.nonzero(keep)
+    if 2 * rows.size >= sims.size:
+        return None
+    return {"support_size": s, "kept_counts": np.bincount(rows, minlength=n).astype(np.uint16),
+            "kept_cols": cols.astype(np.uint16), "kept_sims": sims[rows, cols].astype(np.float16)}
+
+
+def expand_support(support_size: int, counts: np.ndarray, cols: np.ndarray, sims: np.ndarray) -> np.ndarray:
+    """The (N, S) float16 matrix of a sparse reply (:func:`compact_support`), left-out entries
+    :data:`DROPPED_SIMILARITY`."""
+    dense = np.full((counts.shape[0], support_size), DROPPED_SIMILARITY, np.float16)
+    dense[np.repeat(np.arange(counts.shape[0]), counts.astype(np.int64)), cols] = sims
+    return dense
+
+
 @dataclass
 class ScoreReply(Message):
     """Similarities for a :class:`ScoreRequest`, or an error (``ok`` False, ``error`` says why).
@@ -362,6 +405,10 @@ class ScoreReply(Message):
     ``support_sims`` (N, S) float16 on the request's support (or (N, M) for ``all_rotations``);
     ``top_idx`` (N, k) int32 and ``top_sims`` (N, k) float16: per-particle global top-k; ``best`` (N,) float32:
     per-particle best similarity over the whole codebook; ``timings_ms``: queue, crop, encode, compare, total.
+
+    A sparse reply (the request's ``keep_within`` > 0) travels as ``support_size`` + ``kept_*``
+    (:func:`compact_support`) instead of ``support_sims``; decoding expands it, so a decoded reply always has
+    ``support_sims`` (left-out entries :data:`DROPPED_SIMILARITY`) and no ``kept_*``.
     """
 
     KIND: ClassVar[str] = "score_reply"
@@ -373,8 +420,9 @@ class ScoreReply(Message):
     frame_id: int = wire("int", "the request's frame", lo=0, hi=U63)
     ok: bool = wire("bool", "scored (true) or refused (false, see error)")
     error: str | None = wire("text", "why the request was refused (ok false)", max_len=1000, optional=True)
-    support_sims: np.ndarray | None = wire("array", "cosine similarities on the request's support", dtype="<f2",
-                                           shape=("N", None), when="ok")
+    support_sims: np.ndarray | None = wire("array", "cosine similarities on the request's support (absent in a "
+                                           "sparse reply)", dtype="<f2", shape=("N", None), when="ok",
+                                           optional=True)
     top_idx: np.ndarray | None = wire("array", "per-particle global top-k codebook indices", dtype="<i4",
                                       shape=("N", "k"), max_dims=((1, MAX_TOP_K),), when="ok")
     top_sims: np.ndarray | None = wire("array", "their similarities", dtype="<f2", shape=("N", "k"), when="ok")
@@ -384,6 +432,15 @@ class ScoreReply(Message):
                                         default_factory=dict)
     batch_rois: int = wire("int", "RoIs in the batch this request was scored in", lo=0, hi=1 << 24, default=0)
     worker: str = wire("text", "the worker's id", max_len=64, default="")
+    support_size: int | None = wire("int", "sparse reply: S, the support's size", lo=1, hi=MAX_SUPPORT, when="ok",
+                                    optional=True, since=2)
+    kept_counts: np.ndarray | None = wire("array", "sparse reply: support similarities kept per particle",
+                                          dtype="<u2", shape=("N",), when="ok", optional=True, since=2)
+    kept_cols: np.ndarray | None = wire("array", "sparse reply: their support columns, particle by particle",
+                                        dtype="<u2", shape=("nnz",), max_dims=((0, MAX_SPARSE),), when="ok",
+                                        optional=True, since=2)
+    kept_sims: np.ndarray | None = wire("array", "sparse reply: their similarities", dtype="<f2", shape=("nnz",),
+                                        when="ok", optional=True, since=2)
 
     def __post_init__(self) -> None:
         if self.timings_ms is None:
@@ -396,6 +453,11 @@ class ScoreReply(Message):
                 raise r.err("error", "missing")
             return v
         n = v["best"].shape[0]
+        sparse = [name for name in ("support_size", "kept_counts", "kept_cols", "kept_sims") if v[name] is not None]
+        if sparse:
+            cls._expand(v, r, n, sparse)
+        elif v["support_sims"] is None:
+            raise r.err("support_sims", "missing (and no sparse form)")
         if v["support_sims"].shape[0] != n:
             raise r.err("support_sims", f"dimension 0 is {v['support_sims'].shape[0]}, expected {n}")
         top_idx = v["top_idx"]
@@ -406,6 +468,27 @@ class ScoreReply(Message):
             if a.size and (np.abs(a.astype(np.float32)) > 1.001).any():
                 raise r.err(name, "cosine similarity outside [-1, 1]")
         return v
+
+    @staticmethod
+    def _expand(v: dict[str, Any], r: Reader, n: int, present: list[str]) -> None:
+        """Check the sparse fields of ``v`` and replace them by the dense ``support_sims``."""
+        if v["support_sims"] is not None:
+            raise r.err("support_sims", "given together with the sparse form")
+        for name in ("support_size", "kept_counts", "kept_cols", "kept_sims"):
+            if name not in present:
+                raise r.err(name, "missing from a sparse reply")
+        s, counts, cols = v["support_size"], v["kept_counts"], v["kept_cols"]
+        if counts.shape[0] != n:
+            raise r.err("kept_counts", f"dimension 0 is {counts.shape[0]}, expected {n}")
+        if n * s > MAX_SPARSE_CELLS:
+            raise r.err("support_size", f"{n} x {s} similarities exceed the {MAX_SPARSE_CELLS} a reply may describe")
+        if int(counts.sum(dtype=np.int64)) != cols.shape[0]:
+            raise r.err("kept_counts", f"sum to {int(counts.sum(dtype=np.int64))}, {cols.shape[0]} kept entries sent")
+        if cols.size and int(cols.max()) >= s:
+            raise r.err("kept_cols", f"column {int(cols.max())} outside the support of {s}")
+        v["support_sims"] = expand_support(s, counts, cols, v["kept_sims"])
+        for name in ("support_size", "kept_counts", "kept_cols", "kept_sims"):
+            v[name] = None
 
     @classmethod
     def failure(cls, request_id: int, track: str, frame_id: int, error: str, worker: str = "") -> ScoreReply:

@@ -46,7 +46,9 @@ class Spec:
     - ``records``: a list of at most ``max_len`` maps with exactly the string fields ``record_keys``.
 
     ``optional``: may be missing or nil; ``when``: present only when that bool field is true (else omitted; both
-    default to None in Python);
+    default to None in Python); ``since``: the schema revision that added the field — a later field is left
+    out of the wire map while it has its default and read as its default when missing, so what older peers
+    send and receive stays byte for byte the same;
     ``unit`` and ``doc`` for the protocol document.
     """
 
@@ -65,6 +67,7 @@ class Spec:
     record_keys: tuple[str, ...] = ()
     optional: bool = False
     when: str | None = None
+    since: int = 1
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -92,6 +95,11 @@ def specs(cls: type) -> list[tuple[str, Spec]]:
     return [(f.name, f.metadata["wire"]) for f in dataclasses.fields(cls) if "wire" in f.metadata]
 
 
+def _default(cls: type, name: str) -> Any:
+    f = next(f for f in dataclasses.fields(cls) if f.name == name)
+    return f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+
+
 # -- encoding -------------------------------------------------------------------------------------------------
 def _to_wire(spec: Spec, v: Any) -> Any:
     if v is None:
@@ -116,13 +124,22 @@ def _to_wire(spec: Spec, v: Any) -> Any:
     return v
 
 
+def _is_default(v: Any, default: Any) -> bool:
+    if v is None or default is None:
+        return v is None and default is None
+    return not isinstance(v, np.ndarray) and v == default
+
+
 def encode_fields(msg: Any) -> dict[str, Any]:
     """The wire map of a message's declared fields (``when`` fields only when their flag is true)."""
     out: dict[str, Any] = {}
     for name, spec in specs(type(msg)):
         if spec.when is not None and not getattr(msg, spec.when):
             continue
-        out[name] = _to_wire(spec, getattr(msg, name))
+        v = getattr(msg, name)
+        if spec.since > 1 and _is_default(v, _default(type(msg), name)):
+            continue
+        out[name] = _to_wire(spec, v)
     return out
 
 
@@ -199,11 +216,14 @@ def decode_fields(cls: type, r: Reader) -> dict[str, Any]:
     values: dict[str, Any] = {}
     dims: dict[str, int] = {}
     declared = specs(cls)
+    later = {name for name, spec in declared if spec.since > 1 and r.obj.get(name) is None}
     for name, spec in declared:
-        if spec.kind != "array" and (spec.when is None or values.get(spec.when)):
+        if name in later:
+            values[name] = _default(cls, name)
+        elif spec.kind != "array" and (spec.when is None or values.get(spec.when)):
             values[name] = _scalar(r, name, spec)
     for name, spec in declared:
-        if spec.kind == "array" and (spec.when is None or values.get(spec.when)):
+        if spec.kind == "array" and name not in later and (spec.when is None or values.get(spec.when)):
             values[name] = _array(r, name, spec, values, dims)
     return values
 
@@ -241,6 +261,8 @@ def describe(cls: type) -> list[dict[str, Any]]:
         if s.max_dims:
             bounds = ", ".join(f"dim {i} ≤ {n}" for i, n in s.max_dims)
         presence = f"when {s.when}" if s.when else ("optional (nil)" if s.optional else "required")
+        if s.since > 1:
+            presence += f"; since revision {s.since}: absent = its default"
         rows.append({"name": name, "kind": s.kind, "type": typ, "unit": s.unit or "", "bounds": bounds,
                      "presence": presence, "doc": s.doc, "json_type": "object" if s.kind == "array"
                      else _JSON_TYPES[s.kind], "spec": s})

@@ -44,6 +44,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=int, default=240, help="frames per scene (default 240)")
     parser.add_argument("--fps", type=float, default=0.0, help="0: lockstep (default); 30: real time")
     parser.add_argument("--particles", type=int, default=100, help="particles per track (default 100)")
+    parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                        help="filter parameter for every track (repeatable; as rbpose eval --param)")
     parser.add_argument("--lost-within", type=int, default=30, help="frames after a slide-off (default 30)")
     parser.add_argument("--models", help="folder of model folders to use instead of the shipped ones")
     parser.add_argument("--cache", help="scene cache (default <assets>/bench_accuracy)")
@@ -277,7 +279,7 @@ def _run_eval(dataset: Path, out: Path, scene_ids: list[int], obj_ids: list[int]
     cmd = [sys.executable, "-m", "rbpose.services.cli", "eval", "--dataset", str(dataset),
            "--scenes", ",".join(map(str, scene_ids)), "--objects", ",".join(map(str, obj_ids)),
            "--init", "first-pose", "--fps", f"{args.fps:g}", "--particles", str(args.particles), "--out", str(out),
-           "--no-plots", "--no-bop-metrics", "--json"]
+           "--no-plots", "--no-bop-metrics", "--json", *(f"--param={p}" for p in args.param)]
     env = dict(os.environ)
     env.setdefault("PYOPENGL_PLATFORM", "egl")
     env.setdefault("OMP_WAIT_POLICY", "PASSIVE")
@@ -333,7 +335,8 @@ def run(args: argparse.Namespace) -> int:
                                 "scenes": [{kk: v for kk, v in r.items() if not kk.startswith("_")} for r in krows]}
     report = {
         "bench": "accuracy", "command": _command(args), "date": date, "fps": args.fps, "frames": args.frames,
-        "seeds": args.seeds, "particles": args.particles, "lost_within": args.lost_within,
+        "seeds": args.seeds, "particles": args.particles, "filter_params": list(args.param),
+        "lost_within": args.lost_within,
         "models": str(args.models) if args.models else None, "machine": machine, "git": git_info(),
         "wall_s": round(time.monotonic() - t0, 1), "generation_s": round(generation_s, 1),
         "evaluation_s": round(evaluation_s, 1), "out": str(out),

@@ -63,6 +63,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="frames published per second (0: as fast as possible, each frame once its poses are out)")
     parser.add_argument("--particles", type=int, default=100, help="particles per track (default 100)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                        help="filter parameter for every track (repeatable; as rbpose filter-worker --param)")
     parser.add_argument("--no-bop-metrics", dest="bop_metrics", action="store_false", help="skip MSSD / MSPD")
     parser.add_argument("--no-plots", dest="plots", action="store_false", help="skip the plots")
     parser.add_argument("--json", action="store_true", help="print metrics.json to stdout")
@@ -282,6 +284,7 @@ def plan_evaluation(args: argparse.Namespace) -> EvalPlan:
         raise EvalInputError(f"--fps must be >= 0 (0: as fast as possible), got {args.fps}")
     if args.particles < 1:
         raise EvalInputError(f"--particles must be >= 1, got {args.particles}")
+    _filter_params(args)
     per_frame = getattr(args, "per_frame", False)
     if args.init == "perturbed" and not per_frame:
         raise EvalInputError("--init perturbed starts every instance of every image: use it with --per-frame")
@@ -349,6 +352,19 @@ def _models_dir(plan: EvalPlan, root: Path) -> Path:
     return root
 
 
+def _filter_params(args: argparse.Namespace) -> dict:
+    """The ``--param`` overrides, checked against the filter's parameters (EvalInputError naming the bad one)."""
+    from rbpose.filter_worker.params import FilterParams, ParamsError
+    from rbpose.services.filter_worker import parse_params
+
+    try:
+        given = parse_params(getattr(args, "param", []))
+        FilterParams().override(**given)
+    except (ValueError, ParamsError, TypeError) as exc:
+        raise EvalInputError(f"--param: {exc}") from None
+    return given
+
+
 @contextmanager
 def running_services(plan: EvalPlan, args: argparse.Namespace, out: Path, recorder: bool = True):
     """A GPU worker and a filter worker (and, with ``recorder``, ``rbpose watch --record out/recording``), each
@@ -368,7 +384,7 @@ def running_services(plan: EvalPlan, args: argparse.Namespace, out: Path, record
                 gpu_args += ["--model", str(Path(tmp) / name)]
             group.start("gpu", gpu_args)
             group.start("filter", ["filter-worker", "--id", "filter0", "--particles", str(args.particles),
-                                   "--seed", str(args.seed)])
+                                   "--seed", str(args.seed), *(f"--param={p}" for p in getattr(args, "param", []))])
             if recorder:
                 group.start("consumer", ["watch", "--record", str(out / "recording"), "--quiet"])
             with TrackerClient(session=hub) as client:
@@ -519,6 +535,7 @@ def write_outputs(plan: EvalPlan, args: argparse.Namespace, out: Path, estimates
         "init": args.init,
         "fps": args.fps,
         "particles": args.particles,
+        "filter_params": _filter_params(args),
         "scenes": [sp.scene_id for sp in plan.scenes],
         "object_ids": {spec.name: oid for oid, spec in sorted(plan.objects.items())},
         "models": {str(oid): str(f) for oid, f in sorted(plan.models.items())},
