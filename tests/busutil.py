@@ -23,13 +23,42 @@ def client_config(endpoint: str) -> BusConfig:
     return BusConfig(mode="client", listen=(), connect=(endpoint,), multicast=False)
 
 
-def wait_until(pred: Callable[[], bool], timeout: float = 10.0, step: float = 0.02) -> bool:
+def wait_until(pred: Callable[[], object], timeout: float = 10.0, step: float = 0.02, what: str | None = None):
+    """Poll ``pred`` every ``step`` s until it is true; returns its (true) value, or its last value at the
+    deadline ``timeout`` s. With ``what`` (a phrase naming the condition), a missed deadline raises an
+    AssertionError "timed out after T s waiting for WHAT" instead.
+
+    This is the suite's one polling loop and the one place in tests/ that sleeps on the wall clock without
+    being on the allow-list of tests/test_suite_hygiene.py: ``timeout`` only bounds a failure (make it
+    generous); a test waits on the condition itself, never on a fixed time.
+    """
     end = time.monotonic() + timeout
     while time.monotonic() < end:
-        if pred():
-            return True
+        if value := pred():
+            return value
         time.sleep(step)
-    return pred()
+    value = pred()
+    if not value and what is not None:
+        raise AssertionError(f"timed out after {timeout:g} s waiting for {what}")
+    return value
+
+
+def wait_for_matching(*entities, timeout: float = 30.0, what: str | None = None) -> None:
+    """Block until every one of ``entities`` has a matching remote counterpart: zenoh publishers and queriers
+    (``matching_status``: a subscriber / queryable of their key is known to their session, so a put or get is
+    routed to it), or ``rbpose.client.CameraClient`` s (``has_subscribers``: a GPU worker listens). Raises an
+    AssertionError naming the keys still unmatched after ``timeout`` s."""
+
+    def matched(e) -> bool:
+        return bool(e.has_subscribers) if hasattr(e, "has_subscribers") else bool(e.matching_status.matching)
+
+    def name(e) -> str:
+        return f"camera {e.camera}" if hasattr(e, "has_subscribers") else str(e.key_expr)
+
+    if not wait_until(lambda: all(matched(e) for e in entities), timeout):
+        missing = ", ".join(name(e) for e in entities if not matched(e))
+        raise AssertionError(f"timed out after {timeout:g} s waiting for {what or 'a matching subscriber'}: "
+                             f"nothing matches {missing}")
 
 
 class UpProcess:

@@ -14,7 +14,6 @@ import os
 import socket
 import sys
 import threading
-import time
 from collections.abc import Iterator, Sequence
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
@@ -175,4 +174,3 @@ def live_stack(
             stop.set()
             for t in stack.threads:
                 t.join(10)
-            time.sleep(0.05)

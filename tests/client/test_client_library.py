@@ -53,6 +53,15 @@ def _wait_matched(pub, timeout: float = 5.0) -> None:
     assert wait_until(lambda: pub.matching_status.matching, timeout), "the subscription never matched"
 
 
+# An end marker, published last by the same session (same priority, one link, so in order): once a subscription
+# that takes it has it, every estimate before it has been handed to every subscription of the client.
+END = estimate("end", "obj_end", "cam_end", 99)
+
+
+def _wait_for_end(sub, received: int) -> None:
+    wait_until(lambda: sub.received >= received, 10, what="the end marker")
+
+
 def test_client_imports_without_torch_or_pyrender():
     code = textwrap.dedent(
         """
@@ -135,14 +144,14 @@ def test_filters_by_track_object_and_camera(bus):
             "cam1": client.poses(camera="cam1"),
             "obj1 on cam0": client.poses(object="obj1", camera="cam0"),
         }
-        pubs = {e.track: _publisher(pub_session, e.track) for e in sent}
+        pubs = {e.track: _publisher(pub_session, e.track) for e in [*sent, END]}
         for p in pubs.values():
             _wait_matched(p)
-        for e in sent:
+        for e in [*sent, END]:
             pubs[e.track].put(e.encode())
-        time.sleep(0.5)
+        _wait_for_end(subs["all"], 4)
         seen = {name: sorted(p.track for p in iter(lambda s=s: s.get(timeout=0.1), None)) for name, s in subs.items()}
-    assert seen == {"all": ["a", "b", "c"], "track b": ["b"], "obj1": ["a", "c"], "cam1": ["c"],
+    assert seen == {"all": ["a", "b", "c", "end"], "track b": ["b"], "obj1": ["a", "c"], "cam1": ["c"],
                     "obj1 on cam0": ["a"]}
 
 
@@ -191,13 +200,14 @@ def test_callback_errors_are_contained_and_close_from_inside_works(bus, caplog):
                 box["sub"].close()  # stop from inside the callback
 
         box["sub"] = client.on_pose(callback)
-        pub = _publisher(pub_session, "t1")
+        witness = client.poses(track=END.track)
+        pub, end = _publisher(pub_session, "t1"), _publisher(pub_session, END.track)
         _wait_matched(pub)
+        _wait_matched(end)
         for i in range(5):
             pub.put(estimate(frame_id=i).encode())
-            time.sleep(0.02)
-        assert wait_until(lambda: len(seen) >= 3, 5)
-        time.sleep(0.3)
+        end.put(END.encode())
+        _wait_for_end(witness, 1)
     assert seen == [0, 1, 2], "poses after close() reached the callback"
     assert "pose callback failed" in caplog.text
 
@@ -211,10 +221,12 @@ def test_asyncio_iteration(bus):
         pub = _publisher(pub_session, "t1")
         await asyncio.to_thread(_wait_matched, pub)
 
-        async def produce() -> None:
+        consumed = [asyncio.Event() for _ in range(4)]
+
+        async def produce() -> None:  # lockstep: the next estimate once the consumer has this one
             for i in range(4):
                 pub.put(estimate(frame_id=i).encode())
-                await asyncio.sleep(0.02)
+                await consumed[i].wait()
 
         ticks = 0
 
@@ -222,14 +234,16 @@ def test_asyncio_iteration(bus):
             nonlocal ticks
             while not sub.closed:
                 ticks += 1
-                await asyncio.sleep(0.01)
+                await asyncio.sleep(0)  # a yield to the other tasks, no wait
 
         beat = asyncio.create_task(heartbeat())
-        asyncio.create_task(produce())
+        producer = asyncio.create_task(produce())
         async for est in sub:
             got.append(est.frame_id)
+            consumed[len(got) - 1].set()
             if len(got) == 4:
                 sub.close()
+        await producer
         await beat
         assert ticks > 3
         return got

@@ -54,14 +54,12 @@ def test_track_a_clip_with_iterator_callback_and_asyncio(stack, clip):
         assert cam.wait_for_subscribers(10) and cam.has_subscribers
         got: list[PoseEstimate] = []
         for i, rgb in enumerate(clip.frames):
-            cam.publish(rgb, clip.K, stamp_ns=1_000_000_000 + round(i * 1e9 / clip.fps))
-            time.sleep(1 / clip.fps)
-            while (est := poses.get(timeout=0)) is not None:
-                got.append(est)
-        end = time.monotonic() + 5
-        while time.monotonic() < end and (not got or got[-1].frame_id < len(clip.frames) - 1):
-            if (est := poses.get(timeout=0.1)) is not None:
-                got.append(est)
+            fid = cam.publish(rgb, clip.K, stamp_ns=1_000_000_000 + round(i * 1e9 / clip.fps))
+            # lockstep: the next frame once this one's pose is in (30 s at most; the asserts below judge)
+            end = time.monotonic() + 30
+            while (not got or got[-1].frame_id < fid) and time.monotonic() < end:
+                if (est := poses.get(timeout=0.5)) is not None:
+                    got.append(est)
         client.stop("track1")
         assert wait_until(lambda: client.tracks() == [], 5), client.tracks()
         async_sub.close()
@@ -105,8 +103,7 @@ def test_has_subscribers_and_wait_ready_follow_the_gpu_worker(stack):
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     with session(hub_config(ep)) as hub, CameraClient("camS", session=hub) as cam, TrackerClient(session=hub) as tc:
-        time.sleep(0.3)
-        assert cam.has_subscribers is False
+        assert cam.has_subscribers is False  # no GPU worker (the tracker client on this session is none)
         assert cam.wait_for_subscribers(0.2) is False
         stop = threading.Event()
         with session(peer_config(ep)) as g:

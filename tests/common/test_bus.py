@@ -8,11 +8,10 @@ import subprocess
 import sys
 import textwrap
 import threading
-import time
 
 import numpy as np
 import zenoh
-from busutil import client_config, hub_config, peer_config, wait_until
+from busutil import client_config, hub_config, peer_config, wait_for_matching, wait_until
 from conftest import free_port
 
 from rbpose.common.bus import DeferredQueryable, LatestByKey, LivelinessWatcher, session
@@ -25,7 +24,7 @@ def _child(code: str, endpoint: str) -> subprocess.Popen:
     """Run ``code`` in a fresh Python process (spawned, never forked with a live session)."""
     prelude = textwrap.dedent(
         f"""
-        import sys, time, numpy as np, zenoh
+        import sys, threading, time, numpy as np, zenoh
         sys.path.insert(0, {os.path.join(os.path.dirname(__file__), "..")!r})
         from busutil import peer_config
         from rbpose.common.bus import session
@@ -40,14 +39,18 @@ def test_frame_pubsub_between_processes(endpoint):
     got: list[Frame] = []
     with session(hub_config(endpoint)) as s:
         s.declare_subscriber(keys.frame("cam0"), lambda smp: got.append(Frame.decode(smp.payload.to_bytes())))
+        # The child publishes (reliably) once its publisher matches this subscriber, then stays until killed.
         child = _child(
             """
             rgb = (np.arange(480 * 640 * 3) % 253).astype(np.uint8).reshape(480, 640, 3)
             with session(peer_config(ENDPOINT)) as s:
-                pub = s.declare_publisher(keys.frame("cam0"))
-                for i in range(100):
-                    pub.put(Frame.from_rgb("cam0", i, time.time_ns(), np.eye(3), rgb).encode())
-                    time.sleep(0.05)
+                pub = s.declare_publisher(keys.frame("cam0"), congestion_control=zenoh.CongestionControl.BLOCK)
+                matched = threading.Event()
+                listener = pub.declare_matching_listener(lambda st: st.matching and matched.set())
+                if pub.matching_status.matching or matched.wait(20):
+                    for i in range(5):
+                        pub.put(Frame.from_rgb("cam0", i, time.time_ns(), np.eye(3), rgb).encode())
+                threading.Event().wait()
             """,
             endpoint,
         )
@@ -68,20 +71,15 @@ def test_query_reply_between_processes(endpoint):
             with session(peer_config(ENDPOINT)) as s:
                 q = s.declare_queryable("rbpose/@v1/test/echo", lambda query: query.reply(query.key_expr,
                                         b"echo:" + query.payload.to_bytes()))
-                time.sleep(30)
+                threading.Event().wait()  # until killed
             """,
             endpoint,
         )
         try:
-            reply = None
-            end = time.monotonic() + 20
-            while reply is None and time.monotonic() < end:
-                for r in s.get("rbpose/@v1/test/echo", payload=b"ping", timeout=1.0):
-                    if r.ok is not None:
-                        reply = r.ok.payload.to_bytes()
-                if reply is None:
-                    time.sleep(0.1)
-            assert reply == b"echo:ping"
+            querier = s.declare_querier("rbpose/@v1/test/echo", timeout=5.0)
+            wait_for_matching(querier, timeout=20, what="the child's queryable")
+            replies = [r.ok.payload.to_bytes() for r in querier.get(payload=b"ping") if r.ok is not None]
+            assert replies == [b"echo:ping"]
         finally:
             child.kill()
             child.wait()
@@ -108,21 +106,17 @@ def test_two_clients_through_router():
 def test_slow_subscriber_keeps_only_latest(endpoint):
     with session(hub_config(endpoint)) as a, session(peer_config(endpoint)) as b:
         latest = LatestByKey(b, keys.ALL_FRAMES)
-        time.sleep(0.5)
         # Reliable publishers (BLOCK), so every frame of the burst arrives and only the subscriber drops.
         pub = a.declare_publisher(keys.frame("cam0"), congestion_control=zenoh.CongestionControl.BLOCK)
         pub1 = a.declare_publisher(keys.frame("cam1"), congestion_control=zenoh.CongestionControl.BLOCK)
         rgb = np.zeros((48, 64, 3), np.uint8)
-        # Warm up until both routes are established, then burst.
-        assert wait_until(
-            lambda: (pub.put(Frame.from_rgb("cam0", 0, 0, K, rgb).encode()),
-                     pub1.put(Frame.from_rgb("cam1", 0, 0, K, rgb).encode()), len(latest.take(0.05)) == 2)[-1], 10)
-        before = latest.received
+        # Once both publishers reach the subscriber, a burst (no warm-up frames: each sample counts).
+        wait_for_matching(pub, pub1, what="the latest-wins subscriber")
         for i in range(1, 51):
             pub.put(Frame.from_rgb("cam0", i, i, K, rgb).encode())
             pub1.put(Frame.from_rgb("cam1", 1000 + i, i, K, rgb).encode())
-        assert wait_until(lambda: latest.received - before >= 100, 10), latest.received - before
-        time.sleep(0.2)  # the slow consumer only now looks
+        assert wait_until(lambda: latest.received >= 100, 10), latest.received
+        # the slow consumer only now looks: all 100 have arrived
         items = latest.take(timeout=1)
         ids = {k: Frame.decode(v).frame_id for k, v in items.items()}
         assert ids == {keys.frame("cam0"): 50, keys.frame("cam1"): 1050}
@@ -137,7 +131,7 @@ def test_liveliness_sees_process_die(endpoint):
             """
             with session(peer_config(ENDPOINT)) as s:
                 tok = s.liveliness().declare_token(keys.alive("gpu", "w7"))
-                time.sleep(60)
+                threading.Event().wait()  # until killed
             """,
             endpoint,
         )
@@ -153,25 +147,27 @@ def test_liveliness_sees_process_die(endpoint):
 def test_deferred_queryable_answers_from_another_thread(endpoint):
     with session(hub_config(endpoint)) as a, session(peer_config(endpoint)) as b:
         dq = DeferredQueryable(a, "rbpose/@v1/test/later")
+        answered: list[bytes] = []
 
         def answer():
-            item = dq.get(timeout=10)
-            assert item is not None
-            query, payload, _ = item
-            time.sleep(0.1)  # answered well after the callback returned
-            query.reply(query.key_expr, payload[::-1])
-            del query
+            items = [dq.get(timeout=10), dq.get(timeout=10)]
+            assert None not in items, "the queries did not arrive"
+            # The second query arrived through the same link after the first: the first query's callback has
+            # returned, and it is answered only now, from this thread.
+            for query, payload, _ in items:
+                query.reply(query.key_expr, payload[::-1])
+                answered.append(payload)
+            del items, query
 
         t = threading.Thread(target=answer)
         t.start()
-        time.sleep(0.5)
-        replies = [
-            r.ok.payload.to_bytes()
-            for r in b.get("rbpose/@v1/test/later", payload=b"abc", timeout=5)
-            if r.ok is not None
-        ]
+        querier = b.declare_querier("rbpose/@v1/test/later", timeout=5.0)
+        wait_for_matching(querier, what="the deferred queryable")
+        first, second = querier.get(payload=b"abc"), querier.get(payload=b"xyz")
+        replies = [[r.ok.payload.to_bytes() for r in handler if r.ok is not None] for handler in (first, second)]
         t.join()
-        assert replies == [b"cba"]
+        assert answered == [b"abc", b"xyz"]
+        assert replies == [[b"cba"], [b"zyx"]]
 
 
 def test_zenoh_config_is_loopback_without_multicast(endpoint):

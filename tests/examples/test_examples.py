@@ -17,7 +17,7 @@ import time
 import cv2
 import numpy as np
 import pytest
-from busutil import wait_until
+from busutil import wait_for_matching, wait_until
 from live_stack import REPO, free_port, live_stack, load_example, models_env, render_clip
 
 from rbpose.client import CameraClient, PoseEstimate, TrackerClient
@@ -275,11 +275,16 @@ def test_ros2_bridge_forwards_live_poses(stack, clip):
             stack.conf, prefix="rbtest", camera="ros", encoding=encoding, statuses=TRACK_STATUSES, count=5,
             duration=30, ready=ready)), daemon=True)
         bridge.start()
-        assert ready.wait(10) and cam.wait_for_subscribers(10)
-        time.sleep(0.3)  # the bridge's subscription reaches the filter's session
+        assert ready.wait(10)
+        wait_for_matching(cam, what="the GPU worker")
+        # Lockstep: the next frame once this one's pose is in (through the client's own subscription). The bridge
+        # forwards the first 5 poses that reach it, whichever they are (its subscription may reach the filter's
+        # session a few frames late).
         for i, rgb in enumerate(clip.frames):
-            cam.publish(rgb, clip.K, stamp_ns=2_000_000_000 + i * 66_666_667)
-            time.sleep(1 / 15)
+            stamp = 2_000_000_000 + i * 66_666_667
+            cam.publish(rgb, clip.K, stamp_ns=stamp)
+            wait_until(lambda stamp=stamp: any(e.stamp_ns == stamp for e in estimates) or not bridge.is_alive(), 30,
+                       what=f"the pose of frame {i}")
             if not bridge.is_alive():
                 break
         bridge.join(15)

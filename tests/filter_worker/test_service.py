@@ -87,13 +87,15 @@ def test_track_publishes_poses_then_goes_stale_without_worker(services, frames):
         # The GPU worker goes away: the filter keeps publishing predicted poses marked stale.
         gpu_stop.set()
         assert wait_until(lambda: client.workers() == [], 10)
-        time.sleep(0.3)
-        while poses.get(0.05) is not None:
+        while poses.get(0.05) is not None:  # (every frame above has had its pose: nothing should be left)
             pass
         got.clear()
+        # Paced by the poses again, until 5 have come (a frame the filter gives no pose for is not waited on).
         for f in frames[25:40]:
             cam.publish(f.rgb, f.K)
-            time.sleep(1 / 15)
+            _drain(poses, got, len(got) + 1, 10)
+            if len(got) >= 5:
+                break
         assert _drain(poses, got, 5, 10), len(got)
         assert {p.status for p in got} <= {"stale", "lost"}, [p.status for p in got]
     client.stop("t1")

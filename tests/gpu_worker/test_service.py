@@ -10,7 +10,7 @@ import time
 
 import numpy as np
 import pytest
-from busutil import hub_config, peer_config, wait_until
+from busutil import hub_config, peer_config, wait_for_matching, wait_until
 
 from rbpose.client import CameraClient
 from rbpose.common.bus import LivelinessWatcher, session
@@ -68,12 +68,13 @@ def worker(mustard_model, tmp_path_factory):
         t.join(10)
 
 
-def _publish(cam: CameraClient, rgb: np.ndarray, n: int = 1) -> int:
-    assert cam.wait_for_subscribers(10)
+def _publish(cam: CameraClient, rgb: np.ndarray, w: GpuWorker, n: int = 1) -> int:
+    """Publish ``n`` frames; returns the last one's id once the worker ``w`` holds it."""
+    wait_for_matching(cam, what="the GPU worker")
     fid = 0
     for _ in range(n):
         fid = cam.publish(rgb, K)
-    time.sleep(0.2)
+    wait_until(lambda: w.frames.get(cam.camera, fid) is not None, 20, what=f"frame {fid} of {cam.camera} at the worker")
     return fid
 
 
@@ -82,11 +83,11 @@ def test_true_pose_scores_best(worker, rendered, mustard_model):
 
     if mustard_model.parent != REPO / "src" / "rbpose" / "models":
         pytest.skip("needs the shipped (trained) model")
-    _, c, _ = worker
+    _, c, w = worker
     rgb, T, info = rendered
     t = T[:3, :3] @ info.center_m + T[:3, 3]
     with CameraClient("camA", session=c) as cam:
-        fid = _publish(cam, rgb)
+        fid = _publish(cam, rgb, w)
         side = 0.3 * 600 * info.diameter_m / t[2]  # ~0.3 of the object's image size
         shifted = t + np.array([side * t[2] / 600, 0, 0])
         cands = np.array([t, t * [1, 1, 1.3], t * [1, 1, 0.75], shifted], np.float32)
@@ -97,10 +98,10 @@ def test_true_pose_scores_best(worker, rendered, mustard_model):
 
 
 def test_reply_shapes_and_timings(worker, rendered):
-    _, c, _ = worker
+    _, c, w = worker
     rgb, T, info = rendered
     with CameraClient("camB", session=c) as cam:
-        fid = _publish(cam, rgb)
+        fid = _publish(cam, rgb, w)
         tr = np.tile(T[:3, 3], (100, 1)).astype(np.float32)
         rep = score(c, ScoreRequest(2, "t", info.name, "camB", fid, tr, support=np.arange(50, dtype=np.int32), top_k=8))
         assert rep.ok, rep.error
@@ -116,8 +117,8 @@ def test_errors_are_replies(worker, rendered):
     rgb, T, info = rendered
     tr = np.tile(T[:3, 3], (4, 1)).astype(np.float32)
     with CameraClient("camC", session=c) as cam:
-        first = _publish(cam, rgb)
-        _publish(cam, rgb, n=4)  # keep_frames=3: the first frame is evicted
+        first = _publish(cam, rgb, w)
+        _publish(cam, rgb, w, n=4)  # keep_frames=3: the first frame is evicted
         rep = score(c, ScoreRequest(4, "t", info.name, "camC", first, tr))
         assert not rep.ok and "gone" in rep.error
     rep = score(c, ScoreRequest(5, "t", "no_such_object", "camC", first, tr))
@@ -131,11 +132,11 @@ def test_errors_are_replies(worker, rendered):
 
 
 def test_batched_and_unbatched_replies_identical(worker, rendered):
-    _, c, _ = worker
+    _, c, w = worker
     rgb, T, info = rendered
     rng = np.random.default_rng(1)
     with CameraClient("camD", session=c) as cam:
-        fid = _publish(cam, rgb)
+        fid = _publish(cam, rgb, w)
         reqs = [ScoreRequest(100 + i, f"t{i}", info.name, "camD", fid,
                              (T[:3, 3] + rng.normal(0, 0.01, (100, 3))).astype(np.float32),
                              support=np.arange(200, dtype=np.int32), top_k=8) for i in range(8)]
@@ -156,10 +157,10 @@ def test_batched_and_unbatched_replies_identical(worker, rendered):
 
 
 def test_killed_client_does_not_disturb_others(worker, rendered):
-    ep, c, _ = worker
+    ep, c, w = worker
     rgb, T, info = rendered
     with CameraClient("camE", session=c) as cam:
-        fid = _publish(cam, rgb)
+        fid = _publish(cam, rgb, w)
         code = textwrap.dedent(f"""
             import sys, numpy as np
             sys.path.insert(0, "tests")
@@ -173,9 +174,12 @@ def test_killed_client_does_not_disturb_others(worker, rendered):
                 for r in s.get(keys.score("gpu0"), payload=req.encode(), timeout=30):
                     pass
         """)
+        taken = w.counters["requests"]
         victim = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
         assert victim.stdout.readline().strip() == "sending"
-        time.sleep(0.05)
+        # killed once the worker has taken its request in (it is batched or being scored: 2000 ROIs x every
+        # rotation take a while), so that the reply goes to a client that is gone
+        wait_until(lambda: w.counters["requests"] > taken, 20, what="the victim's request at the worker")
         victim.kill()
         victim.wait()
         tr = np.tile(T[:3, 3], (10, 1)).astype(np.float32)
@@ -190,12 +194,12 @@ def test_status_keeps_coming_while_the_worker_is_saturated(worker, rendered):
     from rbpose.common.bus import FifoSubscriber
     from rbpose.proto import WorkerStatus
 
-    _, c, _ = worker
+    _, c, w = worker
     rgb, T, info = rendered
     statuses = FifoSubscriber(c, keys.worker_status("gpu0"), maxsize=1000)
     stop = threading.Event()
     with CameraClient("camF", session=c) as cam:
-        fid = _publish(cam, rgb)
+        fid = _publish(cam, rgb, w)
 
         def flood(i: int) -> None:
             tr = np.tile(T[:3, 3], (400, 1)).astype(np.float32)
@@ -205,9 +209,11 @@ def test_status_keeps_coming_while_the_worker_is_saturated(worker, rendered):
                 score(c, ScoreRequest(10_000 * (i + 1) + k, f"flood{i}", info.name, "camF", fid, tr,
                                       support=np.arange(300, dtype=np.int32), top_k=8))
 
+        taken = w.counters["requests"]
         threads = [threading.Thread(target=flood, args=(i,), daemon=True) for i in range(3)]
         [t.start() for t in threads]
-        time.sleep(1.0)  # saturated by now
+        # saturated once each flooding thread has had a request taken in (each sends its next as soon as answered)
+        wait_until(lambda: w.counters["requests"] - taken >= 3, 30, what="the three floods at the worker")
         while statuses.get(timeout=0) is not None:
             pass
         t0 = time.monotonic()

@@ -4,9 +4,12 @@
 from __future__ import annotations
 
 import json
+import queue
 import subprocess
 import sys
 import textwrap
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -66,7 +69,7 @@ def test_json_schemas_accept_real_messages_and_refuse_broken_ones():
 
 RAW_CLIENT = textwrap.dedent('''
     """A client written from docs/protocol.md alone: zenoh, msgpack and numpy, nothing of rbpose."""
-    import json, sys, time
+    import json, sys, threading, time
     import msgpack, numpy as np, zenoh
 
     endpoint, frames_file, q, t = sys.argv[1], sys.argv[2], json.loads(sys.argv[3]), json.loads(sys.argv[4])
@@ -79,6 +82,26 @@ RAW_CLIENT = textwrap.dedent('''
     def msg(kind, **fields):
         return msgpack.packb({"k": kind, "v": 1, **fields}, use_bin_type=True)
 
+    def wait_matched(*publishers, timeout=30.0):
+        """Until each publisher reaches a subscriber (zenoh's matching status; declarations travel asynchronously)."""
+        end = time.monotonic() + timeout
+        for pub in publishers:
+            matched = threading.Event()
+            listener = pub.declare_matching_listener(lambda status: status.matching and matched.set())
+            assert pub.matching_status.matching or matched.wait(max(0.0, end - time.monotonic())), pub.key_expr
+            listener.undeclare()
+
+    def hosted(track, timeout=30.0):
+        """Whether a filter lists ``track`` in its tracks queryable (a track_list reply) within ``timeout`` s."""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            for reply in s.get(P + "/filter/*/tracks", timeout=2.0):
+                if reply.ok is not None:
+                    m = msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False)
+                    if m["k"] == "track_list" and any(t["track"] == track for t in m["tracks"]):
+                        return True
+        return False
+
     conf = zenoh.Config()
     conf.insert_json5("mode", '"peer"')
     conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
@@ -87,39 +110,41 @@ RAW_CLIENT = textwrap.dedent('''
     data = np.load(frames_file)
     rgb, K = data["rgb"], data["K"]
     poses = []
+    arrived = threading.Condition()
     with zenoh.open(conf) as s:
         def on_pose(sample):
             m = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
             assert m["k"] == "pose_estimate" and m["v"] == 1
             quat = np.frombuffer(m["quaternion_wxyz"]["data"], m["quaternion_wxyz"]["dtype"])
             trans = np.frombuffer(m["translation_m"]["data"], m["translation_m"]["dtype"])
-            poses.append((m["frame_id"], m["status"], quat.tolist(), trans.tolist()))
+            with arrived:
+                poses.append((m["frame_id"], m["status"], quat.tolist(), trans.tolist()))
+                arrived.notify_all()
         sub = s.declare_subscriber(P + "/track/raw1/pose", on_pose)
         cmd = s.declare_publisher(P + "/track/raw1/cmd")
         fpub = s.declare_publisher(P + "/cam/rawcam/frame")
         ipub = s.declare_publisher(P + "/cam/rawcam/info")
-        time.sleep(1.0)  # let the subscriptions meet (declarations travel asynchronously)
+        wait_matched(cmd, fpub, ipub)  # the filter and the GPU worker listen
         cmd.put(msg("track_command", action="start", track="raw1", object="006_mustard_bottle", camera="rawcam",
                     bbox=None, quaternion_wxyz=arr(q, "<f8"), translation_m=arr(t, "<f8"), image_size=None,
                     params=None, stamp_ns=time.time_ns(), seq=1))
-        time.sleep(0.5)
+        assert hosted("raw1"), "no filter took the track"
         h, w = rgb.shape[1:3]
         for i in range(len(rgb)):
             common = dict(camera="rawcam", frame_id=i, stamp_ns=i * 33_333_333, K=arr(K, "<f8"), width=w, height=h,
                           publish_ns=time.time_ns())
             fpub.put(msg("frame", encoding="rgb8", data=rgb[i].tobytes(), depth=None, **common))
             ipub.put(msg("frame_info", **common))
-            end = time.monotonic() + 20
-            while not any(p[0] == i for p in poses) and time.monotonic() < end:
-                time.sleep(0.01)
+            with arrived:  # lockstep: the next frame once this one's pose is in
+                arrived.wait_for(lambda: any(p[0] == i for p in poses), timeout=20)
         # Malformed messages: the wrong kind, a frame whose pixels do not match its size, garbage.
         cmd.put(msg("frame", action="start", track="raw1"))
         fpub.put(msg("frame", encoding="rgb8", data=b"xx", depth=None, camera="rawcam", frame_id=999, stamp_ns=0,
                      K=arr(K, "<f8"), width=w, height=h, publish_ns=0))
         ipub.put(b"not msgpack at all")
-        time.sleep(1.0)
-    print(json.dumps(poses))
-    print("modules:", sorted(m.split(".")[0] for m in sys.modules if m.split(".")[0] == "rbpose"))
+        print(json.dumps(poses))
+        print("modules:", sorted(m.split(".")[0] for m in sys.modules if m.split(".")[0] == "rbpose"), flush=True)
+        sys.stdin.read()  # the session stays open until the test has seen the malformed messages counted
 ''')
 
 
@@ -137,21 +162,53 @@ def test_a_client_written_from_the_document_drives_a_deployment(mustard_model, t
     T0 = frames[0].objects[0].T_cam_obj
     script = tmp_path / "raw_client.py"
     script.write_text(RAW_CLIENT)
-    with live_stack([mustard_model]) as stack:
-        out = subprocess.run(
+    errors = tmp_path / "raw_client.err"
+    with live_stack([mustard_model]) as stack, open(errors, "w") as err:
+        proc = subprocess.Popen(
             [sys.executable, str(script), stack.endpoint, str(tmp_path / "frames.npz"),
              json.dumps(matrix_to_quaternion(T0[:3, :3]).tolist()), json.dumps(T0[:3, 3].tolist())],
-            capture_output=True, text=True, timeout=240,
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=err, text=True,
         )
-        assert out.returncode == 0, out.stderr[-3000:]
-        poses_line, modules_line = out.stdout.strip().splitlines()[-2:]
-        assert modules_line == "modules: []", "the raw client must not import rbpose"
-        poses = json.loads(poses_line)
-        assert sorted({p[0] for p in poses}) == list(range(len(frames)))
-        last = max(poses, key=lambda p: p[0])
-        assert last[1] == "ok" and np.linalg.norm(np.array(last[3]) - frames[-1].objects[0].T_cam_obj[:3, 3]) < 0.05
-        # The malformed messages were refused and counted, and nothing else broke.
-        assert wait_until(lambda: stack.filter.bad.counts.get("track_command", 0) >= 1
-                          and stack.filter.bad.counts.get("frame_info", 0) >= 1, 10), stack.filter.bad.counts
-        assert wait_until(lambda: stack.gpu.bad.counts.get("frame", 0) >= 1, 10), stack.gpu.bad.counts
-        assert "raw1" in stack.filter.tracks
+        try:
+            lines = _lines_until(proc, "modules:", timeout=240)
+            assert lines and lines[-1].startswith("modules:"), errors.read_text()[-3000:]
+            _check_raw_client(lines, frames, stack)
+            proc.stdin.close()  # the client closes its session and exits
+            assert proc.wait(60) == 0, errors.read_text()[-3000:]
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+
+
+def _lines_until(proc: subprocess.Popen, prefix: str, timeout: float) -> list[str]:
+    """Lines of ``proc``'s stdout up to the first that starts with ``prefix`` (fewer if it ends first, or after
+    ``timeout`` s)."""
+    lines: queue.Queue[str | None] = queue.Queue()
+    threading.Thread(target=lambda: ([lines.put(ln.rstrip("\n")) for ln in proc.stdout], lines.put(None)),
+                     daemon=True).start()
+    out: list[str] = []
+    end = time.monotonic() + timeout
+    while not (out and out[-1].startswith(prefix)):
+        try:
+            line = lines.get(timeout=max(0.0, end - time.monotonic()))
+        except queue.Empty:
+            break
+        if line is None:
+            break
+        out.append(line)
+    return out
+
+
+def _check_raw_client(lines: list[str], frames, stack) -> None:
+    poses_line, modules_line = lines[-2:]
+    assert modules_line == "modules: []", "the raw client must not import rbpose"
+    poses = json.loads(poses_line)
+    assert sorted({p[0] for p in poses}) == list(range(len(frames)))
+    last = max(poses, key=lambda p: p[0])
+    assert last[1] == "ok" and np.linalg.norm(np.array(last[3]) - frames[-1].objects[0].T_cam_obj[:3, 3]) < 0.05
+    # The malformed messages were refused and counted, and nothing else broke.
+    assert wait_until(lambda: stack.filter.bad.counts.get("track_command", 0) >= 1
+                      and stack.filter.bad.counts.get("frame_info", 0) >= 1, 10), stack.filter.bad.counts
+    assert wait_until(lambda: stack.gpu.bad.counts.get("frame", 0) >= 1, 10), stack.gpu.bad.counts
+    assert "raw1" in stack.filter.tracks

@@ -28,6 +28,25 @@ def frames():
     return out
 
 
+def _camera(cam: CameraClient, frames, stop: threading.Event, answered, published: threading.Event | None = None):
+    """A camera thread's loop: frames in lockstep with the tracker (the next frame once ``answered(t)`` says the
+    poses of the frame published at ``t`` are in), so the rate follows how fast this machine tracks. While they
+    do not come (no worker, no filter, no router), a frame every 0.5 s at most: a camera goes on through a fault.
+    ``published`` is set after the first frame."""
+    i = 0
+    while not stop.is_set():
+        f = frames[i % len(frames)]
+        t = time.monotonic()
+        try:
+            cam.publish(f.rgb, f.K)
+        except Exception:  # the session may be cut off (router restart)
+            pass
+        if published is not None:
+            published.set()
+        i += 1
+        wait_until(lambda t=t: stop.is_set() or answered(t), 0.5)
+
+
 def _worker(name: str, model, env) -> subprocess.Popen:
     return subprocess.Popen(
         [sys.executable, "-m", "rbpose.services.cli", "gpu-worker", "--id", name, "--model", str(model),
@@ -58,16 +77,10 @@ def test_killed_worker_moves_tracks_to_the_other(frames, mustard_model, monkeypa
                 sub = client.on_pose(lambda p: last.__setitem__(p.track, (time.monotonic(), p.status)))
                 publishing = threading.Event()
 
-                def publish() -> None:
-                    i = 0
-                    while not stop.is_set():
-                        f = frames[i % len(frames)]
-                        cam.publish(f.rgb, f.K)
-                        publishing.set()
-                        i += 1
-                        time.sleep(1 / 10)
+                def answered(t0: float) -> bool:
+                    return all(t in last and last[t][0] > t0 for t in tracks)
 
-                pt = threading.Thread(target=publish, daemon=True)
+                pt = threading.Thread(target=_camera, args=(cam, frames, stop, answered, publishing), daemon=True)
                 pt.start()
 
                 def all_ok_since(t0: float) -> bool:
@@ -86,7 +99,9 @@ def test_killed_worker_moves_tracks_to_the_other(frames, mustard_model, monkeypa
                 workers["gpuB"].send_signal(signal.SIGKILL)
                 workers["gpuB"].wait()
                 assert wait_until(lambda: client.workers() == [], 10)
-                time.sleep(1.0)
+                # the poses of frames scored before the death are in once every track's pose says stale (or lost)
+                wait_until(lambda: all(last[t][1] in ("stale", "lost") for t in tracks), 10,
+                           what="every track's pose stale or lost without a worker")
                 t_none = time.monotonic()
                 assert wait_until(lambda: all(last[t][0] > t_none and last[t][1] in ("stale", "lost")
                                               for t in tracks), 10), last
@@ -140,25 +155,17 @@ def test_restarted_filter_recreates_its_tracks(frames, mustard_model, monkeypatc
                 for t in tracks:
                     client.start(t, "006_mustard_bottle", "cam0", pose=T0)
 
-                def publish() -> None:
-                    i = 0
-                    while not stop.is_set():
-                        f = frames[i % len(frames)]
-                        cam.publish(f.rgb, f.K)
-                        i += 1
-                        time.sleep(1 / 10)
-
-                pt = threading.Thread(target=publish, daemon=True)
-                pt.start()
-
                 def all_since(t0: float) -> bool:
                     return all(last.get(t, 0) > t0 for t in tracks)
 
+                pt = threading.Thread(target=_camera, args=(cam, frames, stop, all_since), daemon=True)
+                pt.start()
                 assert wait_until(lambda: all_since(0), 60), last
                 filt.send_signal(signal.SIGKILL)
                 filt.wait()
                 assert wait_until(lambda: client.filters() == [], 10)
-                time.sleep(0.5)
+                # Its token went with its link, after everything it had sent on it (one TCP stream): no pose of
+                # the dead filter is still on its way.
                 t_dead = time.monotonic()
                 assert not wait_until(lambda: all_since(t_dead + 0.3), 1.0), "poses without a filter?"
                 filt = _filter_proc("f0", env)  # a fresh process: it knows no track until they are re-announced
@@ -207,23 +214,14 @@ def test_router_restart_clients_reconnect(frames, mustard_model, monkeypatch):
                 sub = client.on_pose(lambda p: last.__setitem__("t", time.monotonic()))
                 client.start("r", "006_mustard_bottle", "cam0", pose=frames[0].objects[0].T_cam_obj)
 
-                def publish() -> None:
-                    i = 0
-                    while not stop.is_set():
-                        f_ = frames[i % len(frames)]
-                        try:
-                            cam.publish(f_.rgb, f_.K)
-                        except Exception:
-                            pass
-                        i += 1
-                        time.sleep(1 / 10)
-
-                pt = threading.Thread(target=publish, daemon=True)
+                pt = threading.Thread(target=_camera, args=(cam, frames, stop, lambda t0: last["t"] > t0), daemon=True)
                 pt.start()
                 assert wait_until(lambda: last["t"] > 0, 60)
                 router.kill()
                 router.wait()
-                time.sleep(1.0)
+                # The client's session has lost the router once the services' tokens it had through it are gone.
+                wait_until(lambda: client.workers() == [] and client.filters() == [], 15,
+                           what="the client to see the router gone")
                 t_down = time.monotonic()
                 assert not wait_until(lambda: last["t"] > t_down + 0.2, 1.0), "poses flowed without the router"
                 router = _router(ep)

@@ -117,6 +117,22 @@ def put_until_received(pub: zenoh.Publisher, inbox: Inbox, payload: bytes, timeo
     return inbox.has(payload)
 
 
+def forged_alongside(forged: list[tuple[zenoh.Publisher, bytes]], controls: list[tuple[zenoh.Publisher, Inbox]],
+                     rounds: int = 10) -> None:
+    """``rounds`` times: put every forged payload, then a fresh control payload by each authorised publisher, and
+    wait until each control reaches its inbox. A forged payload so gets every chance an authorised one took on the
+    same keys: were it let through, it would arrive alongside (asserted by the caller, no time is assumed)."""
+    assert controls
+    for k in range(rounds):
+        for pub, payload in forged:
+            pub.put(payload)
+        for j, (pub, inbox) in enumerate(controls):
+            control = f"control-{j}-{k}".encode()
+            pub.put(control)
+            wait_until(lambda inbox=inbox, control=control: inbox.has(control), 10,
+                       what=f"the authorised {control!r} on {pub.key_expr}")
+
+
 class ScoreServer:
     """A stand-in GPU worker queryable on ``gpu/<worker>/score`` answering b"ok"; ``seen``: query payloads."""
 
@@ -166,12 +182,10 @@ def test_consumer_certificate_cannot_publish_frames(as_role):
     camera, gpu, consumer = as_role("camera"), as_role("gpu"), as_role("consumer")
     frames = Inbox(gpu, keys.ALL_FRAMES)
     forged = frame_publisher(consumer, keys.frame("cam0"))
-    for _ in range(10):
-        forged.put(b"forged")
-        time.sleep(0.02)
-    # an authorised frame on the same key arrives, published after the forged ones
-    assert put_until_received(frame_publisher(camera, keys.frame("cam0")), frames, b"real")
-    time.sleep(0.2)
+    real = frame_publisher(camera, keys.frame("cam0"))
+    assert put_until_received(real, frames, b"real"), "the authorised route does not carry frames"
+    # authorised frames on the same key arrive, each published after a forged one
+    forged_alongside([(forged, b"forged")], [(real, frames)])
     assert not frames.has(b"forged"), "a consumer's frame reached the GPU worker"
 
 
@@ -196,10 +210,14 @@ def test_consumer_receives_poses_but_no_frames_even_with_a_wildcard(as_role):
     # every local subscriber that matches.)
     wide_only = Inbox(wide, f"{keys.PREFIX}/**")
     monitor_frames = Inbox(as_role("monitor"), keys.ALL_FRAMES)  # control: a monitor may see frames
-    assert put_until_received(frame_publisher(camera, keys.frame("cam0")), monitor_frames, b"frame-x")
-    assert put_until_received(data_publisher(filt, keys.pose("t9")), poses, b"pose-x")
-    time.sleep(0.2)
-    assert not only_frames.has(b"frame-x") and not everything.has(b"frame-x"), "a consumer received a frame"
+    frame_pub, pose_pub = frame_publisher(camera, keys.frame("cam0")), data_publisher(filt, keys.pose("t9"))
+    assert put_until_received(frame_pub, monitor_frames, b"frame-x")
+    assert put_until_received(pose_pub, poses, b"pose-x")
+    # More frames and poses, each round until the monitor has the frame and the consumer the pose: the router
+    # hands a frame to every subscriber it lets through at once.
+    forged_alongside([], [(frame_pub, monitor_frames), (pose_pub, poses)])
+    frames_seen = [i for i in [*only_frames.items, *everything.items] if i.startswith((b"frame", b"control-0"))]
+    assert not frames_seen, "a consumer received a frame"
     assert wide_only.items == [], "a subscription to rbpose/@v1/** was let through"
 
 
@@ -207,26 +225,32 @@ def test_gpu_certificate_cannot_publish_poses_or_track_commands(as_role):
     gpu, filt, client, consumer = as_role("gpu"), as_role("filter"), as_role("client"), as_role("consumer")
     poses, commands = Inbox(consumer, keys.ALL_POSES), Inbox(filt, keys.ALL_TRACK_COMMANDS)
     forged_pose, forged_cmd = data_publisher(gpu, keys.pose("t2")), data_publisher(gpu, keys.track_command("t2"))
-    for _ in range(5):
-        forged_pose.put(b"forged-pose")
-        forged_cmd.put(b"forged-cmd")
-        time.sleep(0.02)
-    assert put_until_received(data_publisher(filt, keys.pose("t2")), poses, b"pose")
-    assert put_until_received(data_publisher(client, keys.track_command("t2")), commands, b"cmd")
-    time.sleep(0.2)
+    real_pose, real_cmd = data_publisher(filt, keys.pose("t2")), data_publisher(client, keys.track_command("t2"))
+    assert put_until_received(real_pose, poses, b"pose")
+    assert put_until_received(real_cmd, commands, b"cmd")
+    forged_alongside([(forged_pose, b"forged-pose"), (forged_cmd, b"forged-cmd")],
+                     [(real_pose, poses), (real_cmd, commands)])
     assert not poses.has(b"forged-pose") and not commands.has(b"forged-cmd")
 
 
 def test_a_role_cannot_declare_another_roles_liveliness_token(as_role):
-    gpu, filt, consumer = as_role("gpu"), as_role("filter"), as_role("consumer")
+    gpu, filt, consumer, monitor = as_role("gpu"), as_role("filter"), as_role("consumer"), as_role("monitor")
     fake = consumer.liveliness().declare_token(keys.alive("gpu", "impostor"))
+    # A token the consumer may declare, after the fake one: once the router has passed it on, it has had the
+    # fake one (declarations of one session reach it in order), and would hand that to every later watcher.
+    mine = consumer.liveliness().declare_token(keys.alive("consumer", "c-sentinel"))
     real = gpu.liveliness().declare_token(keys.alive("gpu", "g2"))
-    watcher = LivelinessWatcher(filt, "gpu")
-    assert "g2" in watcher.wait_for(1, timeout=5.0)
-    time.sleep(0.3)
-    assert "impostor" not in watcher.alive(), "a consumer posed as a GPU worker"
-    watcher.close()
+    consumers = LivelinessWatcher(monitor, "consumer")
+    wait_until(lambda: "c-sentinel" in consumers.alive(), 10, what="the consumer's own token at the monitor")
+    watchers = [LivelinessWatcher(filt, "gpu"), LivelinessWatcher(monitor, "gpu")]
+    for w in watchers:
+        wait_until(lambda w=w: "g2" in w.alive(), 10, what="the GPU worker's token at the filter and the monitor")
+    for w in watchers:
+        assert "impostor" not in w.alive(), "a consumer posed as a GPU worker"
+        w.close()
+    consumers.close()
     fake.undeclare()
+    mine.undeclare()
     real.undeclare()
 
 

@@ -81,29 +81,48 @@ def _scene(i: int) -> tuple[np.ndarray, np.ndarray]:
     return rgb, depth
 
 
-def _feed(cam: SoftwareCamera, n: int, stamps_ms: list[float], stop: threading.Event) -> None:
-    for i in range(n):
-        if stop.is_set():
-            return
-        rgb, depth = _scene(i)
-        cam.inject(i, rgb, depth, stamps_ms[i])
-        time.sleep(1 / FPS)
-
-
 def _read(cam: SoftwareCamera, n: int, depth: bool) -> tuple[list, list[float]]:
+    """Read ``n`` frames through a :class:`RealSenseSource` on ``cam``, injected in lockstep: the next frame pair
+    once the source has handed out the previous one (1 s at most: a pair the pipeline drops is not waited for; up
+    to 3 n pairs). Returns the frames and the capture stamps (ms) of the pairs offered."""
     t0 = time.time() * 1e3
     stamps = [t0 + 1000.0 * i / FPS + 0.25 for i in range(3 * n)]
-    stop = threading.Event()
-    feeder = threading.Thread(target=_feed, args=(cam, 3 * n, stamps, stop), daemon=True)
     src = RealSenseSource(width=W, height=H, fps=FPS, depth=depth, device=cam.device, timeout_ms=3000, max_frames=n)
+    frames: list = []
+    errors: list[BaseException] = []
+    handed_out = threading.Condition()
+    done = threading.Event()
+
+    def read() -> None:
+        try:
+            for f in src:
+                with handed_out:
+                    frames.append(f)
+                    handed_out.notify_all()
+        except BaseException as exc:  # raised again in the test's thread
+            errors.append(exc)
+        finally:
+            with handed_out:
+                done.set()
+                handed_out.notify_all()
+
+    reader = threading.Thread(target=read, daemon=True)
     try:
         assert src.serial == "SW0001" and (src.depth_scale == pytest.approx(DEPTH_UNITS) if depth else True)
-        feeder.start()
-        frames = list(src)
+        reader.start()
+        for i in range(3 * n):
+            if done.is_set():
+                break
+            rgb, depth_units = _scene(i)
+            before = len(frames)
+            cam.inject(i, rgb, depth_units, stamps[i])
+            with handed_out:
+                handed_out.wait_for(lambda before=before: len(frames) > before or done.is_set(), timeout=1.0)
+        reader.join(10)
     finally:
-        stop.set()
-        feeder.join(10)
         src.close()
+    if errors:
+        raise errors[0]
     return frames, stamps
 
 

@@ -7,9 +7,11 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import psutil
+from busutil import wait_until
 
 KEYS = ("frames", "pose_rate_hz", "latency_ms", "add_auc", "adds_auc", "object", "particles", "device", "profile")
 
@@ -53,7 +55,10 @@ def test_ctrl_c_leaves_no_process_behind(tmp_path, mustard_model):
         for line in proc.stdout:
             if "[camera]" in line or time.monotonic() > end:
                 break
-        time.sleep(2.0)
+        # its output is read on (a full pipe would block it) while its services come up
+        threading.Thread(target=lambda: [None for _ in proc.stdout], daemon=True).start()
+        wait_until(lambda: len(psutil.Process(proc.pid).children(recursive=True)) >= 4, 60,
+                   what="the demo's services (4 processes)")
         children = psutil.Process(proc.pid).children(recursive=True)
         assert len(children) >= 4, [c.cmdline() for c in children]
         proc.send_signal(signal.SIGINT)

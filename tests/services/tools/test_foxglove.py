@@ -22,6 +22,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from busutil import wait_until
 from live_stack import free_port, live_stack, models_env
 
 from rbpose.common.bus import FifoSubscriber, LivelinessWatcher
@@ -44,16 +45,15 @@ class FoxgloveClient:
         from websockets.sync.client import connect
 
         self._stack = ExitStack()
-        end = time.monotonic() + timeout
-        while True:
+
+        def connected():
             try:
-                self.ws = self._stack.enter_context(
+                return self._stack.enter_context(
                     connect(f"ws://127.0.0.1:{port}", subprotocols=[SUBPROTOCOL], open_timeout=5))
-                break
-            except OSError:
-                if time.monotonic() > end:
-                    raise
-                time.sleep(0.2)
+            except OSError:  # not listening yet
+                return None
+
+        self.ws = wait_until(connected, timeout, step=0.2, what=f"the Foxglove WebSocket server on port {port}")
         assert self.ws.subprotocol == SUBPROTOCOL
         self.server_info: dict | None = None
         self.channels: dict[int, dict] = {}
@@ -106,6 +106,13 @@ class FoxgloveClient:
                 cid = self.by_subscription[sub_id]
                 topic = self.channels[cid]["topic"]
                 self.messages.setdefault(topic, []).append((log_time, self.decoders[cid](msg[13:])))
+
+    def pump_until(self, pred, timeout: float = 30.0) -> bool:
+        """Handle what arrives until ``pred()`` holds (at most ``timeout`` s); returns whether it does."""
+        end = time.monotonic() + timeout
+        while not pred() and (left := end - time.monotonic()) > 0:
+            self.pump(min(0.2, left))
+        return bool(pred())
 
     def close(self) -> None:
         self._stack.close()
@@ -195,8 +202,8 @@ def test_foxglove_view_serves_every_channel_while_a_camera_and_tracker_run(tmp_p
         try:
             assert consumers.wait_for(1, 60), "the viewer did not come up"
             client = FoxgloveClient(port)
-            client.pump(1.0)
-            assert client.server_info and client.server_info["name"] == "rbpose"
+            assert client.pump_until(lambda: client.server_info is not None), "no serverInfo from the server"
+            assert client.server_info["name"] == "rbpose"
             with TrackerClient(session=stack.session) as tracker:
                 tracker.wait_ready(20)
                 poses = tracker.poses(track="t0")

@@ -11,12 +11,14 @@ import json
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import jsonschema
 import msgpack
 import numpy as np
 import pytest
+from busutil import wait_until
 from live_stack import live_stack, models_env
 from mcap.reader import make_reader
 
@@ -195,8 +197,18 @@ def test_recorded_demo_replays_through_mcap_camera_to_the_same_poses(tmp_path, m
         with live_stack([mustard_model]) as stack:
             env = _env(stack.endpoint, models)
             consumers = LivelinessWatcher(stack.session, "consumer")
-            watch = subprocess.Popen(_cli("watch", "--record", str(path), "--quiet"), env=env,
-                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+            # --json: the recorder prints each pose as it records it, so the test knows what it has
+            watch = subprocess.Popen(_cli("watch", "--record", str(path), "--quiet", "--json"), env=env,
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            recorded_ids: set[int] = set()
+
+            def follow() -> None:
+                for line in watch.stdout:
+                    m = json.loads(line)
+                    if m["track"] == "rec":
+                        recorded_ids.add(m["frame_id"])
+
+            threading.Thread(target=follow, daemon=True).start()
             try:
                 assert consumers.wait_for(1, 60), "the recorder did not come up"
                 with TrackerClient(session=stack.session) as client:
@@ -207,7 +219,7 @@ def test_recorded_demo_replays_through_mcap_camera_to_the_same_poses(tmp_path, m
                     _run_camera([*scene_args, "--camera", "cam0", "--lockstep", "5", "--wait-roles", "consumer"], env)
                     live = _collect(poses, n)
                     client.stop("rec")
-                    time.sleep(1.5)  # a worker status (1 Hz) and the last messages reach the recorder
+                    wait_until(lambda: set(live) <= recorded_ids, 30, what="every live pose at the recorder")
                 watch.send_signal(signal.SIGTERM)
                 assert watch.wait(30) == 0, watch.stderr.read()[-3000:]
             finally:

@@ -13,7 +13,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from busutil import hub_config
+from busutil import hub_config, wait_for_matching, wait_until
 
 from rbpose.common.bus import FifoSubscriber, LivelinessWatcher, data_publisher, session
 from rbpose.common.geometry import project_points, quaternion_to_matrix
@@ -168,15 +168,18 @@ def test_view_png_stream_matches_poses_to_frames_by_id(tmp_path, endpoint, bus_e
             pub = data_publisher(s, keys.pose("t0"))
             poses = {i: _pose(i, x=-0.12 + 0.03 * i) for i in range(0, n, 2)}
             with CameraClient("cam0", session=s) as cam:
-                assert cam.wait_for_subscribers(10)
-                time.sleep(1.0)  # the matching status can be true before the route carries data
+                wait_for_matching(cam, pub, what="the viewer's frame and pose subscriptions")
                 for i in range(n):
                     if i == 4:
                         pub.put(poses[4].encode())  # early: before its frame
                     cam.publish(np.full((H, W, 3), 20 + 10 * i, np.uint8), K)
                     if i in poses and i != 4:
                         pub.put(poses[i].encode())
-                    time.sleep(0.05)
+                    # lockstep: the next frame once the viewer has written this one (with its pose, or without
+                    # one after --max-lag-ms)
+                    png = out / f"cam0_{i:08d}.png"
+                    wait_until(lambda png=png: png.exists() or proc.poll() is not None, 30,
+                               what=f"the viewer's PNG of frame {i}")
             summary = _summary(proc)
         finally:
             if proc.poll() is None:
