@@ -112,6 +112,35 @@ def test_reply_shapes_and_timings(worker, rendered):
         assert np.allclose(full.support_sims.max(axis=1).astype(np.float32), full.best, atol=2e-3)
 
 
+def test_a_sparse_reply_carries_what_the_filter_can_use_and_is_smaller(worker, rendered):
+    """A tracking request with keep_within (the filter's: σ = 0.02, floor 1e-12) gets every similarity within
+    that reach of the best, bit for bit as in the dense reply, each particle's 4 best, and -1 elsewhere."""
+    from rbpose.filter_worker.likelihood import likelihood_reach
+
+    _, c, w = worker
+    rgb, T, info = rendered
+    rng = np.random.default_rng(5)
+    with CameraClient("camS", session=c) as cam:
+        fid = _publish(cam, rgb, w)
+        tr = (T[:3, 3] + rng.normal(0, 0.01, (100, 3))).astype(np.float32)
+        support = np.arange(0, 4000, 2, dtype=np.int32)
+        keep = likelihood_reach(0.02, 1e-12)
+        raw = {}
+        for rid, within in ((30, 0.0), (31, keep)):
+            req = ScoreRequest(rid, "t", info.name, "camS", fid, tr, support=support, top_k=8, keep_within=within)
+            replies = list(c.get(keys.score("gpu0"), payload=req.encode(), timeout=10.0))
+            assert replies and replies[0].ok is not None
+            raw[within] = replies[0].ok.payload.to_bytes()
+    dense, sparse = ScoreReply.decode(raw[0.0]), ScoreReply.decode(raw[keep])
+    assert dense.ok and sparse.ok and sparse.support_sims.shape == dense.support_sims.shape == (100, 2000)
+    s_max = float(dense.best.max())
+    within = dense.support_sims >= np.float16((1 - keep) * s_max)
+    assert np.array_equal(sparse.support_sims[within], dense.support_sims[within])
+    kept = sparse.support_sims > -1
+    assert (kept.sum(axis=1) >= 4).all() and (sparse.support_sims[~kept] == -1).all()
+    assert kept.mean() < 0.5 and len(raw[keep]) < 0.5 * len(raw[0.0]), (kept.mean(), len(raw[keep]), len(raw[0.0]))
+
+
 def test_errors_are_replies(worker, rendered):
     ep, c, w = worker
     rgb, T, info = rendered
