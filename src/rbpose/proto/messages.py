@@ -369,16 +369,27 @@ DROPPED_SIMILARITY = -1.0
 """What a support similarity left out of a sparse reply reads back as (likelihood 0 under any σ)."""
 
 
+def sparse_floor(s_max: float, support_max: float, keep_within: float) -> float:
+    """The lowest support similarity a sparse reply keeps: with x = 1 − S / ``s_max`` (the relative distance the
+    filter's likelihood sees) and x* that of the best support entry ``support_max``, entries with
+    x ≤ √(x*² + w²) (w = ``keep_within``): within w of the best when the support holds the frame's best, and
+    always within the same likelihood ratio of the best support entry (docs/algorithm.md §8.1)."""
+    x_star = max(0.0, 1.0 - support_max / s_max)
+    return float(s_max * (1.0 - np.sqrt(x_star * x_star + keep_within * keep_within)))
+
+
 def compact_support(sims: np.ndarray, s_max: float, keep_within: float) -> dict[str, Any] | None:
-    """The sparse form of support similarities ``sims`` (N, S) float16 for a :class:`ScoreReply`: the entries
-    with S ≥ (1 − ``keep_within``) · ``s_max`` and each row's :data:`KEPT_PER_ROW` best, row by row in column
-    order. Returns the reply fields ``support_size``, ``kept_counts`` (N,) uint16, ``kept_cols`` (nnz,) uint16,
-    ``kept_sims`` (nnz,) float16; None when that would not be smaller than ``sims`` itself (half kept or more)."""
+    """The sparse form of support similarities ``sims`` (N, S) float16 for a :class:`ScoreReply`, ``s_max`` the
+    reply's best similarity anywhere: the entries at or above :func:`sparse_floor` and each row's
+    :data:`KEPT_PER_ROW` best, row by row in column order. Returns the reply fields ``support_size``,
+    ``kept_counts`` (N,) uint16, ``kept_cols`` (nnz,) uint16, ``kept_sims`` (nnz,) float16; None when that
+    would not be smaller than ``sims`` itself (half kept or more)."""
     sims = np.asarray(sims)
     n, s = sims.shape
     if s > MAX_SUPPORT:
         raise ValueError(f"a support of {s} columns is beyond the sparse form's {MAX_SUPPORT}")
-    keep = sims >= np.float16((1.0 - keep_within) * s_max)
+    support_max = float(sims.max()) if sims.size else s_max
+    keep = sims >= np.float16(sparse_floor(s_max, support_max, keep_within))
     k = min(KEPT_PER_ROW, s)
     if k:
         best = np.argpartition(sims, s - k, axis=1)[:, s - k:] if k < s else np.broadcast_to(np.arange(s), (n, s))
