@@ -346,8 +346,8 @@ class ScoreRequest(Message):
     top_k: int = wire("int", "per-particle global top-k entries wanted", lo=0, hi=MAX_TOP_K, default=8)
     reduction: str = wire("text", "what the reply carries", choices=("support_topk", "best"), default="support_topk")
     sent_ns: int = _stamp("when the request was sent", default=0)
-    keep_within: float = wire("float", "reply only the support similarities within this fraction of the best one "
-                              "(S ≥ (1 − keep_within) · S_max; each particle's best few always): a sparse reply; "
+    keep_within: float = wire("float", "w > 0: a sparse reply, only the support similarities whose x = 1 − S/S_max "
+                              "is within √(x*² + w²) (x* of the best support entry), and each particle's 4 best; "
                               "0: all of them", lo=0.0, hi=2.0, default=0.0, since=2)
 
     @classmethod
