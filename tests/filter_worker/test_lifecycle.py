@@ -109,3 +109,19 @@ def test_a_find_confirmed_on_the_last_bad_frame_allowed_is_confirmed_and_lost():
     strict = Lifecycle(P.override(confidence_threshold=0.96), phase=life.phase, bad_frames=life.bad_frames,
                        probation_left=life.probation_left, reference=life.reference)
     assert strict.measured(0.955) == (Outcome.CONFIRMED, Outcome.LOST) and strict.lost
+
+
+def test_the_ok_threshold_changes_what_is_reported_not_the_life_of_the_track():
+    plain, strict = started(), Lifecycle(P.override(ok_threshold=0.93))
+    strict.start(from_outside=True)
+    for c in (0.97, 0.90, 0.90, 0.97, 0.80, 0.80, 0.80, 0.80, 0.80):
+        out_plain, out_strict = plain.measured(c), strict.measured(c)
+        assert out_plain == out_strict and plain.phase is strict.phase and plain.bad_frames == strict.bad_frames
+        assert plain.status == ("ok" if c >= 0.85 else "stale" if not plain.lost else "lost")
+        assert strict.status == ("ok" if c >= 0.93 else "stale" if not strict.lost else "lost")
+    assert strict.lost
+    # An ok_threshold below the confidence threshold cannot make a bad frame ok.
+    low = Lifecycle(P.override(ok_threshold=0.5))
+    low.start(from_outside=True)
+    low.measured(0.8)
+    assert low.status == "stale"

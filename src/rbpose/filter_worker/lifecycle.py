@@ -89,14 +89,16 @@ class Lifecycle:
     @property
     def status(self) -> str:
         """``initialising`` | ``ok`` | ``stale`` | ``lost`` (a find on probation is not a track yet). ``ok`` only
-        for a frame whose own measurement confirms the pose (scored at or above the confidence threshold); a
-        frame only predicted, or measured below the threshold, is ``stale``: a consumer must not act on it."""
+        for a frame whose own measurement confirms the pose (scored at or above the confidence threshold and the
+        ``ok_threshold``); a frame only predicted, or measured below them, is ``stale``: a consumer must not act
+        on it."""
         if self.phase in (Phase.EMPTY, Phase.INITIALISING) or self.probation_left > 0:
             return "initialising"
         if self.phase is Phase.LOST:
             return "lost"
-        confirmed = self.measured_last and self.confidence >= self.params.confidence_threshold
-        return "ok" if confirmed else "stale"
+        p = self.params
+        needed = p.confidence_threshold if p.ok_threshold is None else max(p.confidence_threshold, p.ok_threshold)
+        return "ok" if self.measured_last and self.confidence >= needed else "stale"
 
     @property
     def search_due(self) -> bool:

@@ -74,6 +74,11 @@ class FilterParams:
     # Best similarity below this counts as a bad frame. Encoder-specific: the reference 0.6 never fires with our
     # fast encoder (tracked crops score 0.95-0.99, a fully occluded object 0.6-0.7; rbpose demo, 2026-12).
     confidence_threshold: float = 0.85
+    # Best similarity a measured frame needs to be *reported* `ok` (else `stale`); None = confidence_threshold.
+    # Status only: the track's life (bad frames, loss, search) follows confidence_threshold. Set over the
+    # hard-scene benchmark (docs/algorithm.md §13.1): the lowest value keeping `ok` while > 0.5 d off at <= 1 % of
+    # the frames of seeds 0-1, checked on seed 2.
+    ok_threshold: float | None = None
     lost_after_frames: int = 5  # consecutive bad frames before the track is "lost"
     lost_noise_factor: float = 3.0  # translation noise multiplier while lost
 
@@ -152,6 +157,9 @@ class FilterParams:
         ratio = self.box_to_crop_ratio
         if ratio is not None and (not _is_real(ratio) or ratio <= 0):
             raise ParamsError(f"box_to_crop_ratio must be None or a positive number, got {ratio!r}")
+        ok = self.ok_threshold
+        if ok is not None and (not _is_real(ok) or not (-1.0 <= ok <= 1.0)):
+            raise ParamsError(f"ok_threshold must be None or a number in [-1, 1], got {ok!r}")
         st = self.search_threshold
         if st is not None and (not _is_real(st) or not (-1.0 <= st <= 1.0)):
             raise ParamsError(f"search_threshold must be None or a number in [-1, 1], got {st!r}")
