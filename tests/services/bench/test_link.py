@@ -39,6 +39,13 @@ def test_quick_link_bench_reports_rates_latency_and_bytes_each_way(mustard_model
     grown = scores[1000]["reply_bytes"] - scores[300]["reply_bytes"]
     assert abs(grown - n * 700 * 2) <= 16, grown  # 2 bytes a similarity (and a longer msgpack header)
     assert scores[300]["request_bytes"] > n * 3 * 4 + 300 * 4  # N x 3 float32 translations, S int32 indices
+    # The filter's sparse form of the same request: at most half the dense reply (or the dense form itself, when
+    # half the similarities or more are within the likelihood's reach), and growing far less with S.
+    for size in (300, 1000, 2100):
+        sparse = scores[size]["sparse"]
+        assert sparse["reply_ok"] and 0 < sparse["kept_fraction"] <= 1, sparse
+        if sparse["kept_fraction"] < 0.5:
+            assert sparse["reply_bytes"] < scores[size]["reply_bytes"] * (2 * sparse["kept_fraction"] + 0.05)
     for kind in ("frame_info", "pose_estimate", "worker_status"):
         assert 50 < r["message_bytes"][kind]["mean"] < 10_000, kind
     total = r["relay_total"]

@@ -42,6 +42,8 @@ import numpy as np
 
 from rbpose.common.bus import session
 from rbpose.common.config import BusConfig
+from rbpose.filter_worker.likelihood import likelihood_reach
+from rbpose.filter_worker.params import FilterParams
 from rbpose.proto import (
     FrameInfo,
     GroundTruth,
@@ -285,15 +287,17 @@ def measure_window(obs: Observed, relay: Relay, seconds: float, on_tick: Callabl
     }
 
 
-def _probe(s, worker: str, obs: Observed, obj: str, n: int, support: np.ndarray | None, rid: int,
-           top_k: int = 8) -> tuple[ScoreRequest, bytes | None, ScoreReply | None, str | None]:
+def _probe(
+    s, worker: str, obs: Observed, obj: str, n: int, support: np.ndarray | None, rid: int, top_k: int = 8,
+    keep_within: float = 0.0,
+) -> tuple[ScoreRequest, bytes | None, ScoreReply | None, str | None]:
     """One real score request for N particles around the object's true position on the newest frame."""
     with obs.lock:  # the newest frame: the worker keeps only the last few
         gt, frame_id, camera = obs.gt, obs.infos[-1][1] if obs.infos else 0, obs.camera
     centre = gt[2] if gt is not None else np.array([0.0, 0.0, 0.75])
     t = (centre + np.random.default_rng(rid).normal(0, 0.005, (n, 3))).astype(np.float32)
     req = ScoreRequest(rid, "link-probe", obj, camera, frame_id, t, support=support, top_k=top_k,
-                       sent_ns=time.time_ns())
+                       sent_ns=time.time_ns(), keep_within=keep_within)
     for reply in s.get(keys.score(worker), payload=req.encode(), timeout=5.0):
         if reply.ok is None:
             continue
@@ -352,10 +356,12 @@ def _score_sizes(s, worker: str, obs: Observed, obj: str, n: int, supports: list
     if first is None or not first.ok:
         return [{"error": err or (first.error if first else "no reply")}]
     best = int(first.top_idx[int(np.argmax(first.best)), 0])
+    p = FilterParams()
+    keep = likelihood_reach(p.likelihood_sigma, p.reply_likelihood_floor)
     out = []
     for i, size in enumerate(supports):
         support = _nearest_rotations(obj, best, size)
-        req, data, reply, err = _probe_retrying(s, worker, obs, obj, n, support, 1_000_001 + i)
+        req, data, reply, err = _probe_retrying(s, worker, obs, obj, n, support, 1_000_001 + 2 * i)
         row: dict[str, Any] = {"particles": n, "support": int(req.support.size), "top_k": req.top_k,
                                "request_bytes": len(req.encode())}
         if reply is not None:
@@ -364,21 +370,13 @@ def _score_sizes(s, worker: str, obs: Observed, obj: str, n: int, supports: list
                 row["shrink"] = shrink_estimates(reply, data)
         else:
             row["error"] = err
+        # The filter's own form: a sparse reply (keep_within from its default parameters, docs/algorithm.md §8.1).
+        _, sdata, sreply, serr = _probe_retrying(s, worker, obs, obj, n, support, 1_000_002 + 2 * i, 8, keep)
+        row["sparse"] = ({"keep_within": round(keep, 4), "reply_bytes": len(sdata), "reply_ok": sreply.ok,
+                          "kept_fraction": round(float((sreply.support_sims > -1).mean()), 4) if sreply.ok else None}
+                         if sreply is not None else {"error": serr})
         out.append(row)
     return out
-
-
-def _implied_support(rows: list[dict[str, Any]], probes: list[dict[str, Any]]) -> None:
-    """Add to each row the support size S its measured bytes per reply imply: a reply grows by 2 N bytes (fp16)
-    per support rotation; the fixed part comes from a probe (top-k 8; larger top-k in full plans counts as S)."""
-    probe = next((p for p in probes if p.get("reply_ok")), None)
-    if probe is None:
-        return
-    n = probe["particles"]
-    fixed = probe["reply_bytes"] - 2 * n * probe["support"]
-    for r in rows:
-        per_reply = r.get("b_to_a_bytes_per_reply")
-        r["implied_support"] = None if per_reply is None else max(0, int((per_reply - fixed) / (2 * n)))
 
 
 def _sizes(values: list[int]) -> dict[str, Any] | None:
@@ -504,7 +502,6 @@ def run_bench(args: argparse.Namespace) -> dict[str, Any]:
     obs = bench.obs
     with obs.lock:
         infos, poses, status = list(obs.infos), list(obs.poses), list(obs.status)
-    _implied_support(bench.rows, bench.score_bytes)
     return {
         "bench": "link",
         "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
