@@ -44,8 +44,11 @@ def test_quick_link_bench_reports_rates_latency_and_bytes_each_way(mustard_model
     for size in (300, 1000, 2100):
         sparse = scores[size]["sparse"]
         assert sparse["reply_ok"] and 0 < sparse["kept_fraction"] <= 1, sparse
+        assert sparse["reply_bytes"] <= scores[size]["reply_bytes"] + 64, (size, sparse)
+        kept = sparse["kept_fraction"] * n * size  # 4 bytes each (uint16 column, float16 value)
         if sparse["kept_fraction"] < 0.5:
-            assert sparse["reply_bytes"] < scores[size]["reply_bytes"] * (2 * sparse["kept_fraction"] + 0.05)
+            dense_sims = 2 * n * size
+            assert sparse["reply_bytes"] <= scores[size]["reply_bytes"] - dense_sims + 4 * kept + 2 * n + 64, sparse
     for kind in ("frame_info", "pose_estimate", "worker_status"):
         assert 50 < r["message_bytes"][kind]["mean"] < 10_000, kind
     total = r["relay_total"]
