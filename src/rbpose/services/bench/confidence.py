@@ -6,7 +6,7 @@ frame's status under each candidate ``ok_threshold`` τ: a frame is `ok` at τ w
 confidence is ≥ τ. This is exact, not a model: ``ok_threshold`` changes the reported status only, never the
 track's life (``filter_worker/lifecycle.py``), so the run's poses are the same at every τ.
 
-The scenes are split by seed into a calibration set (``--calibrate-scenes``, default 0,1) and a check set (the
+Several runs (``--run`` repeated) are pooled. The scenes are split by seed into a calibration set (``--calibrate-scenes``, default 0,1) and a check set (the
 others). The chosen τ is the lowest of the grid whose rate of frames `ok` while more than ``--gross`` diameters
 off is at most ``--target`` on the calibration set; its figures on the check set say whether it holds on scenes
 it was not chosen on. Prints one JSON object.
@@ -26,7 +26,8 @@ __all__ = ["add_arguments", "run", "load_frames", "figures", "choose_threshold"]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--run", required=True, help="the --out folder of a `rbpose bench accuracy` run")
+    parser.add_argument("--run", required=True, action="append",
+                        help="the --out folder of a `rbpose bench accuracy` run (repeatable: the runs are pooled)")
     parser.add_argument("--calibrate-scenes", default="0,1", help="scene ids (seeds) to choose on (default 0,1)")
     parser.add_argument("--gross", type=float, default=0.5, help="grossly wrong: ADD(-S) above this many diameters")
     parser.add_argument("--wrong", type=float, default=0.1, help="wrong: ADD(-S) above this many diameters")
@@ -84,7 +85,8 @@ def _subset(frames: dict[str, np.ndarray], mask: np.ndarray) -> dict[str, np.nda
 def run(args: argparse.Namespace) -> int:
     lo, hi, step = (float(x) for x in args.grid.split(":"))
     grid = np.round(np.arange(lo, hi + step / 2, step), 4)
-    frames = load_frames(Path(args.run))
+    loaded = [load_frames(Path(r)) for r in args.run]
+    frames = {k: np.concatenate([f[k] for f in loaded]) for k in loaded[0]}
     cal_ids = {int(s) for s in args.calibrate_scenes.split(",") if s.strip()}
     in_cal = np.isin(frames["scene"], sorted(cal_ids))
     if not in_cal.any() or in_cal.all():
@@ -99,7 +101,7 @@ def run(args: argparse.Namespace) -> int:
             per_object[name] = {"before": figures(sub, -1.0, args.wrong, args.gross),
                                 "after": figures(sub, tau, args.wrong, args.gross)}
     report = {
-        "bench": "confidence", "run": str(args.run), "calibrate_scenes": sorted(cal_ids),
+        "bench": "confidence", "runs": [str(r) for r in args.run], "calibrate_scenes": sorted(cal_ids),
         "check_scenes": sorted(set(check["scene"].tolist())), "wrong_d": args.wrong, "gross_d": args.gross,
         "target": args.target, "chosen_ok_threshold": tau,
         "as_run": {"calibrate": figures(cal, -1.0, args.wrong, args.gross),
