@@ -75,9 +75,10 @@ class FilterParams:
     # fast encoder (tracked crops score 0.95-0.99, a fully occluded object 0.6-0.7; rbpose demo, 2026-12).
     confidence_threshold: float = 0.85
     # Best similarity a measured frame needs to be *reported* `ok` (else `stale`); None = confidence_threshold.
-    # Status only: the track's life (bad frames, loss, search) follows confidence_threshold. Set over the
-    # hard-scene benchmark (docs/algorithm.md §13.1): the lowest value keeping `ok` while > 0.5 d off at <= 1 % of
-    # the frames of seeds 0-1, checked on seed 2.
+    # Status only: the track's life (bad frames, loss, search) follows confidence_threshold. Not set by default:
+    # 0.955 (`rbpose bench confidence` over the hard-scene benchmark) cuts frames `ok` while > 0.5 d off from 9 %
+    # to 0.1 % there, but a plain synthetic scene tracked right scores 0.89-0.90 and would never be `ok`: the
+    # similarity's level depends on the scene (docs/algorithm.md §11.1).
     ok_threshold: float | None = None
     lost_after_frames: int = 5  # consecutive bad frames before the track is "lost"
     lost_noise_factor: float = 3.0  # translation noise multiplier while lost

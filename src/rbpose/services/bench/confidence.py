@@ -6,10 +6,11 @@ frame's status under each candidate ``ok_threshold`` τ: a frame is `ok` at τ w
 confidence is ≥ τ. This is exact, not a model: ``ok_threshold`` changes the reported status only, never the
 track's life (``filter_worker/lifecycle.py``), so the run's poses are the same at every τ.
 
-Several runs (``--run`` repeated) are pooled. The scenes are split by seed into a calibration set (``--calibrate-scenes``, default 0,1) and a check set (the
-others). The chosen τ is the lowest of the grid whose rate of frames `ok` while more than ``--gross`` diameters
-off is at most ``--target`` on the calibration set; its figures on the check set say whether it holds on scenes
-it was not chosen on. Prints one JSON object.
+Several runs (``--run`` repeated) are pooled. The scenes are split by seed into a calibration set
+(``--calibrate-scenes``, default 0,1) and a check set (the others). The chosen τ is the lowest of the grid
+whose rate of frames `ok` while more than ``--gross`` diameters off is at most ``--target`` on the
+calibration set; its figures on the check set say whether it holds on scenes it was not chosen on.
+Prints one JSON object.
 """
 
 from __future__ import annotations
