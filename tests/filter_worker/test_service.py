@@ -78,7 +78,7 @@ def test_track_publishes_poses_then_goes_stale_without_worker(services, frames):
         ids = [p.frame_id for p in got]
         assert ids == sorted(ids) and len(set(ids)) == len(ids), "poses must follow frame order, once each"
         ok = [p for p in got if p.status == "ok"]
-        assert ok, [p.status for p in got]
+        assert ok, [(p.status, round(p.confidence, 3)) for p in got]
         assert "total" in ok[-1].latency_ms and "score_roundtrip" in ok[-1].latency_ms
         assert 0 <= ok[-1].latency_ms["frame_in"] <= ok[-1].latency_ms["total"]
         assert np.allclose(ok[-1].covariance, ok[-1].covariance.T)
