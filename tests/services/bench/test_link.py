@@ -48,7 +48,8 @@ def test_quick_link_bench_reports_rates_latency_and_bytes_each_way(mustard_model
         kept = sparse["kept_fraction"] * n * size  # 4 bytes each (uint16 column, float16 value)
         if sparse["kept_fraction"] < 0.5:
             dense_sims = 2 * n * size
-            assert sparse["reply_bytes"] <= scores[size]["reply_bytes"] - dense_sims + 4 * kept + 2 * n + 64, sparse
+            # (+ 256: the four sparse fields' names and array headers)
+            assert sparse["reply_bytes"] <= scores[size]["reply_bytes"] - dense_sims + 4 * kept + 2 * n + 256, sparse
     for kind in ("frame_info", "pose_estimate", "worker_status"):
         assert 50 < r["message_bytes"][kind]["mean"] < 10_000, kind
     total = r["relay_total"]
