@@ -42,8 +42,8 @@ class FilterParams:
     likelihood_sigma: float = 0.02
     global_top_k: int = 8  # per-particle global top-k codebook entries requested with every scoring plan
     topk_floor: float = 1e-3  # minimum probability given to a particle's global top-k entries (new modes)
-    # Tracking replies leave out the support similarities whose likelihood is below this fraction of the
-    # frame's best (they change no particle's marginal by more than this; docs/algorithm.md §8.1); 0: every one.
+    # Tracking replies leave out the support similarities whose likelihood is below this fraction of the best
+    # support entry's (they move no particle's marginal by more than that; docs/algorithm.md §8.1); 0: dense.
     reply_likelihood_floor: float = 1e-12
 
     # --- translation motion (§7), per reference frame interval

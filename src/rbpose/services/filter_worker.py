@@ -25,6 +25,16 @@ def parse_params(items: list[str]) -> dict:
     return out
 
 
+def checked_params(items: list[str]) -> dict:
+    """``--param`` items parsed (:func:`parse_params`) and checked against the filter's parameters; raises
+    ``ValueError`` naming the bad one (unknown, wrong type, out of range)."""
+    from rbpose.filter_worker.params import FilterParams
+
+    given = parse_params(items)
+    FilterParams().override(**given)  # validated on construction
+    return given
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_bus_arguments(parser)
     parser.add_argument("--id", dest="filter_id", help="filter id (default filter-<host>-<pid>)")

@@ -108,3 +108,12 @@ def test_pooled_figures_and_markdown_section() -> None:
     assert "lockstep" in md and "git abc;" in md and "| **pooled** |" in md
     assert "| hidden_jump | o | hidden_jump scenes |" in md and "100 % (0.10 s)" in md and "0 % of 1 (1 never)" in md
     assert isinstance(report["machine"]["amx"], bool) and report["machine"]["cores"] >= 1
+
+
+def test_a_bad_filter_parameter_is_refused_before_any_scene_is_generated(tmp_path: Path) -> None:
+    cache = tmp_path / "cache"
+    r = subprocess.run([sys.executable, "-m", "rbpose.services.cli", "bench", "accuracy", "--kinds", "plain",
+                        "--seeds", "1", "--frames", "2", "--cache", str(cache), "--out", str(tmp_path / "out"),
+                        "--param", "no_such_param=1", "--quiet"], capture_output=True, text=True, timeout=120)
+    assert r.returncode != 0 and "no_such_param" in r.stderr and "--param" in r.stderr, r.stderr[-1500:]
+    assert not cache.exists() or not any(cache.iterdir())

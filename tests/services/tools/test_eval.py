@@ -141,6 +141,16 @@ def test_eval_unknown_object_id_is_a_clear_error(dataset: Path, mustard_model: P
     assert not (tmp_path / "out" / "metrics.json").exists()
 
 
+def test_eval_bad_filter_parameter_is_a_clear_error(dataset: Path, mustard_model: Path, tmp_path: Path) -> None:
+    for bad, named in (("no_such_param=1", "no_such_param"), ("likelihood_sigma=-1", "likelihood_sigma"),
+                       ("ok_threshold", "NAME=VALUE")):
+        r = run_rbpose("eval", "--dataset", str(dataset), "--model", f"{OBJ_ID}={mustard_model}", "--param", bad,
+                       "--out", str(tmp_path / "out"))
+        assert r.returncode == 2, (bad, r.stderr[-1000:])
+        assert "--param" in r.stderr and named in r.stderr and "Traceback" not in r.stderr, (bad, r.stderr[-1000:])
+    assert not (tmp_path / "out" / "metrics.json").exists()
+
+
 # ----------------------------------------------------------------------------- the pure part (bop_eval)
 
 

@@ -297,9 +297,14 @@ def run(args: argparse.Namespace) -> int:
     from rbpose.scene.assets import ensure_assets
     from rbpose.scene.hard_scenes import FAMILIES, ensure_dataset, kinds_by_name
     from rbpose.scene.objects import get_object
+    from rbpose.services.filter_worker import checked_params
 
     if args.seeds < 1 or args.frames < 2 or args.fps < 0 or args.particles < 1 or args.lost_within < 0:
         raise ValueError("--seeds >= 1, --frames >= 2, --fps >= 0, --particles >= 1 and --lost-within >= 0")
+    try:  # refused here, not after the scenes are generated
+        checked_params(args.param)
+    except (ValueError, TypeError) as exc:
+        raise ValueError(f"--param: {exc}") from None
     kinds = kinds_by_name([k.strip() for k in args.kinds.split(",") if k.strip()] if args.kinds else None)
     t0 = time.monotonic()
     date = datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC")

@@ -54,6 +54,7 @@ from rbpose.proto import (
     WorkerStatus,
     keys,
 )
+from rbpose.proto.messages import DROPPED_SIMILARITY
 
 from ..launcher import ProcessGroup, free_port
 
@@ -373,7 +374,8 @@ def _score_sizes(s, worker: str, obs: Observed, obj: str, n: int, supports: list
         # The filter's own form: a sparse reply (keep_within from its default parameters, docs/algorithm.md §8.1).
         _, sdata, sreply, serr = _probe_retrying(s, worker, obs, obj, n, support, 1_000_002 + 2 * i, 8, keep)
         row["sparse"] = ({"keep_within": round(keep, 4), "reply_bytes": len(sdata), "reply_ok": sreply.ok,
-                          "kept_fraction": round(float((sreply.support_sims > -1).mean()), 4) if sreply.ok else None}
+                          "kept_fraction": round(float((sreply.support_sims != DROPPED_SIMILARITY).mean()), 4)
+                          if sreply.ok else None}
                          if sreply is not None else {"error": serr})
         out.append(row)
     return out

@@ -125,6 +125,7 @@ class EvalPlan:
     scenes: list[ScenePlan]
     skipped_objects: dict[int, str]
     gt_reorthonormalised: int = 0  # ground-truth rotations repaired on reading (rbpose.scene.bop.orthonormalised)
+    filter_params: dict = field(default_factory=dict)  # the checked --param overrides of every track
 
 
 def _int_list(value: str | None, flag: str) -> list[int] | None:
@@ -284,7 +285,7 @@ def plan_evaluation(args: argparse.Namespace) -> EvalPlan:
         raise EvalInputError(f"--fps must be >= 0 (0: as fast as possible), got {args.fps}")
     if args.particles < 1:
         raise EvalInputError(f"--particles must be >= 1, got {args.particles}")
-    _filter_params(args)
+    filter_params = _filter_params(args)
     per_frame = getattr(args, "per_frame", False)
     if args.init == "perturbed" and not per_frame:
         raise EvalInputError("--init perturbed starts every instance of every image: use it with --per-frame")
@@ -316,7 +317,8 @@ def plan_evaluation(args: argparse.Namespace) -> EvalPlan:
     if repaired:
         log.warning("%d ground-truth rotations were re-orthonormalised on reading (stored with limited precision)",
                     repaired)
-    return EvalPlan(path.resolve(), dataset.split_dir, dataset.split, objects, models, plans, skipped, repaired)
+    return EvalPlan(path.resolve(), dataset.split_dir, dataset.split, objects, models, plans, skipped, repaired,
+                    filter_params)
 
 
 def _check_model_frame(dataset, obj_id: int, spec: ObjectSpec) -> None:
@@ -354,15 +356,12 @@ def _models_dir(plan: EvalPlan, root: Path) -> Path:
 
 def _filter_params(args: argparse.Namespace) -> dict:
     """The ``--param`` overrides, checked against the filter's parameters (EvalInputError naming the bad one)."""
-    from rbpose.filter_worker.params import FilterParams, ParamsError
-    from rbpose.services.filter_worker import parse_params
+    from rbpose.services.filter_worker import checked_params
 
     try:
-        given = parse_params(getattr(args, "param", []))
-        FilterParams().override(**given)
-    except (ValueError, ParamsError, TypeError) as exc:
+        return checked_params(getattr(args, "param", []))
+    except (ValueError, TypeError) as exc:
         raise EvalInputError(f"--param: {exc}") from None
-    return given
 
 
 @contextmanager
@@ -535,7 +534,7 @@ def write_outputs(plan: EvalPlan, args: argparse.Namespace, out: Path, estimates
         "init": args.init,
         "fps": args.fps,
         "particles": args.particles,
-        "filter_params": _filter_params(args),
+        "filter_params": plan.filter_params,
         "scenes": [sp.scene_id for sp in plan.scenes],
         "object_ids": {spec.name: oid for oid, spec in sorted(plan.objects.items())},
         "models": {str(oid): str(f) for oid, f in sorted(plan.models.items())},
