@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from rbpose.filter_worker.lifecycle import TRANSITIONS, Event, Lifecycle, Outcome, Phase
+from rbpose.filter_worker.lifecycle import TRANSITIONS, Event, Lifecycle, Outcome, Phase, TrackLevel
 from rbpose.filter_worker.params import FilterParams
 
 P = FilterParams()  # confidence_threshold 0.85, lost_after_frames 5, confirm_frames 5, confirm_margin 0.03
@@ -125,3 +125,41 @@ def test_the_ok_threshold_changes_what_is_reported_not_the_life_of_the_track():
     low.start(from_outside=True)
     low.measured(0.8)
     assert low.status == "stale"
+
+
+def test_the_relative_rule_reports_a_drop_below_the_tracks_level_stale_and_changes_nothing_else():
+    plain, rel = started(), Lifecycle(P.override(ok_margin=0.02))
+    rel.start(from_outside=True)
+    seq = [0.97] * 10 + [0.91] * 10 + [0.965] * 3 + [0.80] * 5
+    statuses = []
+    for c in seq:
+        assert plain.measured(c) == rel.measured(c)
+        assert plain.phase is rel.phase and plain.bad_frames == rel.bad_frames and plain.reference == rel.reference
+        statuses.append(rel.status)
+    # first frame INITIALISING -> TRACKING is ok; the drop to 0.91 (below 0.97 - 0.02) is stale though above
+    # the confidence threshold; back at the level it is ok again; the bad frames end in lost as without the rule
+    assert statuses[1:10] == ["ok"] * 9 and statuses[10:20] == ["stale"] * 10
+    assert statuses[20:23] == ["ok"] * 3 and rel.lost and plain.lost
+    # a level is the track's own: a dim track scoring 0.89 throughout stays ok
+    dim = Lifecycle(P.override(ok_margin=0.02))
+    dim.start(from_outside=True)
+    for _ in range(20):
+        dim.measured(0.89)
+    assert dim.status == "ok"
+    # a start from outside forgets the level
+    rel.start(from_outside=True)
+    rel.measured(0.89)
+    rel.measured(0.89)
+    assert rel.status == "ok"
+
+
+def test_the_level_follows_confirming_frames_and_decays_towards_the_others():
+    level = TrackLevel(margin=0.02, follow=0.5, decay=0.0)
+    assert level.judge(0.96) and level.value == 0.96
+    assert level.judge(0.95) and level.value == pytest.approx(0.955)
+    assert not level.judge(0.90) and level.value == pytest.approx(0.955)  # decay 0: never lowered by it
+    decaying = TrackLevel(margin=0.02, follow=0.5, decay=0.5)
+    decaying.judge(0.96)
+    assert not decaying.judge(0.90) and decaying.value == pytest.approx(0.93)
+    assert decaying.judge(0.91)  # the level came down to it
+    assert TrackLevel(margin=None).judge(0.1)

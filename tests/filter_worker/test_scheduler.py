@@ -32,13 +32,14 @@ class Rig:
     """A scheduler with a fake clock, one object served from a synthetic codebook, and a scorer that answers
     requests with the synthetic measurement model for a known true pose."""
 
-    def __init__(self, filter_id: str = "f0", gpus=("gpuA",), reply_timeout_ms: float = 250.0, seed: int = 0):
+    def __init__(self, filter_id: str = "f0", gpus=("gpuA",), reply_timeout_ms: float = 250.0, seed: int = 0,
+                 max_in_flight: int = 1):
         self.t = 100.0
         self.refused: list[tuple[str, str]] = []
         catalog = ModelCatalog()
         catalog.add(OBJ, grid_codebook())
         self.sched = FilterScheduler(
-            FilterOptions(filter_id, reply_timeout_ms=reply_timeout_ms, seed=seed),
+            FilterOptions(filter_id, reply_timeout_ms=reply_timeout_ms, seed=seed, max_in_flight=max_in_flight),
             catalog,
             clock=lambda: self.t,
             wall_ns=lambda: int(self.t * 1e9),
@@ -136,6 +137,55 @@ def test_frame_reply_pose_and_latest_wins_while_outstanding():
     assert np.linalg.norm(pose3.translation_m - T[:3, 3]) < 0.02
 
 
+def test_two_in_flight_a_frame_goes_out_before_the_reply_and_each_reply_publishes_its_frame():
+    """max_in_flight 2: the round trip no longer sets the pose period. Frames 0 and 1 go out at once; frame 2,
+    arriving while both are out, waits (latest wins) and goes out with the reply to 0; every frame gets a pose."""
+    rig = Rig(max_in_flight=2)
+    rig.start()
+    (s0,) = sends(rig.frame(0))
+    rig.t += 0.033
+    (s1,) = sends(rig.frame(1))  # planned on top of frame 0's unmeasured prediction
+    rig.t += 0.033
+    assert rig.frame(2) == [] and rig.sched.tracks["t1"].next_info.frame_id == 2
+    out = rig.reply(s0)
+    assert [p.frame_id for p in poses(out)] == [0] and [s.request.frame_id for s in sends(out)] == [2]
+    (s2,) = sends(out)
+    rig.t += 0.033
+    assert rig.frame(3) == []  # two out (1 and 2): waits
+    out = rig.reply(s1)
+    (s3,) = sends(out)
+    assert [p.frame_id for p in poses(out)] == [1] and s3.request.frame_id == 3
+    (pose2,) = poses(rig.reply(s2))
+    rig.t += 0.033
+    (s4,) = sends(rig.frame(4))  # one out (3): goes out at once
+    for fid, send in ((3, s3), (4, s4)):
+        (pose,) = poses(rig.reply(send))
+        assert pose.frame_id == fid and pose.status == "ok"
+        assert np.linalg.norm(pose.translation_m - rig.obj.pose(fid)[:3, 3]) < 0.02
+    assert pose2.frame_id == 2 and rig.sched.tracks["t1"].counters["skipped_frames"] == 0
+    tracker = rig.sched.tracks["t1"].tracker
+    assert tracker.counters["missed_replies"] == 0 and tracker.counters["late_replies"] == 0
+    assert tracker.counters["updates"] == 5
+
+
+def test_two_in_flight_a_newer_reply_supersedes_the_older_request():
+    rig = Rig(max_in_flight=2)
+    rig.start()
+    (s0,) = sends(rig.frame(0))
+    rig.reply(s0)
+    (s1,) = sends(rig.frame(1))
+    (s2,) = sends(rig.frame(2))
+    (pose,) = poses(rig.reply(s2))  # the reply to frame 1 is overtaken
+    assert pose.frame_id == 2 and pose.status == "ok" and not rig.sched.tracks["t1"].in_flight
+    assert rig.reply(s1) == []  # and ignored when it comes
+    assert rig.sched.tracks["t1"].tracker.counters["missed_replies"] == 1
+    # one at a time (the default) the second frame waits instead
+    one = Rig()
+    one.start()
+    sends(one.frame(0))
+    assert one.frame(1) == []
+
+
 def test_late_reply_is_given_up_and_the_frame_published_stale():
     rig = Rig(reply_timeout_ms=250)
     rig.start()
@@ -162,10 +212,10 @@ def test_reply_that_never_comes_is_abandoned_without_new_frames():
     sends(rig.frame(0))
     rig.t += 0.99
     rig.sched.expire()
-    assert rig.sched.tracks["t1"].outstanding is not None
+    assert rig.sched.tracks["t1"].in_flight
     rig.t += 0.02  # > 4 × 0.25 s
     rig.sched.expire()
-    assert rig.sched.tracks["t1"].outstanding is None and rig.sched.counters["timeouts"] == 1
+    assert not rig.sched.tracks["t1"].in_flight and rig.sched.counters["timeouts"] == 1
 
 
 def test_worker_failover_and_no_worker():

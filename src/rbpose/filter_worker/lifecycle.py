@@ -27,7 +27,7 @@ from enum import Enum
 
 from .params import FilterParams
 
-__all__ = ["Event", "Lifecycle", "Outcome", "Phase", "TRANSITIONS"]
+__all__ = ["Event", "Lifecycle", "Outcome", "Phase", "TrackLevel", "TRANSITIONS"]
 
 
 class Phase(Enum):
@@ -73,6 +73,42 @@ TRANSITIONS: dict[tuple[Phase, Event], Phase] = {
 
 
 @dataclass
+class TrackLevel:
+    """The similarity this track's confirmed frames score, and whether a frame stays within ``margin`` of it
+    (docs/algorithm.md §11.1, the relative `ok` rule). Pure; the status is its only user, so it changes no pose.
+
+    The fast encoder's similarity level depends on the scene (0.89 for a right track in one plain scene, 0.97 in
+    another) while a track that slides onto a lookalike drops within its own scene (0.97 → 0.91). A frame that
+    passed the absolute thresholds *confirms* when it scores at least ``value − margin``; the level follows the
+    confirming frames with weight ``follow`` (an average) and the others with weight ``decay`` (0: a level is
+    never lowered by frames that do not reach it). ``margin`` None: no relative rule, every frame confirms.
+    """
+
+    margin: float | None = None
+    follow: float = 0.05
+    decay: float = 0.0
+    value: float | None = None  # None until the first frame judged
+
+    def judge(self, confidence: float) -> bool:
+        """Whether a frame of best similarity ``confidence`` (that passed the absolute thresholds) confirms the
+        track's level; updates the level with it."""
+        c = float(confidence)
+        if self.margin is None:
+            return True
+        if self.value is None:
+            self.value = c
+            return True
+        if c >= self.value - self.margin:
+            self.value += self.follow * (c - self.value)
+            return True
+        self.value += self.decay * (c - self.value)
+        return False
+
+    def reset(self) -> None:
+        self.value = None
+
+
+@dataclass
 class Lifecycle:
     """The state of one track's life and the counters its transitions read (``params``: the thresholds)."""
 
@@ -84,21 +120,32 @@ class Lifecycle:
     frames_since_search: int = 0  # predicted frames since the last global search, while lost
     measured_last: bool = False  # whether the last frame was measured (ok) or only predicted (stale)
     confidence: float = 0.0  # the last measured frame's best similarity
+    confirmed: bool = False  # whether the last measured frame confirmed the pose (its status is `ok`)
+    level: TrackLevel | None = None  # the relative `ok` rule's state (from the params when None)
+
+    def __post_init__(self) -> None:
+        if self.level is None:
+            p = self.params
+            self.level = TrackLevel(p.ok_margin, p.ok_level_follow, p.ok_level_decay)
 
     # -- what the track shows ------------------------------------------------------------------------------
     @property
     def status(self) -> str:
         """``initialising`` | ``ok`` | ``stale`` | ``lost`` (a find on probation is not a track yet). ``ok`` only
         for a frame whose own measurement confirms the pose (scored at or above the confidence threshold and the
-        ``ok_threshold``); a frame only predicted, or measured below them, is ``stale``: a consumer must not act
-        on it."""
+        ``ok_threshold``, and within ``ok_margin`` of the track's level when that is set); a frame only
+        predicted, or measured below them, is ``stale``: a consumer must not act on it."""
         if self.phase in (Phase.EMPTY, Phase.INITIALISING) or self.probation_left > 0:
             return "initialising"
         if self.phase is Phase.LOST:
             return "lost"
+        return "ok" if self.measured_last and self.confirmed else "stale"
+
+    def _passes_thresholds(self) -> bool:
+        """Whether the last measured frame, in the phase it led to, passes the absolute thresholds of `ok`."""
         p = self.params
         needed = p.confidence_threshold if p.ok_threshold is None else max(p.confidence_threshold, p.ok_threshold)
-        return "ok" if self.measured_last and self.confidence >= needed else "stale"
+        return self.phase is Phase.TRACKING and self.probation_left == 0 and self.confidence >= needed
 
     @property
     def search_due(self) -> bool:
@@ -125,6 +172,7 @@ class Lifecycle:
         if from_outside:
             self.reference = None
             self.probation_left = 0
+            self.level.reset()
 
     def found(self) -> None:
         """A global search found a candidate: on probation if the track has a reference level to meet."""
@@ -143,7 +191,12 @@ class Lifecycle:
     def measured(self, confidence: float) -> tuple[Outcome, ...]:
         """A measured frame of best similarity ``confidence``: classify it, take the transition, and say what
         the filter must do about it (none, one, or CONFIRMED then LOST: a find confirmed on a bad frame that
-        was the last one allowed)."""
+        was the last one allowed). Then judge whether the frame is reported `ok` (:attr:`status`)."""
+        outcomes = self._transition(confidence)
+        self.confirmed = self._passes_thresholds() and self.level.judge(self.confidence)
+        return outcomes
+
+    def _transition(self, confidence: float) -> tuple[Outcome, ...]:
         p = self.params
         self.confidence = float(confidence)
         self.measured_last = True

@@ -1,4 +1,4 @@
-"""Translation motion models in (u, v, z) (docs/algorithm.md §7).
+"""Motion models: translation in (u, v, z) and the rotation diffusion (docs/algorithm.md §7).
 
 A particle's translation is parametrised as its image centre (u, v) in pixels and depth z in metres. The
 noise figures of :class:`~rbpose.filter_worker.params.FilterParams` (σ_uv, σ_z) are per reference frame
@@ -11,7 +11,8 @@ interval dt:
   ``v̄`` is the track's mean displacement per reference interval estimated from consecutive estimates
   (:func:`velocity_from_means`) and α the damping.
 
-Depth is clipped to ``[min_depth_m, max_depth_m]`` so no particle ever sits behind the camera.
+Depth is clipped to ``[min_depth_m, max_depth_m]`` so no particle ever sits behind the camera. Rotations
+diffuse on the codebook graph, linearly in time (:func:`diffusion_schedule`, :func:`diffused_rotations`).
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import numbers
 import numpy as np
 
 from rbpose.filter_worker.params import FilterParams
+from rbpose.filter_worker.rotation import RotationGraph, RotationPosterior
 
 __all__ = ["interval_ratio", "motion_noise_std", "predict_uvz", "velocity_from_means"]
 
@@ -70,3 +72,42 @@ def velocity_from_means(
     """Mean displacement (3,) per reference interval between two estimates (u, v, z) ``elapsed_s`` apart."""
     ratio = interval_ratio(elapsed_s, params)
     return (np.asarray(current, dtype=np.float64) - np.asarray(previous, dtype=np.float64)) / ratio
+
+
+def diffusion_schedule(ratio: float, p: FilterParams) -> tuple[int, float]:
+    """(steps, lazy fraction per step) of the rotation diffusion over ``ratio`` reference intervals.
+
+    The diffusion is a Wiener process on the codebook graph: its variance grows linearly in time, one full
+    step of the σ_ref kernel (``rotation_diffusion_deg``) per reference interval, whatever the frame rate.
+    An interval is ``steps = ceil(ratio)`` lazy steps of fraction ``min(1, ratio / steps)`` each
+    (:meth:`RotationGraph.diffusion_operator`: a lazy step's variance is exactly that fraction of a full
+    step's), so 60 fps gets two half steps where 30 fps gets one full step, and a 1.05 interval of a 30 fps
+    camera 2 × 0.525 — variance ∝ dt, per second independent of the frame rate. An interval within 0.1 % of
+    a whole number of reference intervals takes that many full steps (nanosecond stamps at 30 fps are
+    33333333 or 33333334 ns apart: one step each, not two half steps). Long gaps are capped at
+    ``max_diffusion_steps`` full steps. (Narrowing σ instead was not linear: on the 10° grid
+    half the variance per step realised 0.36 of a full step, a quarter 0.07, so 60 fps got 73 % and 120 fps
+    29 % of the intended diffusion per second.)
+    """
+    if p.rotation_diffusion_deg <= 0:
+        return 0, 0.0
+    steps = int(min(p.max_diffusion_steps, max(1, math.ceil(ratio - 1e-3))))
+    return steps, min(1.0, ratio / steps)
+
+
+def diffused_rotations(
+    graph: RotationGraph, rotations: RotationPosterior, weights: np.ndarray, dt: float, p: FilterParams
+) -> tuple[RotationPosterior, int]:
+    """The rotation posteriors diffused over ``dt`` s (docs/algorithm.md §7, :func:`diffusion_schedule`), and
+    how many times the support was cut back to ``support_max_size`` first: frames without a measurement (stale,
+    lost) and long gaps would dilate it step after step until it is the whole codebook (≈ 20 ms per frame at
+    M = 15,000, several times that on a loaded CPU). ``weights`` (N,): the particles' normalised weights."""
+    steps, fraction = diffusion_schedule(interval_ratio(dt, p), p)
+    sigma = math.radians(p.rotation_diffusion_deg)
+    cuts = 0
+    for _ in range(steps):
+        if rotations.size > p.support_max_size:
+            rotations = rotations.pruned(weights, p.support_max_size, p.support_min_mass)
+            cuts += 1
+        rotations = graph.diffuse(rotations, sigma, 1, fraction)
+    return rotations, cuts

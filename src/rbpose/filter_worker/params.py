@@ -80,6 +80,12 @@ class FilterParams:
     # to 0.1 % there, but a plain synthetic scene tracked right scores 0.89-0.90 and would never be `ok`: the
     # similarity's level depends on the scene (docs/algorithm.md §11.1).
     ok_threshold: float | None = None
+    # The relative `ok` rule (lifecycle.TrackLevel, docs/algorithm.md §11.1): a measured frame is reported `ok` only
+    # while it scores at least the track's own level − ok_margin; the level follows the frames that do with weight
+    # ok_level_follow and the others with ok_level_decay. None = off. Status only, like ok_threshold.
+    ok_margin: float | None = None
+    ok_level_follow: float = 0.05
+    ok_level_decay: float = 0.0
     lost_after_frames: int = 5  # consecutive bad frames before the track is "lost"
     lost_noise_factor: float = 3.0  # translation noise multiplier while lost
 
@@ -144,7 +150,8 @@ class FilterParams:
                 raise ParamsError(f"{name} must be a non-negative number, got {v!r}")
         unit = (("velocity_damping", 0.0, 1.0), ("ess_threshold", 0.0, 1.0), ("topk_floor", 0.0, 0.5),
                 ("support_min_mass", 0.0, 0.1), ("mode_min_mass", 0.0, 1.0), ("box_depth_spread", 0.0, 0.95),
-                ("confidence_threshold", -1.0, 1.0), ("reply_likelihood_floor", 0.0, 0.5))
+                ("confidence_threshold", -1.0, 1.0), ("reply_likelihood_floor", 0.0, 0.5),
+                ("ok_level_follow", 0.0, 1.0), ("ok_level_decay", 0.0, 1.0))
         for name, lo, hi in unit:
             v = getattr(self, name)
             if not _is_real(v) or not (lo <= v <= hi):
@@ -161,6 +168,9 @@ class FilterParams:
         ok = self.ok_threshold
         if ok is not None and (not _is_real(ok) or not (-1.0 <= ok <= 1.0)):
             raise ParamsError(f"ok_threshold must be None or a number in [-1, 1], got {ok!r}")
+        om = self.ok_margin
+        if om is not None and (not _is_real(om) or not (0.0 <= om <= 1.0)):
+            raise ParamsError(f"ok_margin must be None or a number in [0, 1], got {om!r}")
         st = self.search_threshold
         if st is not None and (not _is_real(st) or not (-1.0 <= st <= 1.0)):
             raise ParamsError(f"search_threshold must be None or a number in [-1, 1], got {st!r}")

@@ -52,9 +52,16 @@ from rbpose.common.roi import box_depth, crop_side_px, search_grid
 from rbpose.filter_worker.lifecycle import Lifecycle, Outcome, Phase
 from rbpose.filter_worker.likelihood import log_similarity_likelihood, similarity_likelihood
 from rbpose.filter_worker.lookalikes import LookalikeMemory
-from rbpose.filter_worker.motion import interval_ratio, motion_noise_std, predict_uvz, velocity_from_means
+from rbpose.filter_worker.motion import (
+    diffused_rotations,
+    interval_ratio,
+    motion_noise_std,
+    predict_uvz,
+    velocity_from_means,
+)
 from rbpose.filter_worker.params import FilterParams
 from rbpose.filter_worker.particles import TranslationParticles
+from rbpose.filter_worker.pending import PendingPlan, answered, replayed_prediction
 from rbpose.filter_worker.replies import FrameOrder, ScoreError, Scores, checked_scores
 from rbpose.filter_worker.resampling import normalise_log_weights, systematic_resample
 from rbpose.filter_worker.rotation import (
@@ -143,13 +150,6 @@ class TrackEstimate:
     support_size: int = 0
 
 
-@dataclass
-class _Pending:
-    plan: ScoringPlan
-    uvz: np.ndarray | None = None  # candidates of an init / search plan
-    jitter: np.ndarray | None = None  # (C, 3) half-widths to spread particles drawn from the candidates
-
-
 class RBPFTracker:
     """PoseRBPF track of one object in one camera.
 
@@ -185,8 +185,8 @@ class RBPFTracker:
         self.counters: dict[str, int] = dict.fromkeys(COUNTERS, 0)
         self.life = Lifecycle(self.params)  # the track's life: docs/algorithm.md §11, lifecycle.py
         self.lookalikes = LookalikeMemory(self._crop_side_px)  # rejected finds' regions (lookalikes.py)
-        self._pending: _Pending | None = None
-        self._pending_search: _Pending | None = None
+        self._pending: list[PendingPlan] = []  # oldest first; two only when pipelined (docs/algorithm.md §11.6)
+        self._pending_search: PendingPlan | None = None
         self._box_candidates: np.ndarray | None = None
         self._velocity = np.zeros(3)
         self._last_mean_uvz: np.ndarray | None = None
@@ -208,6 +208,12 @@ class RBPFTracker:
     def confidence(self) -> float:
         """The last scored frame's best similarity."""
         return self.life.confidence
+
+    @property
+    def pipelinable(self) -> bool:
+        """Whether the next frame can be planned on top of the one tracking plan pending (:meth:`plan`)."""
+        return (len(self._pending) == 1 and self._pending[0].plan.kind == "track" and not self.life.lost
+                and self._box_candidates is None)
 
     @property
     def global_search_due(self) -> bool:
@@ -291,7 +297,7 @@ class RBPFTracker:
         plan = ScoringPlan(self._translations(cand), None, p.global_top_k, "search", frame_id)
         if self._pending_search is not None:
             self.counters["missed_replies"] += 1
-        self._pending_search = _Pending(plan, cand, jit)
+        self._pending_search = PendingPlan(plan, cand, jit)
         self.life.searched()
         self.counters["global_searches"] += 1
         return plan
@@ -301,7 +307,7 @@ class RBPFTracker:
         similarity reaches ``search_threshold`` (default: ``confidence_threshold``). Returns whether the
         object was found."""
         pending = self._pending_search
-        if not self._reply_matches(pending, frame_id):
+        if answered([] if pending is None else [pending], frame_id, self.counters) is None:
             return False
         scores = self.lookalikes.suppressed(pending.uvz, self._validated(result, pending.plan))
         threshold = self.params.search_threshold
@@ -324,23 +330,29 @@ class RBPFTracker:
         return True
 
     # ------------------------------------------------------------------------------------------------ frames
-    def plan(self, dt: float, frame_id: int | None = None) -> ScoringPlan | None:
+    def plan(self, dt: float, frame_id: int | None = None, pipelined: bool = False) -> ScoringPlan | None:
         """Predict the state by ``dt`` seconds and say what to score for frame ``frame_id``.
 
         Resamples first when ESS < ess_threshold · N. Returns None (and counts it) for a frame id not newer
         than the last one, and None while the track is lost: the frame is predicted but not scored (only a
         global search re-initialises a lost track). A plan still pending (its reply never came) is dropped
-        and counted.
+        and counted — unless ``pipelined`` and it is the one tracking plan pending: then this frame is planned
+        on top of its unmeasured prediction, without resampling, and both stay pending (docs/algorithm.md
+        §11.6); the older reply reweights the particles it was made for and this prediction is replayed from
+        that posterior with the same translation draws.
         """
-        if not self._begin_frame("plan", dt, frame_id):
+        keep = pipelined and self.pipelinable
+        if not self._begin_frame("plan", dt, frame_id, keep_pending=keep):
             return None
         if self._box_candidates is not None:
             cand = self._box_candidates
             jitter = np.tile(motion_noise_std(self.params.frame_interval_s, self.params), (cand.shape[0], 1))
             plan = ScoringPlan(self._translations(cand), None, self.params.global_top_k, "init", frame_id)
-            self._pending = _Pending(plan, cand, jitter)
+            self._pending = [PendingPlan(plan, cand, jitter)]
             return plan
-        self._predict(dt)
+        if keep:
+            self._pending[0].base = (self.particles, self.rotations, self._elapsed_s)
+        ancestors = self._predict(dt)
         if self.life.lost:
             # docs/algorithm.md §11.4. Scoring the drifting particles of a lost track lets the relative likelihood pull
             # them to whatever looks most like the object, and revive the track there: measured in the demo,
@@ -354,7 +366,8 @@ class RBPFTracker:
             "track",
             frame_id,
         )
-        self._pending = _Pending(plan)
+        self._pending.append(PendingPlan(plan, uvz=self.particles.uvz, dt=dt, prior=self.rotations,
+                                         ancestors=ancestors if keep else None))
         return plan
 
     def predict_only(self, dt: float, frame_id: int | None = None) -> bool:
@@ -372,30 +385,45 @@ class RBPFTracker:
         (docs/CONTRACTS.md). Raises :class:`ScoreError` (state unchanged) for unusable scores; returns False
         (counted) when there is no pending plan or ``frame_id`` is not the pending plan's frame.
         """
-        pending = self._pending
-        if not self._reply_matches(pending, frame_id):
+        at = answered(self._pending, frame_id, self.counters)
+        if at is None:
             return False
+        pending = self._pending[at]
         scores = self._validated(result, pending.plan)
         if pending.plan.kind == "init":
             if scores.s_max <= 1e-6:
-                self._pending = None
+                self._pending = []
                 self.counters["degenerate_updates"] += 1
                 return True  # nothing resembles the object: keep the box candidates for the next frame
             self._initialise_from_scores(pending.uvz, pending.jitter, scores, pending.plan.frame_id)
-            self._pending = None
+            self._pending = []
             return True
-        with self._refusals_counted():
+        self.counters["missed_replies"] += at  # older plans answered never: this reply supersedes them
+        newer = self._pending[at + 1:]
+        if pending.base is not None:  # planned on top of: correct the state it was predicted to
+            prior_particles, prior_rotations, elapsed = pending.base
+        else:
+            self._pending = self._pending[at:]
+            self._replay()
+            prior_particles, prior_rotations, elapsed = self.particles, self.rotations, self._elapsed_s
+        with _refusals_counted(self.counters):
             particles, rotations, informative = measurement_update(
-                self.particles, self.rotations, scores, self.params, self.n_rotations
+                prior_particles, prior_rotations, scores, self.params, self.n_rotations
             )
         if not informative:
             self.counters["degenerate_updates"] += 1
         # commit
-        self.particles, self.rotations = particles, rotations
-        self._pending = None
+        self.particles, self.rotations, self._elapsed_s = particles, rotations, elapsed
+        self._pending = newer
+        for q in newer:
+            q.replay = prior_particles
         self.counters["updates"] += 1
         self._after_measurement(scores.s_max)
         self._update_velocity()
+        if self.life.lost and newer:  # nothing to measure any more: bring the state to the newest frame
+            self._replay()
+            self.counters["missed_replies"] += len(newer)
+            self._pending = []
         return True
 
     def estimate(self) -> TrackEstimate:
@@ -416,17 +444,19 @@ class RBPFTracker:
 
     def _reset(self, particles: TranslationParticles, rotations: RotationPosterior | None) -> None:
         self.particles, self.rotations = particles, rotations
-        self._pending = None
+        self._pending = []
         self._box_candidates = None
         self.life.start(from_outside=False)
         self._velocity = np.zeros(3)
         self._last_mean_uvz = None
         self._elapsed_s = 0.0
 
-    def _predict(self, dt: float) -> None:
+    def _predict(self, dt: float) -> np.ndarray | None:
+        """Advance the current state by ``dt`` s: resample when ESS is low, move, diffuse the rotations. Returns
+        the resampled particles' ancestors (N,), None when not resampled."""
         p = self.params
-        ratio = interval_ratio(dt, p)
         particles, rotations = self.particles, self.rotations
+        idx = None
         if particles.ess < p.ess_threshold * particles.n:
             idx = systematic_resample(particles.weights, self.rng)
             particles, rotations = particles.resampled(idx), rotations.resampled(idx)
@@ -435,40 +465,13 @@ class RBPFTracker:
         uvz = predict_uvz(
             particles.uvz, dt, p, self.rng, None if lost else self._velocity, p.lost_noise_factor if lost else 1.0
         )
-        steps, fraction = self._diffusion_schedule(ratio)
-        sigma = math.radians(p.rotation_diffusion_deg)
-        for _ in range(steps):
-            if rotations.size > p.support_max_size:
-                # Frames without a measurement (stale, lost) and long gaps would dilate the support step after
-                # step until it is the whole codebook (≈ 20 ms per frame at M = 15,000, several times that on
-                # a loaded CPU): cut it back first, as an update would.
-                rotations = rotations.pruned(particles.weights, p.support_max_size, p.support_min_mass)
-                self.counters["support_cuts"] += 1
-            rotations = self.graph.diffuse(rotations, sigma, 1, fraction)
+        rotations, cuts = diffused_rotations(self.graph, rotations, particles.weights, dt, p)
+        self.counters["support_cuts"] += cuts
         self.particles, self.rotations = particles.moved(uvz), rotations
         self._elapsed_s += dt
         self.life.predicted()
         self.counters["predictions"] += 1
-
-    def _diffusion_schedule(self, ratio: float) -> tuple[int, float]:
-        """(steps, lazy fraction per step) of the rotation diffusion over ``ratio`` reference intervals.
-
-        The diffusion is a Wiener process on the codebook graph: its variance grows linearly in time, one full
-        step of the σ_ref kernel (``rotation_diffusion_deg``) per reference interval, whatever the frame rate.
-        An interval is ``steps = ceil(ratio)`` lazy steps of fraction ``min(1, ratio / steps)`` each
-        (:meth:`RotationGraph.diffusion_operator`: a lazy step's variance is exactly that fraction of a full
-        step's), so 60 fps gets two half steps where 30 fps gets one full step, and a 1.05 interval of a 30 fps
-        camera 2 × 0.525 — variance ∝ dt, per second independent of the frame rate. An interval within 0.1 % of
-        a whole number of reference intervals takes that many full steps (nanosecond stamps at 30 fps are
-        33333333 or 33333334 ns apart: one step each, not two half steps). Long gaps are capped at
-        ``max_diffusion_steps`` full steps. (Narrowing σ instead was not linear: on the 10° grid
-        half the variance per step realised 0.36 of a full step, a quarter 0.07, so 60 fps got 73 % and 120 fps
-        29 % of the intended diffusion per second.)
-        """
-        if self.params.rotation_diffusion_deg <= 0:
-            return 0, 0.0
-        steps = int(min(self.params.max_diffusion_steps, max(1, math.ceil(ratio - 1e-3))))
-        return steps, min(1.0, ratio / steps)
+        return idx
 
     def _after_measurement(self, confidence: float) -> None:
         """What a measured frame means for the track is the lifecycle's call; the filter acts on it."""
@@ -493,43 +496,36 @@ class RBPFTracker:
             self._last_mean_uvz = mean
         self._elapsed_s = 0.0
 
-    def _begin_frame(self, what: str, dt: float, frame_id: int | None) -> bool:
+    def _begin_frame(self, what: str, dt: float, frame_id: int | None, keep_pending: bool = False) -> bool:
         """Common start of :meth:`plan` and :meth:`predict_only`: checks, the frame-id order (False for an old
-        frame, counted), and dropping a plan whose reply never came (counted)."""
+        frame, counted), and dropping the plans whose replies never came (counted) unless ``keep_pending``;
+        either way a prediction to replay is made first (the state moves to the newest planned frame)."""
         self._require_started(what)
         interval_ratio(dt, self.params)
         if not self._order.newer(frame_id, "track"):
             return False
         self._frame_id = frame_id
-        if self._pending is not None:
-            self.counters["missed_replies"] += 1
-            self._pending = None
+        self._replay()
+        if not keep_pending:
+            self.counters["missed_replies"] += len(self._pending)
+            self._pending = []
         return True
 
-    def _reply_matches(self, pending: _Pending | None, frame_id: int | None) -> bool:
-        """Whether a reply for ``frame_id`` answers ``pending``; counts it as unexpected or late if not."""
-        if pending is None:
-            self.counters["unexpected_replies"] += 1
-            return False
-        if frame_id is not None and pending.plan.frame_id is not None and frame_id != pending.plan.frame_id:
-            self.counters["late_replies"] += 1
-            return False
-        return True
+    def _replay(self) -> None:
+        """Make the prediction of a pending plan whose older reply came again from that reply's posterior (the
+        current state), with its own translation draws (:func:`replayed_prediction`)."""
+        for q in self._pending:
+            if q.replay is not None:
+                self.particles, self.rotations = replayed_prediction(self.graph, self.particles, self.rotations, q,
+                                                                     self.params)
+                self._elapsed_s += q.dt
+                q.replay = None
 
     def _validated(self, result: object, plan: ScoringPlan) -> Scores:
         """The reply's arrays checked against ``plan`` (:func:`rbpose.filter_worker.replies.checked_scores`);
         a refused reply is counted and leaves the track as it was."""
-        with self._refusals_counted():
+        with _refusals_counted(self.counters):
             return checked_scores(result, plan, self.n_rotations)
-
-    @contextmanager
-    def _refusals_counted(self) -> Iterator[None]:
-        """Count a :class:`ScoreError` raised inside (``rejected_replies``) and let it through."""
-        try:
-            yield
-        except ScoreError:
-            self.counters["rejected_replies"] += 1
-            raise
 
     def _crop_side_px(self, z):
         """Side (px) of the crop at depth ``z`` (m; scalar or array) in this camera (docs/algorithm.md §5;
@@ -541,13 +537,23 @@ class RBPFTracker:
     ) -> None:
         """Initialise from candidates ``uvz`` (C, 3) scored against the full codebook
         (:func:`particles_from_scores`); the find's best similarity is its first measurement."""
-        with self._refusals_counted():
+        with _refusals_counted(self.counters):
             particles, rotations = particles_from_scores(uvz, jitter, scores, self.params, self.n_rotations, self.rng)
         self._reset(particles, rotations)
         self._frame_id = frame_id if frame_id is not None else self._frame_id
         self.counters["updates"] += 1
         self._after_measurement(scores.s_max)
         self._last_mean_uvz = particles.uvz.mean(axis=0)
+
+
+@contextmanager
+def _refusals_counted(counters: dict[str, int]) -> Iterator[None]:
+    """Count a :class:`ScoreError` raised inside (``rejected_replies``) and let it through."""
+    try:
+        yield
+    except ScoreError:
+        counters["rejected_replies"] += 1
+        raise
 
 
 def measurement_update(

@@ -242,6 +242,25 @@ class RotationPosterior:
         """The weight-summed distribution Σ_i w_i p_i (S,) for normalised particle weights (N,)."""
         return self.prob @ np.asarray(weights, dtype=np.float64)
 
+    def on_support(self, support: np.ndarray, fallback: RotationPosterior) -> RotationPosterior:
+        """These distributions expressed on ``support`` (S',) int32 distinct indices: mass off it is dropped and
+        each column renormalised; a particle left with no mass on it takes its column of ``fallback`` (a
+        posterior on that same ``support``)."""
+        support = np.asarray(support, dtype=np.int32)
+        order = np.argsort(support, kind="stable")
+        pos = np.searchsorted(support[order], self.support)
+        pos = np.minimum(pos, max(support.size - 1, 0))
+        hit = support.size > 0
+        hit = (support[order][pos] == self.support) if hit else np.zeros(self.size, dtype=bool)
+        prob = np.zeros((support.size, self.n_particles))
+        prob[order[pos[hit]]] = self.prob[hit]
+        mass = prob.sum(axis=0)
+        empty = ~(mass > 0)
+        if empty.any():
+            prob[:, empty] = fallback.prob[:, empty]
+            mass[empty] = prob[:, empty].sum(axis=0)
+        return RotationPosterior(support.copy(), prob / mass)
+
     def pruned(self, weights: np.ndarray, max_size: int, min_mass: float) -> RotationPosterior:
         """Support cut to the ≤ ``max_size`` rotations of largest weight-summed mass, each ≥ ``min_mass``;
         distributions renormalised (see :func:`correct_rotations`)."""

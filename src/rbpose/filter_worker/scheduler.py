@@ -8,8 +8,10 @@ them in and carries the actions out. Everything a filter worker decides lives he
 
 - **ownership**: which filter hosts a track and which GPU worker scores it, by one consistent hash over the
   live ids (:func:`owner_of`), so every process agrees without talking and a track moves when its host dies;
-- **what is outstanding**: at most one scoring request per track; frames arriving meanwhile are latest-wins
-  (the newest is planned when the reply is in, the ones it replaced are counted as skipped);
+- **what is outstanding**: one scoring request per track, or two with ``max_in_flight`` 2 (the second
+  planned on top of the first's unmeasured prediction, docs/algorithm.md §11.6: the pose period is no longer
+  the round trip); frames arriving while that many are out are latest-wins (the newest is planned when a
+  reply is in, the ones it replaced are counted as skipped);
 - **reply time limits** (:func:`reply_limits`, one rule): a reply later than ``late_s`` is given up when the
   next frame comes, and that frame is predicted and published ``stale``; without new frames it is given up
   after ``abandon_s``; the bus query itself times out after ``query_s``. Full-codebook requests (box
@@ -75,11 +77,16 @@ class FilterOptions:
     params: FilterParams = field(default_factory=FilterParams)
     object_params: dict[str, dict] = field(default_factory=dict)
     reply_timeout_ms: float = 250.0
+    # tracking requests a track may have in flight: 1 (the pose period is the scoring round trip) or 2 (the next
+    # frame is planned before the reply is in; for a GPU worker across a slow link, docs/algorithm.md §11.6)
+    max_in_flight: int = 1
     search_timeout_factor: float = 8.0  # global searches and box initialisations may take this much longer
     seed: int | None = None
 
     def __post_init__(self) -> None:
         keys.check_id(self.filter_id, "filter id")
+        if self.max_in_flight not in (1, 2):
+            raise ValueError(f"max_in_flight must be 1 or 2, got {self.max_in_flight!r}")
 
 
 @dataclass(frozen=True)
@@ -122,7 +129,7 @@ Action = SendScore | PublishPose
 
 @dataclass
 class Outstanding:
-    """The one scoring request of a track in flight (``sent_s`` on the scheduler's clock)."""
+    """A scoring request of a track in flight (``sent_s`` on the scheduler's clock)."""
 
     request_id: int
     worker: str
@@ -140,7 +147,7 @@ class HostedTrack:
     tracker: RBPFTracker | None = None
     last_stamp_ns: int | None = None
     last_frame_id: int | None = None
-    outstanding: Outstanding | None = None
+    in_flight: list[Outstanding] = field(default_factory=list)  # oldest first
     next_info: FrameInfo | None = None
     status: str = "initialising"
     published: int = 0
@@ -265,17 +272,20 @@ class FilterScheduler:
             key = "duplicate_frames" if info.frame_id == tr.last_frame_id else "old_frames"
             tr.counters[key] = tr.counters.get(key, 0) + 1  # a camera replaying or reordering: ignored, counted
             return
-        if tr.outstanding is not None and not self._give_up(tr.outstanding):
-            if tr.outstanding.plan.kind == "search" and tr.tracker.particles is not None:
+        live = [o for o in tr.in_flight if not self._give_up(o)]
+        given_up = len(tr.in_flight) - len(live)
+        tr.in_flight = live
+        self.counters["timeouts"] += given_up
+        if live:
+            if live[-1].plan.kind == "search" and tr.tracker.particles is not None:
                 self._advance_stale(track, tr, info, actions)  # lost: keep predicting while the search runs
                 return
-            if tr.next_info is not None:
-                tr.counters["skipped_frames"] += 1
-            tr.next_info = info  # latest wins; planned when the reply is in
-            return
-        if tr.outstanding is not None:  # late, or its worker is gone
-            self.counters["timeouts"] += 1
-            tr.outstanding = None
+            if not self._may_pipeline(tr):
+                if tr.next_info is not None:
+                    tr.counters["skipped_frames"] += 1
+                tr.next_info = info  # latest wins; planned when a reply is in
+                return
+        elif given_up:  # late, or its worker is gone
             if tr.tracker is not None and tr.tracker.particles is not None:
                 self._advance_stale(track, tr, info, actions)
                 return
@@ -301,12 +311,17 @@ class FilterScheduler:
         if tracker.particles is None:  # waiting for a search result
             self._mark(tr, info)
             return
-        plan = tracker.plan(dt, info.frame_id)
+        plan = tracker.plan(dt, info.frame_id, pipelined=bool(tr.in_flight))
         self._mark(tr, info)
         if plan is not None:
             actions.append(self._send(track, tr, worker, plan, info))
         elif tracker.status == "lost":  # predicted only, until a global search finds the object
             actions.append(self._pose(track, tr, info, status="lost"))
+
+    def _may_pipeline(self, tr: HostedTrack) -> bool:
+        """Whether a frame may be planned while the track's one tracking request is in flight."""
+        return (self.options.max_in_flight > len(tr.in_flight) and tr.in_flight[-1].plan.kind == "track"
+                and tr.tracker.pipelinable and tr.in_flight[-1].worker == owner_of(tr.cmd.track, self.gpus))
 
     def _give_up(self, o: Outstanding) -> bool:
         """Whether the request in flight is given up when a new frame comes: late, or its worker gone."""
@@ -365,7 +380,7 @@ class FilterScheduler:
             sent_ns=self.wall_ns(),
             keep_within=0.0 if full else likelihood_reach(params.likelihood_sigma, params.reply_likelihood_floor),
         )
-        tr.outstanding = Outstanding(rid, worker, plan, info, self.clock(), lost_search or plan.kind == "search")
+        tr.in_flight.append(Outstanding(rid, worker, plan, info, self.clock(), lost_search or plan.kind == "search"))
         self.counters["requests"] += 1
         return SendScore(track, worker, req, reply_limits(self.options, plan.kind).query_s)
 
@@ -376,10 +391,11 @@ class FilterScheduler:
         """The answer to request ``request_id`` of ``track``: a decoded reply, or None with the bus's ``error``
         (a reply that did not decode is refused by the caller and given here as None)."""
         tr = self.tracks.get(track)
-        if tr is None or tr.outstanding is None or tr.outstanding.request_id != request_id:
-            return []  # abandoned, or for a stopped track
-        out = tr.outstanding
-        tr.outstanding = None
+        at = next((i for i, o in enumerate(tr.in_flight) if o.request_id == request_id), None) if tr else None
+        if at is None:
+            return []  # abandoned, superseded, or for a stopped track
+        out = tr.in_flight[at]
+        tr.in_flight = tr.in_flight[at + 1:]  # an older request still out is superseded (the tracker counts it)
         info = out.info
         tracker = tr.tracker
         t_reply = self.clock()
@@ -408,6 +424,8 @@ class FilterScheduler:
                 self.refuse("score_reply", f"track {track}: {exc}")
                 tr.counters["errors"] += 1
                 status = "stale"
+        if tracker.status == "lost":
+            tr.in_flight = [o for o in tr.in_flight if o.plan.kind != "track"]  # nothing left to measure
         actions: list[Action] = []
         # A search reply may come after predicted poses of later frames went out: never publish backwards.
         if tracker.particles is not None and info.frame_id > tr.last_published_fid:
@@ -422,10 +440,9 @@ class FilterScheduler:
         """Give up requests older than their ``abandon_s`` (called every loop turn, new frames or not)."""
         now = self.clock()
         for tr in self.tracks.values():
-            o = tr.outstanding
-            if o is not None and now - o.sent_s > reply_limits(self.options, o.plan.kind).abandon_s:
-                tr.outstanding = None
-                self.counters["timeouts"] += 1
+            kept = [o for o in tr.in_flight if now - o.sent_s <= reply_limits(self.options, o.plan.kind).abandon_s]
+            self.counters["timeouts"] += len(tr.in_flight) - len(kept)
+            tr.in_flight = kept
 
     # -- outputs -------------------------------------------------------------------------------------------
     def _pose(

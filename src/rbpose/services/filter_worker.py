@@ -40,6 +40,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--id", dest="filter_id", help="filter id (default filter-<host>-<pid>)")
     parser.add_argument("--particles", type=int, help="particles per track (default 100)")
     parser.add_argument("--reply-timeout-ms", type=float, help="abandon a scoring reply after this (default 250)")
+    parser.add_argument("--in-flight", type=int, choices=(1, 2), dest="max_in_flight",
+                        help="tracking requests in flight per track (default 1; 2 plans the next frame before the "
+                             "reply is in: for a GPU worker across a slow link, docs/algorithm.md §11.6)")
     parser.add_argument("--seed", type=int, help="random seed (reproducible runs)")
     parser.add_argument(
         "--param",
@@ -65,6 +68,7 @@ def run(args: argparse.Namespace) -> int:
         params=params,
         object_params=section.get("objects", {}),
         reply_timeout_ms=args.reply_timeout_ms or section.get("reply_timeout_ms", 250.0),
+        max_in_flight=args.max_in_flight or section.get("max_in_flight", 1),
         seed=args.seed if args.seed is not None else section.get("seed"),
     )
     stop = StopFlag()

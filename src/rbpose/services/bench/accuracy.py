@@ -46,6 +46,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--particles", type=int, default=100, help="particles per track (default 100)")
     parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                         help="filter parameter for every track (repeatable; as rbpose eval --param)")
+    parser.add_argument("--in-flight", type=int, choices=(1, 2), default=1, dest="in_flight",
+                        help="tracking requests in flight per track (as rbpose eval --in-flight; real time only)")
     parser.add_argument("--lost-within", type=int, default=30, help="frames after a slide-off (default 30)")
     parser.add_argument("--models", help="folder of model folders to use instead of the shipped ones")
     parser.add_argument("--cache", help="scene cache (default <assets>/bench_accuracy)")
@@ -279,7 +281,8 @@ def _run_eval(dataset: Path, out: Path, scene_ids: list[int], obj_ids: list[int]
     cmd = [sys.executable, "-m", "rbpose.services.cli", "eval", "--dataset", str(dataset),
            "--scenes", ",".join(map(str, scene_ids)), "--objects", ",".join(map(str, obj_ids)),
            "--init", "first-pose", "--fps", f"{args.fps:g}", "--particles", str(args.particles), "--out", str(out),
-           "--no-plots", "--no-bop-metrics", "--json", *(f"--param={p}" for p in args.param)]
+           "--no-plots", "--no-bop-metrics", "--json", "--in-flight", str(args.in_flight),
+           *(f"--param={p}" for p in args.param)]
     env = dict(os.environ)
     env.setdefault("PYOPENGL_PLATFORM", "egl")
     env.setdefault("OMP_WAIT_POLICY", "PASSIVE")
@@ -341,7 +344,7 @@ def run(args: argparse.Namespace) -> int:
     report = {
         "bench": "accuracy", "command": _command(args), "date": date, "fps": args.fps, "frames": args.frames,
         "seeds": args.seeds, "particles": args.particles, "filter_params": list(args.param),
-        "lost_within": args.lost_within,
+        "in_flight": args.in_flight, "lost_within": args.lost_within,
         "models": str(args.models) if args.models else None, "machine": machine, "git": git_info(),
         "wall_s": round(time.monotonic() - t0, 1), "generation_s": round(generation_s, 1),
         "evaluation_s": round(evaluation_s, 1), "out": str(out),

@@ -90,6 +90,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fps", type=float, default=30.0, help="camera rate")
     parser.add_argument("--frames", type=int, default=300, help="synthetic scene length (it loops)")
     parser.add_argument("--particles", type=int, default=100)
+    parser.add_argument("--in-flight", type=int, choices=(1, 2), default=1, dest="in_flight",
+                        help="tracking requests in flight per track (the filter's --in-flight)")
     parser.add_argument("--object", default="006_mustard_bottle")
     parser.add_argument("--threads", type=int, help="GPU worker torch threads (default: all cores)")
     parser.add_argument("--buffer-kb", type=float, default=256.0, help="relay bottleneck buffer each way (KiB)")
@@ -495,7 +497,8 @@ def run_bench(args: argparse.Namespace) -> dict[str, Any]:
                                      "--no-shm"])
             gpu = ["gpu-worker", *client_b, "--id", "gpu-b", "--model", args.object]
             group.start("gpu", gpu + (["--threads", str(args.threads)] if args.threads else []))
-            group.start("filter", ["filter-worker", *client_a, "--id", "filter-a", "--particles", str(args.particles)])
+            group.start("filter", ["filter-worker", *client_a, "--id", "filter-a", "--particles", str(args.particles),
+                                   "--in-flight", str(args.in_flight)])
             bench = LinkBench(args, group, relay, ep_a)
             with session(BusConfig(mode="client", connect=(ep_a,), listen=(), shared_memory=False)) as s:
                 bench.run(s)
@@ -512,7 +515,8 @@ def run_bench(args: argparse.Namespace) -> dict[str, Any]:
         "shared_memory": False,
         "settings": {"delays_ms": args.delays, "rates_mbit": args.rates, "encodings": args.encodings,
                      "seconds": args.seconds, "settle_s": args.settle, "fps": args.fps, "frames": args.frames,
-                     "particles": args.particles, "object": args.object, "buffer_kb": args.buffer_kb},
+                     "particles": args.particles, "object": args.object, "buffer_kb": args.buffer_kb,
+                     "in_flight": args.in_flight},
         "message_bytes": {
             "frame": bench.frame_bytes,
             "frame_info": _sizes([n for _, _, n in infos]),

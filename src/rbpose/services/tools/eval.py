@@ -65,6 +65,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                         help="filter parameter for every track (repeatable; as rbpose filter-worker --param)")
+    parser.add_argument("--in-flight", type=int, choices=(1, 2), default=1, dest="in_flight",
+                        help="tracking requests in flight per track (as rbpose filter-worker --in-flight; matters "
+                             "in real time only: lockstep publishes a frame once the last one's poses are out)")
     parser.add_argument("--no-bop-metrics", dest="bop_metrics", action="store_false", help="skip MSSD / MSPD")
     parser.add_argument("--no-plots", dest="plots", action="store_false", help="skip the plots")
     parser.add_argument("--json", action="store_true", help="print metrics.json to stdout")
@@ -383,7 +386,8 @@ def running_services(plan: EvalPlan, args: argparse.Namespace, out: Path, record
                 gpu_args += ["--model", str(Path(tmp) / name)]
             group.start("gpu", gpu_args)
             group.start("filter", ["filter-worker", "--id", "filter0", "--particles", str(args.particles),
-                                   "--seed", str(args.seed), *(f"--param={p}" for p in getattr(args, "param", []))])
+                                   "--seed", str(args.seed), "--in-flight", str(getattr(args, "in_flight", 1)),
+                                   *(f"--param={p}" for p in getattr(args, "param", []))])
             if recorder:
                 group.start("consumer", ["watch", "--record", str(out / "recording"), "--quiet"])
             with TrackerClient(session=hub) as client:
