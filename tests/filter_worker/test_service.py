@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import threading
 import time
+from contextlib import contextmanager
 
 import numpy as np
 import pytest
@@ -29,14 +30,14 @@ def frames():
     return out
 
 
-@pytest.fixture
-def services(mustard_model, monkeypatch):
+@contextmanager
+def _running(mustard_model, monkeypatch, **options):
     monkeypatch.setenv("RBPOSE_MODELS", str(mustard_model.parent))
     ep = f"tcp/127.0.0.1:{free_port()}"
     gpu_stop, filt_stop = threading.Event(), threading.Event()
     with session(hub_config(ep)) as hub, session(peer_config(ep)) as g, session(peer_config(ep)) as f:
         gpu = GpuWorker(g, Scorer.from_model_folders([mustard_model]), WorkerOptions("gpu0"))
-        filt = FilterWorker(f, FilterOptions("filter0", reply_timeout_ms=500, seed=0))
+        filt = FilterWorker(f, FilterOptions("filter0", reply_timeout_ms=500, seed=0, **options))
         threads = [
             threading.Thread(target=gpu.run, args=(gpu_stop,), daemon=True),
             threading.Thread(target=filt.run, args=(filt_stop,), daemon=True),
@@ -50,6 +51,12 @@ def services(mustard_model, monkeypatch):
         filt_stop.set()
         for t in threads:
             t.join(10)
+
+
+@pytest.fixture
+def services(mustard_model, monkeypatch):
+    with _running(mustard_model, monkeypatch) as running:
+        yield running
 
 
 def _drain(poses, into: list, n: int, timeout: float) -> bool:
@@ -100,3 +107,31 @@ def test_track_publishes_poses_then_goes_stale_without_worker(services, frames):
         assert {p.status for p in got} <= {"stale", "lost"}, [p.status for p in got]
     client.stop("t1")
     assert wait_until(lambda: "t1" not in filt.tracks, 5)
+
+
+def test_two_requests_in_flight_track_every_frame_of_a_pair(mustard_model, monkeypatch, frames):
+    """--in-flight 2 through the real services: frames published two at a time, the second as soon as the first
+    is being scored (before its reply, as a rule: scoring takes longer than a frame notice); every frame gets
+    its pose, in order, and the track follows the object."""
+    with _running(mustard_model, monkeypatch, max_in_flight=2) as (hub, client, gpu, filt, _):
+        T0 = frames[0].objects[0].T_cam_obj
+        got: list = []
+        with CameraClient("cam0", session=hub) as cam, client.poses(track="t1") as poses:
+            client.start("t1", "006_mustard_bottle", "cam0", pose=T0)
+            assert wait_until(lambda: "t1" in filt.tracks, 10)
+            assert cam.wait_for_subscribers(10)
+            for i in range(0, 16, 2):  # a pair: the second once the first's request is out; then both poses
+                sent = filt.counters["requests"]
+                cam.publish(frames[i].rgb, frames[i].K)
+                wait_until(lambda sent=sent: filt.counters["requests"] > sent, 30, step=0.001,
+                           what=f"the request for frame {i}")
+                cam.publish(frames[i + 1].rgb, frames[i + 1].K)
+                assert _drain(poses, got, i + 2, 30), (i, len(got))
+        ids = [p.frame_id for p in got]
+        assert ids == sorted(ids) and len(set(ids)) == len(ids) == 16
+        assert filt.counters["pipelined"] > 0, filt.counters  # second frames went out before the first's reply
+        tracker = filt.tracks["t1"].tracker
+        assert tracker.counters["missed_replies"] == 0, tracker.counters
+        last = got[-1]
+        T = frames[15].objects[0].T_cam_obj
+        assert last.status == "ok" and np.linalg.norm(last.translation_m - T[:3, 3]) < 0.05

@@ -200,7 +200,7 @@ class FilterScheduler:
         self.known: dict[str, TrackCommand] = {}  # last start/reset command of every track on the bus
         self.tracks: dict[str, HostedTrack] = {}  # tracks hosted here
         self.counters = {"commands": 0, "requests": 0, "replies": 0, "reply_errors": 0, "timeouts": 0, "poses": 0,
-                         "no_worker": 0}
+                         "no_worker": 0, "pipelined": 0}
         self.filters: list[str] = [self.options.filter_id]
         self.gpus: list[str] = []
         self._received_ns: dict[tuple[str, int], int] = {}  # (camera, frame id) -> when its notice was taken
@@ -314,6 +314,7 @@ class FilterScheduler:
         plan = tracker.plan(dt, info.frame_id, pipelined=bool(tr.in_flight))
         self._mark(tr, info)
         if plan is not None:
+            self.counters["pipelined"] += bool(tr.in_flight)
             actions.append(self._send(track, tr, worker, plan, info))
         elif tracker.status == "lost":  # predicted only, until a global search finds the object
             actions.append(self._pose(track, tr, info, status="lost"))
