@@ -1,4 +1,4 @@
-"""A second tracking plan in flight (docs/algorithm.md §11.6): the tracker alone, with the synthetic measurement."""
+"""A second tracking plan in flight (docs/algorithm.md §11.7): the tracker alone, with the synthetic measurement."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Plans whose replies have not come, and pipelining: a second tracking plan in flight (docs/algorithm.md §11.6).
+"""Plans whose replies have not come, and pipelining: a second tracking plan in flight (docs/algorithm.md §11.7).
 
 With one plan pending at a time a track's pose period is the scoring round trip; over a slow link that is
 most of the period. A pipelined plan is made on top of the older plan's *unmeasured* prediction: resampled by

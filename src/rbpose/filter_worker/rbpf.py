@@ -185,7 +185,7 @@ class RBPFTracker:
         self.counters: dict[str, int] = dict.fromkeys(COUNTERS, 0)
         self.life = Lifecycle(self.params)  # the track's life: docs/algorithm.md §11, lifecycle.py
         self.lookalikes = LookalikeMemory(self._crop_side_px)  # rejected finds' regions (lookalikes.py)
-        self._pending: list[PendingPlan] = []  # oldest first; two only when pipelined (docs/algorithm.md §11.6)
+        self._pending: list[PendingPlan] = []  # oldest first; two only when pipelined (docs/algorithm.md §11.7)
         self._pending_search: PendingPlan | None = None
         self._box_candidates: np.ndarray | None = None
         self._velocity = np.zeros(3)
@@ -338,7 +338,7 @@ class RBPFTracker:
         global search re-initialises a lost track). A plan still pending (its reply never came) is dropped
         and counted — unless ``pipelined`` and it is the one tracking plan pending: then this frame is planned
         on top of its unmeasured prediction, without resampling, and both stay pending (docs/algorithm.md
-        §11.6); the older reply reweights the particles it was made for and this prediction is replayed from
+        §11.7); the older reply reweights the particles it was made for and this prediction is replayed from
         that posterior with the same translation draws.
         """
         keep = pipelined and self.pipelinable

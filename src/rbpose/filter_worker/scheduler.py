@@ -9,7 +9,7 @@ them in and carries the actions out. Everything a filter worker decides lives he
 - **ownership**: which filter hosts a track and which GPU worker scores it, by one consistent hash over the
   live ids (:func:`owner_of`), so every process agrees without talking and a track moves when its host dies;
 - **what is outstanding**: one scoring request per track, or two with ``max_in_flight`` 2 (the second
-  planned on top of the first's unmeasured prediction, docs/algorithm.md §11.6: the pose period is no longer
+  planned on top of the first's unmeasured prediction, docs/algorithm.md §11.7: the pose period is no longer
   the round trip); frames arriving while that many are out are latest-wins (the newest is planned when a
   reply is in, the ones it replaced are counted as skipped);
 - **reply time limits** (:func:`reply_limits`, one rule): a reply later than ``late_s`` is given up when the
@@ -78,7 +78,7 @@ class FilterOptions:
     object_params: dict[str, dict] = field(default_factory=dict)
     reply_timeout_ms: float = 250.0
     # tracking requests a track may have in flight: 1 (the pose period is the scoring round trip) or 2 (the next
-    # frame is planned before the reply is in; for a GPU worker across a slow link, docs/algorithm.md §11.6)
+    # frame is planned before the reply is in; for a GPU worker across a slow link, docs/algorithm.md §11.7)
     max_in_flight: int = 1
     search_timeout_factor: float = 8.0  # global searches and box initialisations may take this much longer
     seed: int | None = None

@@ -42,7 +42,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--reply-timeout-ms", type=float, help="abandon a scoring reply after this (default 250)")
     parser.add_argument("--in-flight", type=int, choices=(1, 2), dest="max_in_flight",
                         help="tracking requests in flight per track (default 1; 2 plans the next frame before the "
-                             "reply is in: for a GPU worker across a slow link, docs/algorithm.md §11.6)")
+                             "reply is in: for a GPU worker across a slow link, docs/algorithm.md §11.7)")
     parser.add_argument("--seed", type=int, help="random seed (reproducible runs)")
     parser.add_argument(
         "--param",
