@@ -3,7 +3,8 @@
 Requests arrive (any object, any camera); each is *ready* once its frame is in the :class:`FrameStore`.
 A batch is released when the ready particle count reaches ``max_batch_rois``, the oldest ready request has
 waited ``max_wait_ms``, or every track heard from in the last second already has a request ready (waiting
-longer could not add company: each track has at most one request outstanding). A request whose frame has not
+longer could not add company: a track sends its next request only after this one's reply, or with
+``--in-flight 2`` while this one is being scored — it is then ready for the next batch). A request whose frame has not
 arrived yet waits up to ``frame_wait_ms`` (the filter may have heard the frame notice before the worker got the
 pixels); one whose frame was evicted, or that waited too long, is failed with a clear reason.
 """
