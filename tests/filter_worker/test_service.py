@@ -68,14 +68,20 @@ def _drain(poses, into: list, n: int, timeout: float) -> bool:
     return len(into) >= n
 
 
-def test_track_publishes_poses_then_goes_stale_without_worker(services, frames):
-    hub, client, gpu, filt, gpu_stop = services
-    T0 = frames[0].objects[0].T_cam_obj
-    got: list = []
+@contextmanager
+def _tracking(hub, client, filt, frames):
+    """Track t1 of the mustard bottle on cam0 from its first pose: (camera, pose subscription)."""
     with CameraClient("cam0", session=hub) as cam, client.poses(track="t1") as poses:
-        client.start("t1", "006_mustard_bottle", "cam0", pose=T0)
+        client.start("t1", "006_mustard_bottle", "cam0", pose=frames[0].objects[0].T_cam_obj)
         assert wait_until(lambda: "t1" in filt.tracks, 10)
         assert cam.wait_for_subscribers(10)
+        yield cam, poses
+
+
+def test_track_publishes_poses_then_goes_stale_without_worker(services, frames):
+    hub, client, gpu, filt, gpu_stop = services
+    got: list = []
+    with _tracking(hub, client, filt, frames) as (cam, poses):
         # Paced by the poses (each frame once the previous one's pose is out), so that the count does not depend
         # on how fast this machine scores.
         for i, f in enumerate(frames[:12]):
@@ -114,12 +120,8 @@ def test_two_requests_in_flight_track_every_frame_of_a_pair(mustard_model, monke
     is being scored (before its reply, as a rule: scoring takes longer than a frame notice); every frame gets
     its pose, in order, and the track follows the object."""
     with _running(mustard_model, monkeypatch, max_in_flight=2) as (hub, client, gpu, filt, _):
-        T0 = frames[0].objects[0].T_cam_obj
         got: list = []
-        with CameraClient("cam0", session=hub) as cam, client.poses(track="t1") as poses:
-            client.start("t1", "006_mustard_bottle", "cam0", pose=T0)
-            assert wait_until(lambda: "t1" in filt.tracks, 10)
-            assert cam.wait_for_subscribers(10)
+        with _tracking(hub, client, filt, frames) as (cam, poses):
             for i in range(0, 16, 2):  # a pair: the second once the first's request is out; then both poses
                 sent = filt.counters["requests"]
                 cam.publish(frames[i].rgb, frames[i].K)
