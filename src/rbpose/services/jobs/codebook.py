@@ -3,6 +3,10 @@
 Example::
 
     rbpose codebook --model models/006_mustard_bottle --spacing 10
+    rbpose codebook --shipped    # every shipped model that ships no codebook: built once into the cache
+
+``--shipped`` is what ``install.sh`` runs after fetching the meshes, so that no service pays the first-use
+build (a minute or two per model on a CPU) while it starts.
 """
 
 from __future__ import annotations
@@ -13,7 +17,10 @@ import time
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--model", required=True, help="model folder (with model.json and encoder.pt)")
+    which = parser.add_mutually_exclusive_group(required=True)
+    which.add_argument("--model", help="model folder (with model.json and encoder.pt): rebuild its codebook")
+    which.add_argument("--shipped", action="store_true",
+                       help="build the cached codebook of every shipped model that ships none (skips those cached)")
     parser.add_argument("--spacing", type=float, default=None,
                         help="grid spacing in degrees (default: the training config's, else 10)")
     parser.add_argument("--neighbours", type=int, default=26, help="neighbours per rotation (default 26)")
@@ -28,10 +35,28 @@ def run(args: argparse.Namespace) -> int:
     from rbpose.aae.codebook_build import build_codebook
 
     torch.set_num_threads(max(1, args.threads))
+    if args.shipped:
+        return _ensure_shipped(args)
     t0 = time.perf_counter()
     cb = build_codebook(args.model, spacing_deg=args.spacing, k_neighbours=args.neighbours, device=args.device,
                         progress=not args.no_progress)
     print(json.dumps({"model": args.model, "object": cb.object_name, "size": cb.size, "spacing_deg": cb.spacing_deg,
                       "neighbours_k": int(cb.neighbours.shape[1]), "encoder_sha256": cb.encoder_sha256,
                       "seconds": round(time.perf_counter() - t0, 1)}))
+    return 0
+
+
+def _ensure_shipped(args: argparse.Namespace) -> int:
+    """Every shipped model's codebook available (built into the cache where the folder ships none); one JSON line
+    per model. A model whose mesh is missing is an error naming it (fetch its assets first)."""
+    from rbpose.aae.codebook_build import ensure_codebook
+    from rbpose.common.paths import shipped_model_folders
+
+    for name, folder in sorted(shipped_model_folders().items()):
+        t0 = time.perf_counter()
+        try:
+            cb = ensure_codebook(folder, device=args.device, progress=not args.no_progress)
+        except FileNotFoundError as exc:
+            raise SystemExit(f"rbpose codebook --shipped: {name}: {exc}") from None
+        print(json.dumps({"model": name, "size": cb.size, "seconds": round(time.perf_counter() - t0, 1)}), flush=True)
     return 0
