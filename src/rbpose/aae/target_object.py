@@ -99,8 +99,10 @@ def object_from_meta(obj: dict) -> TargetObject:
     """Re-open the object described by model.json's ``object`` entry."""
     src = obj.get("source", {})
     if src.get("kind") == "mesh":
+        # a mesh from the assets folder is looked up in this machine's assets folder (the absolute path is the
+        # training machine's); any other mesh at the path it was trained from
         path = Path(src["path"])
-        if not path.is_file() and src.get("asset"):
+        if src.get("asset"):
             from rbpose.scene.assets import assets_root
 
             path = assets_root() / src["asset"]
