@@ -7,7 +7,9 @@ import pytest
 from rbpose.filter_worker.lifecycle import TRANSITIONS, Event, Lifecycle, Outcome, Phase, TrackLevel
 from rbpose.filter_worker.params import FilterParams
 
-P = FilterParams()  # confidence_threshold 0.85, lost_after_frames 5, confirm_frames 5, confirm_margin 0.03
+# confidence_threshold 0.85, lost_after_frames 5, confirm_frames 5, confirm_margin 0.03; the relative `ok` rule off
+# (tested on its own below, with ok_margin set)
+P = FilterParams(ok_margin=None)
 GOOD, BAD = 0.97, 0.5
 
 
@@ -141,7 +143,7 @@ def test_the_relative_rule_reports_a_drop_below_the_tracks_level_stale_and_chang
     assert statuses[1:10] == ["ok"] * 9 and statuses[10:20] == ["stale"] * 10
     assert statuses[20:23] == ["ok"] * 3 and rel.lost and plain.lost
     # a level is the track's own: a dim track scoring 0.89 throughout stays ok
-    dim = Lifecycle(P.override(ok_margin=0.02))
+    dim = Lifecycle(P.override(ok_margin=0.02))  # (the default rule, FilterParams().ok_margin, is 0.025)
     dim.start(from_outside=True)
     for _ in range(20):
         dim.measured(0.89)
@@ -163,3 +165,13 @@ def test_the_level_follows_confirming_frames_and_decays_towards_the_others():
     assert not decaying.judge(0.90) and decaying.value == pytest.approx(0.93)
     assert decaying.judge(0.91)  # the level came down to it
     assert TrackLevel(margin=None).judge(0.1)
+
+
+def test_the_relative_rule_is_the_default():
+    life = Lifecycle(FilterParams())
+    life.start(from_outside=True)
+    for c in (0.97,) * 10:
+        life.measured(c)
+    assert life.status == "ok"
+    life.measured(0.92)  # above the confidence threshold, below the track's level − ok_margin
+    assert life.status == "stale" and not life.lost

@@ -36,6 +36,11 @@ from tests.filter_worker.filter_fixtures import (
 
 
 def _tracker(params: FilterParams | None = None, seed: int = 1) -> RBPFTracker:
+    """A tracker whose `ok` follows the absolute thresholds alone (``ok_margin`` None): the synthetic
+    measurement's similarity level wanders 0.86-0.93 on a right track as the pose moves against the 15° grid,
+    which the relative rule (the default) reports `stale`, as it should; that rule is tested in
+    ``test_lifecycle.py`` and measured on the hard-scene benchmark (``rbpose bench confidence``)."""
+    params = (params or FilterParams()).override(ok_margin=None)
     return RBPFTracker(grid_codebook(), K, params, np.random.default_rng(seed), grid_graph())
 
 

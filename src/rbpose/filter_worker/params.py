@@ -82,8 +82,12 @@ class FilterParams:
     ok_threshold: float | None = None
     # The relative `ok` rule (lifecycle.TrackLevel, docs/algorithm.md §11.1): a measured frame is reported `ok` only
     # while it scores at least the track's own level − ok_margin; the level follows the frames that do with weight
-    # ok_level_follow and the others with ok_level_decay. None = off. Status only, like ok_threshold.
-    ok_margin: float | None = None
+    # ok_level_follow and the others with ok_level_decay. None = off. Status only, like ok_threshold. Chosen by
+    # `rbpose bench confidence --target 0.015` over three lockstep hard-scene runs (seeds 0-1; checked on seed 2:
+    # frames ok while > 0.5 d off 7.3 % -> 1.0 %, right frames ok 96 -> 83 %; an ok_threshold keeping as many
+    # right frames ok, 0.925, leaves 3.3 %), AMD AVX2 fp32 machine, RESULTS.md session 6. The level is the
+    # track's own, so a dim scene tracked right at 0.89 stays ok, and no constant depends on bf16 vs fp32.
+    ok_margin: float | None = 0.025
     ok_level_follow: float = 0.05
     ok_level_decay: float = 0.0
     lost_after_frames: int = 5  # consecutive bad frames before the track is "lost"
