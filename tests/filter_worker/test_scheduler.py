@@ -111,6 +111,8 @@ def test_reply_limits_are_one_rule():
     assert track.late_s == pytest.approx(0.2) and track.abandon_s == pytest.approx(0.8) and track.query_s == 1.0
     assert search.late_s == pytest.approx(1.6) and search.abandon_s == pytest.approx(6.4)
     assert reply_limits(o, "init") == search
+    two = FilterOptions(reply_timeout_ms=200, search_timeout_factor=8, max_in_flight=2)
+    assert reply_limits(two, "track").late_s == pytest.approx(0.4) and reply_limits(two, "search") == search
 
 
 def test_frame_reply_pose_and_latest_wins_while_outstanding():
