@@ -83,7 +83,8 @@ class Rig:
         sims = np.zeros((full.shape[0], 0), np.float16) if req.support is None else full[:, support]
         return ScoreReply(req.request_id, req.track, req.frame_id, ok=True, support_sims=sims.astype(np.float16),
                           top_idx=top, top_sims=np.take_along_axis(full, top, 1).astype(np.float16),
-                          best=full.max(axis=1).astype(np.float32), worker=send.worker)
+                          best=full.max(axis=1).astype(np.float32), worker=send.worker,
+                          timings_ms={"queue": 1.0, "crop": 2.0, "encode": 15.0, "compare": 3.0})  # 20 ms of work
 
     def reply(self, send: SendScore, present: bool = True) -> list:
         return self.sched.on_reply(send.track, send.request.request_id, self.answer(send, present))
@@ -140,34 +141,35 @@ def test_frame_reply_pose_and_latest_wins_while_outstanding():
 
 
 def test_two_in_flight_a_frame_goes_out_before_the_reply_and_each_reply_publishes_its_frame():
-    """max_in_flight 2: the round trip no longer sets the pose period. Frames 0 and 1 go out at once; frame 2,
-    arriving while both are out, waits (latest wins) and goes out with the reply to 0; every frame gets a pose."""
+    """max_in_flight 2: the round trip no longer sets the pose period. Once the worker's time per request is
+    known (20 ms here, from the replies' timings), a frame arriving while one request has been out that long
+    goes out at once; one arriving sooner, or while two are out, waits (latest wins); every frame gets a pose."""
     rig = Rig(max_in_flight=2)
     rig.start()
     (s0,) = sends(rig.frame(0))
     rig.t += 0.033
-    (s1,) = sends(rig.frame(1))  # planned on top of frame 0's unmeasured prediction
+    assert rig.frame(1) == []  # the worker's time is not known yet: one at a time
+    (s1,) = sends(rig.reply(s0))  # frame 1 goes out with the reply
+    assert rig.sched.tracks["t1"].worker_s == pytest.approx(0.020)
+    rig.t += 0.010
+    assert rig.frame(2) == []  # out for 10 ms < 20 ms: it would only wait in the worker's queue
+    rig.t += 0.015
+    (s2,) = sends(rig.frame(3))  # out for 25 ms: planned on top of frame 1's unmeasured prediction
+    assert s2.request.frame_id == 3 and rig.sched.tracks["t1"].counters["skipped_frames"] == 1
     rig.t += 0.033
-    assert rig.frame(2) == [] and rig.sched.tracks["t1"].next_info.frame_id == 2
-    out = rig.reply(s0)
-    assert [p.frame_id for p in poses(out)] == [0] and [s.request.frame_id for s in sends(out)] == [2]
-    (s2,) = sends(out)
-    rig.t += 0.033
-    assert rig.frame(3) == []  # two out (1 and 2): waits
+    assert rig.frame(4) == []  # two out: waits
     out = rig.reply(s1)
     (s3,) = sends(out)
-    assert [p.frame_id for p in poses(out)] == [1] and s3.request.frame_id == 3
-    (pose2,) = poses(rig.reply(s2))
-    rig.t += 0.033
-    (s4,) = sends(rig.frame(4))  # one out (3): goes out at once
-    for fid, send in ((3, s3), (4, s4)):
-        (pose,) = poses(rig.reply(send))
+    assert [p.frame_id for p in poses(out)] == [1] and s3.request.frame_id == 4
+    (pose3,) = poses(rig.reply(s2))
+    for fid, send in ((3, None), (4, s3)):
+        pose = pose3 if send is None else poses(rig.reply(send))[0]
         assert pose.frame_id == fid and pose.status == "ok"
         assert np.linalg.norm(pose.translation_m - rig.obj.pose(fid)[:3, 3]) < 0.02
-    assert pose2.frame_id == 2 and rig.sched.tracks["t1"].counters["skipped_frames"] == 0
+    assert rig.sched.counters["pipelined"] == 2
     tracker = rig.sched.tracks["t1"].tracker
     assert tracker.counters["missed_replies"] == 0 and tracker.counters["late_replies"] == 0
-    assert tracker.counters["updates"] == 5
+    assert tracker.counters["updates"] == 4
 
 
 def test_two_in_flight_a_newer_reply_supersedes_the_older_request():
@@ -176,6 +178,7 @@ def test_two_in_flight_a_newer_reply_supersedes_the_older_request():
     (s0,) = sends(rig.frame(0))
     rig.reply(s0)
     (s1,) = sends(rig.frame(1))
+    rig.t += 0.05
     (s2,) = sends(rig.frame(2))
     (pose,) = poses(rig.reply(s2))  # the reply to frame 1 is overtaken
     assert pose.frame_id == 2 and pose.status == "ok" and not rig.sched.tracks["t1"].in_flight
@@ -185,6 +188,7 @@ def test_two_in_flight_a_newer_reply_supersedes_the_older_request():
     one = Rig()
     one.start()
     sends(one.frame(0))
+    one.t += 0.05
     assert one.frame(1) == []
 
 

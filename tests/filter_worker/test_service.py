@@ -116,22 +116,29 @@ def test_track_publishes_poses_then_goes_stale_without_worker(services, frames):
 
 
 def test_two_requests_in_flight_track_every_frame_of_a_pair(mustard_model, monkeypatch, frames):
-    """--in-flight 2 through the real services: frames published two at a time, the second as soon as the first
-    is being scored (before its reply, as a rule: scoring takes longer than a frame notice); every frame gets
-    its pose, in order, and the track follows the object."""
+    """--in-flight 2 through the real services: frames published two at a time, the second as soon as the filter
+    would send it as a second request (the first out as long as the worker takes) or the first reply is in;
+    every frame gets its pose, in order, once, and the track follows the object."""
     with _running(mustard_model, monkeypatch, max_in_flight=2) as (hub, client, gpu, filt, _):
         got: list = []
         with _tracking(hub, client, filt, frames) as (cam, poses):
-            for i in range(0, 16, 2):  # a pair: the second once the first's request is out; then both poses
-                sent = filt.counters["requests"]
+            cam.publish(frames[0].rgb, frames[0].K)  # the first reply tells the filter the worker's time
+            assert _drain(poses, got, 1, 30)
+            for i in range(1, 15, 2):  # a pair: the second once a second request may go or the reply is in
+                sent, replied = filt.counters["requests"], filt.counters["replies"]
                 cam.publish(frames[i].rgb, frames[i].K)
                 wait_until(lambda sent=sent: filt.counters["requests"] > sent, 30, step=0.001,
                            what=f"the request for frame {i}")
+                wait_until(lambda r=replied: filt.scheduler.second_request_open("t1") or filt.counters["replies"] > r,
+                           30, step=0.001, what="a second request open, or the reply")
                 cam.publish(frames[i + 1].rgb, frames[i + 1].K)
                 assert _drain(poses, got, i + 2, 30), (i, len(got))
+            cam.publish(frames[15].rgb, frames[15].K)
+            assert _drain(poses, got, 16, 30)
         ids = [p.frame_id for p in got]
         assert ids == sorted(ids) and len(set(ids)) == len(ids) == 16
-        assert filt.counters["pipelined"] > 0, filt.counters  # second frames went out before the first's reply
+        # On loopback the worker's time is nearly the whole round trip, so a second request rarely goes (there is
+        # no link to overlap; the scheduler's tests show when it does): every frame must get its pose either way.
         tracker = filt.tracks["t1"].tracker
         assert tracker.counters["missed_replies"] == 0, tracker.counters
         last = got[-1]

@@ -10,8 +10,10 @@ them in and carries the actions out. Everything a filter worker decides lives he
   live ids (:func:`owner_of`), so every process agrees without talking and a track moves when its host dies;
 - **what is outstanding**: one scoring request per track, or two with ``max_in_flight`` 2 (the second
   planned on top of the first's unmeasured prediction, docs/algorithm.md §11.7: the pose period is no longer
-  the round trip); frames arriving while that many are out are latest-wins (the newest is planned when a
-  reply is in, the ones it replaced are counted as skipped);
+  the round trip) — sent only once the first has been out as long as the worker takes to score one (its
+  reported crop + encode + compare time, smoothed), so that it overlaps the link, never the worker's queue;
+  frames arriving meanwhile are latest-wins (the newest is planned when a reply is in or the second may go,
+  the ones it replaced are counted as skipped);
 - **reply time limits** (:func:`reply_limits`, one rule): a reply later than ``late_s`` is given up when the
   next frame comes, and that frame is predicted and published ``stale``; without new frames it is given up
   after ``abandon_s``; the bus query itself times out after ``query_s``. Full-codebook requests (box
@@ -152,6 +154,7 @@ class HostedTrack:
     in_flight: list[Outstanding] = field(default_factory=list)  # oldest first
     next_info: FrameInfo | None = None
     status: str = "initialising"
+    worker_s: float | None = None  # the worker's own time per request (crop + encode + compare), smoothed
     published: int = 0
     last_published_fid: int = -1
     counters: dict[str, int] = field(default_factory=lambda: {"skipped_frames": 0, "stale": 0, "errors": 0})
@@ -285,8 +288,11 @@ class FilterScheduler:
             if not self._may_pipeline(tr):
                 if tr.next_info is not None:
                     tr.counters["skipped_frames"] += 1
-                tr.next_info = info  # latest wins; planned when a reply is in
+                tr.next_info = info  # latest wins; planned when a reply is in or a second request may go
                 return
+            if tr.next_info is not None:  # this newer frame goes instead
+                tr.counters["skipped_frames"] += 1
+                tr.next_info = None
         elif given_up:  # late, or its worker is gone
             if tr.tracker is not None and tr.tracker.particles is not None:
                 self._advance_stale(track, tr, info, actions)
@@ -321,10 +327,20 @@ class FilterScheduler:
         elif tracker.status == "lost":  # predicted only, until a global search finds the object
             actions.append(self._pose(track, tr, info, status="lost"))
 
+    def second_request_open(self, track: str) -> bool:
+        """Whether a frame of ``track`` arriving now would go out as a second request in flight."""
+        tr = self.tracks.get(track)
+        return tr is not None and tr.tracker is not None and self._may_pipeline(tr)
+
     def _may_pipeline(self, tr: HostedTrack) -> bool:
-        """Whether a frame may be planned while the track's one tracking request is in flight."""
-        return (self.options.max_in_flight > len(tr.in_flight) and tr.in_flight[-1].plan.kind == "track"
-                and tr.tracker.pipelinable and tr.in_flight[-1].worker == owner_of(tr.cmd.track, self.gpus))
+        """Whether a frame may be planned while the track's one tracking request is in flight: two allowed, the
+        same worker, and the request out for as long as the worker takes to score one — sent earlier, the
+        second would only wait in the worker's queue (and its pose be that much older): measured, two requests
+        sent at once doubled the latency and cost accuracy in real time (RESULTS.md, session 6)."""
+        o = tr.in_flight[-1] if tr.in_flight else None
+        return (o is not None and self.options.max_in_flight > len(tr.in_flight) and o.plan.kind == "track"
+                and tr.tracker.pipelinable and o.worker == owner_of(tr.cmd.track, self.gpus)
+                and tr.worker_s is not None and self.clock() - o.sent_s >= tr.worker_s)
 
     def _give_up(self, o: Outstanding) -> bool:
         """Whether the request in flight is given up when a new frame comes: late, or its worker gone."""
@@ -409,6 +425,9 @@ class FilterScheduler:
             log.debug("track %s: worker error: %s", track, reply.error)
             reply = None
         self.counters["replies"] += 1
+        if reply is not None and out.plan.kind == "track":
+            w = sum(reply.timings_ms.get(k, 0.0) for k in ("crop", "encode", "compare")) / 1e3
+            tr.worker_s = w if tr.worker_s is None else 0.8 * tr.worker_s + 0.2 * w
         status = None
         if reply is None:
             tr.counters["errors"] += 1
