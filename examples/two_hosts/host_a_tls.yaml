@@ -16,8 +16,6 @@ router:
   listen: [tls/0.0.0.0:7447]    # local clients (tls/localhost) and host B's router (tls/10.231.0.1)
 filter:
   workers: 1
-  max_in_flight: 2          # the next frame goes out before the last reply is back: a round trip no longer sets
-                            # the pose rate (docs/algorithm.md §11.7; benchmarks/RESULTS.md, session 6)
 cameras:
   - {id: cam0, source: synthetic, objects: 006_mustard_bottle, frames: 300, fps: 30, loop: true, jpeg: 90}
 tracks:
