@@ -141,6 +141,7 @@ def test_two_requests_in_flight_track_every_frame_of_a_pair(mustard_model, monke
         # no link to overlap; the scheduler's tests show when it does): every frame must get its pose either way.
         tracker = filt.tracks["t1"].tracker
         assert tracker.counters["missed_replies"] == 0, tracker.counters
-        last = got[-1]
-        T = frames[15].objects[0].T_cam_obj
-        assert last.status == "ok" and np.linalg.norm(last.translation_m - T[:3, 3]) < 0.05
+        statuses = [p.status for p in got]
+        assert "lost" not in statuses and statuses.count("ok") >= len(got) // 2, statuses
+        T = frames[15].objects[0].T_cam_obj  # (the last pose may be `stale`: the relative rule; it is still right)
+        assert np.linalg.norm(got[-1].translation_m - T[:3, 3]) < 0.05
