@@ -247,13 +247,12 @@ class RotationPosterior:
         each column renormalised; a particle left with no mass on it takes its column of ``fallback`` (a
         posterior on that same ``support``)."""
         support = np.asarray(support, dtype=np.int32)
-        order = np.argsort(support, kind="stable")
-        pos = np.searchsorted(support[order], self.support)
-        pos = np.minimum(pos, max(support.size - 1, 0))
-        hit = support.size > 0
-        hit = (support[order][pos] == self.support) if hit else np.zeros(self.size, dtype=bool)
         prob = np.zeros((support.size, self.n_particles))
-        prob[order[pos[hit]]] = self.prob[hit]
+        if support.size:
+            order = np.argsort(support, kind="stable")
+            pos = np.minimum(np.searchsorted(support[order], self.support), support.size - 1)
+            hit = support[order][pos] == self.support
+            prob[order[pos[hit]]] = self.prob[hit]
         mass = prob.sum(axis=0)
         empty = ~(mass > 0)
         if empty.any():

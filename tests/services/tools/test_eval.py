@@ -231,3 +231,13 @@ def test_missing_estimates_count_as_failures() -> None:
     s = summarise_eval(frames)["all"]
     assert s["frames"] == 2 and s["frames_without_estimate"] == 1
     assert s["add_01d"] == 50.0 and s["mssd_recall"] == 50.0 and s["mspd_recall"] == 50.0
+
+
+def test_a_parameter_can_be_turned_off_with_none() -> None:
+    from rbpose.services.filter_worker import checked_params, parse_params
+
+    assert parse_params(["ok_margin=none", "ok_threshold=NULL", "likelihood_sigma=0.02"]) == {
+        "ok_margin": None, "ok_threshold": None, "likelihood_sigma": 0.02}
+    assert checked_params(["ok_margin=none"]) == {"ok_margin": None}
+    with pytest.raises(ValueError, match="n_particles"):  # a parameter that does not take None is refused
+        checked_params(["n_particles=none"])

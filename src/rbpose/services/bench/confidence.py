@@ -10,7 +10,9 @@ frame's status under each candidate rule. Two families (docs/algorithm.md §11.1
   m of its track's level, the frames of each track replayed in order.
 
 This is exact, not a model, for runs made with neither rule set: both change the reported status only, never
-the track's life (``filter_worker/lifecycle.py``), so the run's poses are the same under every candidate.
+the track's life (``filter_worker/lifecycle.py``), so the run's poses are the same under every candidate. The
+relative rule is the default since session 6: make the runs for this benchmark with it off, ``rbpose bench
+accuracy --param ok_margin=none`` (a run with it on has already demoted frames no candidate can bring back).
 
 Several runs (``--run`` repeated) are pooled. The scenes are split by seed into a calibration set
 (``--calibrate-scenes``, default 0,1) and a check set (the others). The chosen τ is the lowest of its grid, the
@@ -171,8 +173,9 @@ def run(args: argparse.Namespace) -> int:
     w, g = args.wrong, args.gross
 
     def both(rule) -> dict[str, Any]:  # figures of one rule on both sets, and per kind on the check set
-        return {"calibrate": figures(cal, rule(cal), w, g), "check": figures(check, rule(check), w, g),
-                "check_per_kind": per_kind(check, rule(check), w, g)}
+        on_check = rule(check)
+        return {"calibrate": figures(cal, rule(cal), w, g), "check": figures(check, on_check, w, g),
+                "check_per_kind": per_kind(check, on_check, w, g)}
 
     tau = choose_threshold(cal, grid, args.target, w, g)
     margin = choose_margin(cal, margins, follows, decays, args.target, w, g)
