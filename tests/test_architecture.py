@@ -19,10 +19,11 @@ LAYERS = {
     "scene": 2,
     "evaluation": 2,
     "aae": 3,
-    "gpu_worker": 4,
-    "filter_worker": 4,
-    "client": 4,
-    "services": 5,
+    "region": 4,
+    "gpu_worker": 5,
+    "filter_worker": 5,
+    "client": 5,
+    "services": 6,
 }
 
 

@@ -350,3 +350,40 @@ def test_lost_track_is_searched_and_found_again():
     assert after[-1][0] in ("initialising", "ok"), after
     est = rig.sched.tracks["t1"].tracker.estimate()
     assert np.linalg.norm(est.translation - rig.obj.pose(fid - 1)[:3, 3]) < 0.05
+
+
+def test_refinement_the_agreed_refined_pose_is_published_a_disagreeing_one_is_not():
+    """refine_gate_d set: each tracking request asks to refine the chain's pose (the filter's estimate first); a
+    refined pose near the filter's is published as the frame's pose and starts the next request; one 20 cm off
+    is not, and the next request goes back to the filter's estimate."""
+    from rbpose.common.geometry import quaternion_to_matrix
+
+    rig = Rig()
+    rig.start(params={"refine_gate_d": 0.5})
+    (send,) = sends(rig.frame(0))
+    assert send.request.refine_from is not None and send.request.refine_from.shape == (4, 4)
+    truth = rig.obj.pose(0)
+    reply = rig.answer(send)
+    reply.refined, reply.refined_contour = truth.copy(), 0.95
+    (pose,) = poses(rig.sched.on_reply(send.track, send.request.request_id, reply))
+    assert np.allclose(pose.translation_m, truth[:3, 3]) and np.allclose(
+        quaternion_to_matrix(pose.quaternion_wxyz), truth[:3, :3], atol=1e-9)
+    (send,) = sends(rig.frame(1))
+    assert np.allclose(send.request.refine_from, truth)  # the chain's pose, not the filter's
+    reply = rig.answer(send)
+    far = rig.obj.pose(1)
+    far[0, 3] += 0.2
+    reply.refined, reply.refined_contour = far, 0.95
+    (pose,) = poses(rig.sched.on_reply(send.track, send.request.request_id, reply))
+    assert np.linalg.norm(pose.translation_m - far[:3, 3]) > 0.1
+    assert rig.sched.tracks["t1"].refined.counts == {"agreed": 1, "disagreed": 1, "unrefined": 0}
+    (send,) = sends(rig.frame(2))
+    est = rig.sched.tracks["t1"].tracker.estimate().T_cam_obj
+    assert np.allclose(send.request.refine_from, est)
+
+
+def test_refinement_off_by_default_asks_for_nothing():
+    rig = Rig()
+    rig.start()
+    (send,) = sends(rig.frame(0))
+    assert send.request.refine_from is None

@@ -256,3 +256,25 @@ def test_status_keeps_coming_while_the_worker_is_saturated(worker, rendered):
     statuses.close()
     assert len(seen) >= 3, f"{len(seen)} status reports in 4 s of saturation"
     assert max(s.queue_depth for s in seen) >= 1  # it really was saturated
+
+
+def test_a_request_with_a_pose_to_refine_gets_it_back_refined(worker, rendered):
+    """refine_from: the worker refines the pose on the request's frame (region-based, docs/algorithm.md §15)
+    and replies with it beside the scores; without it the reply carries none."""
+    _, c, w = worker
+    rgb, T, info = rendered
+    wait_until(lambda: w.refinement.refiner(info.name) is not None, 180,
+               what=f"the viewpoint model of {info.name} (loaded from the cache, or built once)")
+    T0 = T.copy()
+    T0[:3, 3] += [0.008, -0.006, 0.02]
+    with CameraClient("camR", session=c) as cam:
+        fid = _publish(cam, rgb, w)
+        tr = np.tile(T[:3, :3] @ info.center_m + T[:3, 3], (10, 1)).astype(np.float32)
+        rep = score(c, ScoreRequest(40, "tr", info.name, "camR", fid, tr, top_k=2, refine_from=T0))
+        plain = score(c, ScoreRequest(41, "tr", info.name, "camR", fid, tr, top_k=2))
+    assert rep.ok and rep.refined is not None and "refine" in rep.timings_ms
+    before = np.linalg.norm(T0[:3, 3] - T[:3, 3])
+    after = np.linalg.norm(rep.refined[:3, 3] - T[:3, 3])
+    assert after < 0.3 * before, (before, after)
+    assert 0.5 < rep.refined_contour <= 1.0
+    assert plain.ok and plain.refined is None

@@ -56,6 +56,12 @@ def codebook_cache_dir() -> Path:
     return assets_dir() / "codebooks"
 
 
+def viewpoint_cache_dir() -> Path:
+    """Where the region-based viewpoint models (``rbpose.region.viewpoints``) are built on first use and kept:
+    ``<assets>/viewpoints/<model folder name>-<object sha256[:16]>/``."""
+    return assets_dir() / "viewpoints"
+
+
 def shipped_model_folders() -> dict[str, Path]:
     """``{object name: model folder}`` for every model folder (``model.json`` + ``encoder.pt``) under
     :func:`models_dir`; its codebook is in the folder or built on first use (:func:`codebook_cache_dir`)."""

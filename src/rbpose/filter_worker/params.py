@@ -90,6 +90,14 @@ class FilterParams:
     ok_margin: float | None = 0.025
     ok_level_follow: float = 0.05
     ok_level_decay: float = 0.0
+    # --- region-based refinement (docs/algorithm.md §15.4): None = off. A number turns it on: the worker refines
+    # each frame's pose on the image and the filter accepts it while its translation is within refine_gate_d
+    # diameters and its rotation within refine_gate_deg of the filter's posterior and its contour was found along
+    # refine_min_contour of its lines; an accepted pose is reported and re-centres refine_recentre of the particles.
+    refine_gate_d: float | None = None
+    refine_gate_deg: float = 30.0
+    refine_min_contour: float = 0.5
+    refine_recentre: float = 0.0
     lost_after_frames: int = 5  # consecutive bad frames before the track is "lost"
     lost_noise_factor: float = 3.0  # translation noise multiplier while lost
 
@@ -155,7 +163,8 @@ class FilterParams:
         unit = (("velocity_damping", 0.0, 1.0), ("ess_threshold", 0.0, 1.0), ("topk_floor", 0.0, 0.5),
                 ("support_min_mass", 0.0, 0.1), ("mode_min_mass", 0.0, 1.0), ("box_depth_spread", 0.0, 0.95),
                 ("confidence_threshold", -1.0, 1.0), ("reply_likelihood_floor", 0.0, 0.5),
-                ("ok_level_follow", 0.0, 1.0), ("ok_level_decay", 0.0, 1.0))
+                ("ok_level_follow", 0.0, 1.0), ("ok_level_decay", 0.0, 1.0), ("refine_min_contour", 0.0, 1.0),
+                ("refine_recentre", 0.0, 1.0), ("refine_gate_deg", 0.0, 180.0))
         for name, lo, hi in unit:
             v = getattr(self, name)
             if not _is_real(v) or not (lo <= v <= hi):
@@ -175,6 +184,9 @@ class FilterParams:
         om = self.ok_margin
         if om is not None and (not _is_real(om) or not (0.0 <= om <= 1.0)):
             raise ParamsError(f"ok_margin must be None or a number in [0, 1], got {om!r}")
+        rg = self.refine_gate_d
+        if rg is not None and (not _is_real(rg) or rg <= 0):
+            raise ParamsError(f"refine_gate_d must be None or a positive number, got {rg!r}")
         st = self.search_threshold
         if st is not None and (not _is_real(st) or not (-1.0 <= st <= 1.0)):
             raise ParamsError(f"search_threshold must be None or a number in [-1, 1], got {st!r}")

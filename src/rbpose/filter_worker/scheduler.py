@@ -36,13 +36,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from rbpose.common.geometry import pose_matrix, quaternion_to_matrix
+from rbpose.common.geometry import matrix_to_quaternion, pose_matrix, quaternion_to_matrix
 from rbpose.proto import FrameInfo, PoseEstimate, ScoreReply, ScoreRequest, TrackCommand, TrackList, keys
 from rbpose.proto.messages import MAX_TOP_K
 
 from .likelihood import likelihood_reach
 from .params import FilterParams
 from .rbpf import RBPFTracker, ScoreError, ScoringPlan
+from .refinement import RefinedChain, recentred
 from .rotation import RotationGraph
 
 log = logging.getLogger("rbpose.filter_worker")
@@ -158,6 +159,7 @@ class HostedTrack:
     published: int = 0
     last_published_fid: int = -1
     counters: dict[str, int] = field(default_factory=lambda: {"skipped_frames": 0, "stale": 0, "errors": 0})
+    refined: RefinedChain = field(default_factory=RefinedChain)  # region-based refinement (refinement.py)
 
 
 class ModelCatalog:
@@ -398,10 +400,38 @@ class FilterScheduler:
             top_k=MAX_TOP_K if full else plan.top_k,
             sent_ns=self.wall_ns(),
             keep_within=0.0 if full else likelihood_reach(params.likelihood_sigma, params.reply_likelihood_floor),
+            refine_from=self._refine_from(tr, plan),
         )
         tr.in_flight.append(Outstanding(rid, worker, plan, info, self.clock(), lost_search or plan.kind == "search"))
         self.counters["requests"] += 1
         return SendScore(track, worker, req, reply_limits(self.options, plan.kind).query_s)
+
+    @staticmethod
+    def _refine_from(tr: HostedTrack, plan: ScoringPlan) -> np.ndarray | None:
+        """The pose a tracking request asks the worker to refine (refinement on, the object's size known)."""
+        if plan.kind != "track" or tr.tracker.params.refine_gate_d is None:
+            return None
+        if getattr(tr.tracker.codebook, "diameter_m", None) is None:
+            return None
+        return tr.refined.start_pose(tr.tracker.estimate().T_cam_obj)
+
+    @staticmethod
+    def _fuse_refined(tr: HostedTrack, reply: ScoreReply, frame_id: int) -> None:
+        """Accept or reject the reply's refined pose against the updated filter (refinement.py)."""
+        tracker = tr.tracker
+        p = tracker.params
+        if p.refine_gate_d is None or getattr(tracker.codebook, "diameter_m", None) is None:
+            return
+        if tracker.status == "lost":
+            tr.refined.reset()
+            return
+        cb = tracker.codebook
+        center = np.asarray(getattr(cb, "center_m", (0.0, 0.0, 0.0)), np.float64)
+        if tr.refined.fuse(reply.refined, reply.refined_contour, frame_id, tracker.estimate(), p,
+                           float(cb.diameter_m), getattr(cb, "symmetry", None), center):
+            T = tr.refined.pose
+            tracker.particles = recentred(tracker.particles, T[:3, :3] @ center + T[:3, 3], tracker.K,
+                                          p.refine_recentre, tracker.rng)
 
     # -- replies -------------------------------------------------------------------------------------------
     def on_reply(
@@ -440,8 +470,8 @@ class FilterScheduler:
                         log.info("track %s: global search on frame %d found the object at (u, v) = (%.0f, %.0f) px, "
                                  "z = %.2f m, similarity %.3f", track, info.frame_id, c[0], c[1], c[2],
                                  float(np.max(reply.best)))
-                else:
-                    tracker.update(reply, info.frame_id)
+                elif tracker.update(reply, info.frame_id):
+                    self._fuse_refined(tr, reply, info.frame_id)
             except ScoreError as exc:
                 self.refuse("score_reply", f"track {track}: {exc}")
                 tr.counters["errors"] += 1
@@ -482,6 +512,10 @@ class FilterScheduler:
         status = status or est.status
         if est.status == "lost":
             status = "lost"
+        quaternion, translation = est.quaternion, est.translation
+        refined = tr.refined.pose_for(info.frame_id) if status != "lost" else None
+        if refined is not None:  # the precise pose the filter agreed with (refinement.py)
+            quaternion, translation = matrix_to_quaternion(refined[:3, :3]), refined[:3, 3].copy()
         now_ns = self.wall_ns()
         latency = {"filter": (time.perf_counter() - t0) * 1e3}
         if info.publish_ns:
@@ -501,8 +535,8 @@ class FilterScheduler:
             info.camera,
             info.frame_id,
             info.stamp_ns,
-            est.quaternion,
-            est.translation,
+            quaternion,
+            translation,
             est.covariance,
             float(np.clip(est.confidence, -1, 1)),
             status,

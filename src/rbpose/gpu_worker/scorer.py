@@ -30,6 +30,7 @@ import os
 import time
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Protocol
 
 import numpy as np
@@ -397,6 +398,7 @@ class Scorer:
             if obj.name in self.objects:
                 raise ValueError(f"two models for the object {obj.name!r}")
             self.objects[obj.name] = obj
+        self.folders: dict[str, Path] = {}  # {object name: model folder} when loaded from folders (refinement)
 
     @classmethod
     def from_model_folders(
@@ -415,6 +417,7 @@ class Scorer:
         from rbpose.aae.model import load_encoder
 
         objects = []
+        paths = list(paths)
         for path in paths:
             encoder = load_encoder(path, device=device)
             codebook = ensure_codebook(path, device=device)  # built once when the folder ships none
@@ -424,7 +427,9 @@ class Scorer:
                     f"encoder.pt is {encoder.sha256[:12]}…; rebuild the codebook"
                 )
             objects.append(ObjectScorer(encoder, codebook, **kwargs))
-        return cls(objects)
+        scorer = cls(objects)
+        scorer.folders = {obj.name: Path(path) for obj, path in zip(objects, paths, strict=True)}
+        return scorer
 
     @property
     def object_names(self) -> list[str]:

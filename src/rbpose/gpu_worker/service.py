@@ -26,6 +26,7 @@ from rbpose.proto import Frame, ProtocolError, ScoreReply, ScoreRequest, WorkerS
 
 from .batcher import Batcher, BatchPolicy, Pending
 from .frames import FrameStore, StoredFrame
+from .refine import RefinementService
 from .scorer import ScoreJob, Scorer
 
 log = logging.getLogger("rbpose.gpu_worker")
@@ -57,6 +58,7 @@ class GpuWorker:
         self.frames = FrameStore(self.options.keep_frames)
         self.batcher = Batcher(self.frames, self.options.policy)
         self.bad = BadInputLog(log)
+        self.refinement = RefinementService(getattr(scorer, "folders", {}))
         self.counters: dict[str, float] = {"requests": 0, "replies_ok": 0, "replies_error": 0, "frames": 0}
         self._batch_sizes: deque[tuple[float, int, int]] = deque(maxlen=4096)  # (time, rois, requests)
         self._started = time.monotonic()
@@ -193,6 +195,11 @@ class GpuWorker:
         sparse = None
         if r.keep_within > 0 and sims.shape[1] > 0 and s_max > 0 and not r.all_rotations:
             sparse = compact_support(sims, s_max, r.keep_within)
+        refined = None
+        if r.refine_from is not None:
+            t_ref = time.monotonic()
+            refined = self.refinement.refine(r.track, r.object, p.frame.image, p.frame.K, r.refine_from)
+            timings["refine"] = (time.monotonic() - t_ref) * 1e3
         reply = ScoreReply(
             r.request_id,
             r.track,
@@ -206,6 +213,8 @@ class GpuWorker:
             timings_ms=timings,
             batch_rois=batch_rois,
             worker=self.options.worker_id,
+            refined=None if refined is None else refined.pose,
+            refined_contour=0.0 if refined is None else float(np.clip(refined.contour_fraction, 0.0, 1.0)),
         )
         try:
             payload = reply.encode()

@@ -349,9 +349,16 @@ class ScoreRequest(Message):
     keep_within: float = wire("float", "w > 0: a sparse reply, only the support similarities whose x = 1 − S/S_max "
                               "is within √(x*² + w²) (x* of the best support entry), and each particle's 4 best; "
                               "0: all of them", lo=0.0, hi=2.0, default=0.0, since=2)
+    refine_from: np.ndarray | None = wire("array", "a pose T_cam_obj (mesh origin) to refine on this frame with the "
+                                          "region-based refiner (docs/algorithm.md §15); the reply carries the "
+                                          "result", unit="m", dtype="<f8", shape=(4, 4), optional=True, since=2)
 
     @classmethod
     def check(cls, v: dict[str, Any], r: Reader) -> dict[str, Any]:
+        T = v["refine_from"]
+        if T is not None and (not np.all(np.isfinite(T)) or T[2, 3] <= 0
+                              or np.abs(T[:3, :3] @ T[:3, :3].T - np.eye(3)).max() > 1e-3):
+            raise r.err("refine_from", "must be a finite rigid pose in front of the camera")
         t, s = v["translations"], v["support"]
         if t.shape[0] == 0:
             raise r.err("translations", "no particles (N = 0)")
@@ -452,6 +459,11 @@ class ScoreReply(Message):
                                         optional=True, since=2)
     kept_sims: np.ndarray | None = wire("array", "sparse reply: their similarities", dtype="<f2", shape=("nnz",),
                                         when="ok", optional=True, since=2)
+    refined: np.ndarray | None = wire("array", "the request's refine_from pose after region-based refinement on "
+                                      "the frame (absent: not asked, or the object has no viewpoint model yet)",
+                                      unit="m", dtype="<f8", shape=(4, 4), when="ok", optional=True, since=2)
+    refined_contour: float = wire("float", "share of the refined pose's contour lines that found the image's "
+                                  "contour within 2 px (0..1)", lo=0.0, hi=1.0, default=0.0, since=2)
 
     def __post_init__(self) -> None:
         if self.timings_ms is None:
@@ -463,6 +475,9 @@ class ScoreReply(Message):
             if v["error"] is None:
                 raise r.err("error", "missing")
             return v
+        T = v["refined"]
+        if T is not None and not np.all(np.isfinite(T)):
+            raise r.err("refined", "not finite")
         n = v["best"].shape[0]
         sparse = [name for name in ("support_size", "kept_counts", "kept_cols", "kept_sims") if v[name] is not None]
         if sparse:

@@ -1,4 +1,5 @@
-"""``rbpose codebook``: rebuild the rotation codebook of a model folder (e.g. with another grid spacing).
+"""``rbpose codebook``: rebuild the rotation codebook of a model folder (e.g. with another grid spacing), and
+build its region-based viewpoint model (``rbpose.region.viewpoints``, cached in ``assets/viewpoints``) if missing.
 
 Example::
 
@@ -6,7 +7,7 @@ Example::
     rbpose codebook --shipped    # every shipped model that ships no codebook: built once into the cache
 
 ``--shipped`` is what ``install.sh`` runs after fetching the meshes, so that no service pays the first-use
-build (a minute or two per model on a CPU) while it starts.
+build (a minute or two per model on a CPU, plus ~25 s for the viewpoint model) while it starts.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from rbpose.aae.codebook_build import build_codebook
+    from rbpose.region.viewpoints import ensure_viewpoint_model
 
     torch.set_num_threads(max(1, args.threads))
     if args.shipped:
@@ -40,8 +42,10 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     cb = build_codebook(args.model, spacing_deg=args.spacing, k_neighbours=args.neighbours, device=args.device,
                         progress=not args.no_progress)
+    vm = ensure_viewpoint_model(args.model, progress=not args.no_progress)
     print(json.dumps({"model": args.model, "object": cb.object_name, "size": cb.size, "spacing_deg": cb.spacing_deg,
                       "neighbours_k": int(cb.neighbours.shape[1]), "encoder_sha256": cb.encoder_sha256,
+                      "viewpoints": vm.n_views, "viewpoint_mb": round(vm.nbytes() / 1e6, 1),
                       "seconds": round(time.perf_counter() - t0, 1)}))
     return 0
 
@@ -51,11 +55,13 @@ def _ensure_shipped(args: argparse.Namespace) -> int:
     per model. A model whose mesh is missing is an error naming it (fetch its assets first)."""
     from rbpose.aae.codebook_build import ensure_codebook
     from rbpose.common.paths import shipped_model_folders
+    from rbpose.region.viewpoints import ensure_viewpoint_model
 
     for name, folder in sorted(shipped_model_folders().items()):
         t0 = time.perf_counter()
         try:
             cb = ensure_codebook(folder, device=args.device, progress=not args.no_progress)
+            ensure_viewpoint_model(folder, progress=not args.no_progress)
         except FileNotFoundError as exc:
             raise SystemExit(f"rbpose codebook --shipped: {name}: {exc}") from None
         print(json.dumps({"model": name, "size": cb.size, "seconds": round(time.perf_counter() - t0, 1)}), flush=True)

@@ -1,0 +1,105 @@
+"""Fusing the region-based refinement with the particle filter (docs/algorithm.md §15.4). Pure; no bus.
+
+Each track keeps a *refined chain*: the last refined pose the filter agreed with. The next score request asks
+the worker to refine that pose (or, with no chain, the filter's own estimate) on the new frame. When the reply
+comes, the refined pose is accepted only if it agrees with the filter's posterior — translation within
+``refine_gate_d`` object diameters of the particles' mean, rotation within ``refine_gate_deg`` of the
+posterior's dominant mode (about the symmetry axis for a continuously symmetric object) — and its contour was found
+along at least ``refine_min_contour`` of its lines. An accepted pose
+
+* is the pose the track reports for that frame (the filter's rotation lives on a 10° grid; the refiner's does
+  not), and
+* re-centres the ``refine_recentre`` share of the particles with the lowest weights on its translation, so
+  the filter's translation follows the precise one without losing its spread.
+
+A refined pose that disagrees breaks the chain (the next frame refines the filter's estimate again) and is
+counted: the filter and the refiner disagreeing is the signal that one of them is wrong. The refined pose never
+revives a lost track or overrides the filter's status.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from rbpose.common.geometry import translation_to_uvz
+from rbpose.filter_worker.params import FilterParams
+from rbpose.filter_worker.particles import TranslationParticles
+
+__all__ = ["RefinedChain", "recentred", "symmetric_angle_deg"]
+
+
+def symmetric_angle_deg(Ra: np.ndarray, Rb: np.ndarray, symmetry: dict | None) -> float:
+    """Rotation distance (deg) of ``Ra`` and ``Rb`` (3, 3); for ``{"type": "continuous", "axis": a}`` the angle
+    between the rotated symmetry axes (rotations about the axis are the same pose)."""
+    if symmetry and symmetry.get("type") == "continuous":
+        a = np.asarray(symmetry["axis"], np.float64)
+        a = a / np.linalg.norm(a)
+        c = float(np.clip((Ra @ a) @ (Rb @ a), -1.0, 1.0))
+        return float(np.degrees(np.arccos(c)))
+    c = (np.trace(Ra.T @ Rb) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+@dataclass
+class RefinedChain:
+    """One track's refined-pose chain and its counts (``agreed``, ``disagreed``, ``unrefined``)."""
+
+    pose: np.ndarray | None = None  # last accepted refined T_cam_obj (4, 4), mesh origin
+    accepted_frame: int | None = None  # the frame ``pose`` belongs to
+    counts: dict[str, int] = field(default_factory=lambda: {"agreed": 0, "disagreed": 0, "unrefined": 0})
+
+    def start_pose(self, estimate_T: np.ndarray) -> np.ndarray:
+        """The pose the next request asks to refine: the chain's, else the filter's estimate (4, 4)."""
+        return np.array(self.pose if self.pose is not None else estimate_T, dtype=np.float64)
+
+    def reset(self) -> None:
+        self.pose, self.accepted_frame = None, None
+
+    def fuse(self, refined: np.ndarray | None, contour: float, frame_id: int, estimate, params: FilterParams,
+             diameter_m: float, symmetry: dict | None, center: np.ndarray) -> bool:
+        """Accept or reject the worker's ``refined`` pose (4, 4) of ``frame_id`` against the filter's
+        ``estimate`` (a :class:`~rbpose.filter_worker.rbpf.TrackEstimate` after the update); ``center`` (3,) the
+        codebook's reference point (object frame, m), where the translations are compared. True if accepted."""
+        if refined is None:
+            self.counts["unrefined"] += 1
+            self.reset()
+            return False
+        gate_t = params.refine_gate_d * diameter_m
+        c_ref = refined[:3, :3] @ center + refined[:3, 3]
+        c_est = estimate.T_cam_obj[:3, :3] @ center + estimate.translation
+        near = np.linalg.norm(c_ref - c_est) <= gate_t
+        # the dominant mode only: a minor mode is often the flip of a near-symmetric view, and a refined pose
+        # accepted there was followed 180° off (measured: plain hard scene, mustard bottle seen from the side)
+        turned = symmetric_angle_deg(refined[:3, :3], estimate.T_cam_obj[:3, :3], symmetry)
+        if near and turned <= params.refine_gate_deg and contour >= params.refine_min_contour:
+            self.pose, self.accepted_frame = np.array(refined, dtype=np.float64), frame_id
+            self.counts["agreed"] += 1
+            return True
+        self.counts["disagreed"] += 1
+        self.reset()
+        return False
+
+    def pose_for(self, frame_id: int) -> np.ndarray | None:
+        """The accepted refined pose of ``frame_id``, or None."""
+        return self.pose if self.accepted_frame == frame_id else None
+
+
+def recentred(particles: TranslationParticles, t_center: np.ndarray, K: np.ndarray, share: float,
+              rng: np.random.Generator, jitter_px: float = 1.0, jitter_depth: float = 0.002
+              ) -> TranslationParticles:
+    """``particles`` with the ``share`` of lowest weight moved to ``t_center`` (3,) m (the codebook reference
+    point's translation), jittered by ``jitter_px`` in the image and ``jitter_depth`` (fraction) in depth,
+    and given the mean weight."""
+    n = int(round(share * particles.n))
+    if n <= 0:
+        return particles
+    idx = np.argsort(particles.log_w)[:n]
+    uvz = particles.uvz.copy()
+    target = translation_to_uvz(np.asarray(t_center, np.float64), K)
+    uvz[idx, :2] = target[:2] + rng.normal(scale=jitter_px, size=(n, 2))
+    uvz[idx, 2] = target[2] * (1.0 + rng.normal(scale=jitter_depth, size=n))
+    w = particles.weights.copy()
+    w[idx] = 1.0 / particles.n
+    return TranslationParticles(uvz, np.log(w / w.sum()))

@@ -1,0 +1,97 @@
+"""Fusing the refined pose with the filter: the gates, the chain, the symmetric angle, the re-centring."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from rbpose.common.geometry import axis_angle_to_matrix, pose_matrix
+from rbpose.filter_worker.params import FilterParams, ParamsError
+from rbpose.filter_worker.particles import TranslationParticles
+from rbpose.filter_worker.refinement import RefinedChain, recentred, symmetric_angle_deg
+
+P = FilterParams(refine_gate_d=0.1, refine_gate_deg=20.0, refine_min_contour=0.5)
+D = 0.2  # object diameter (m): the translation gate is 2 cm
+CENTER = np.array([0.0, 0.0, 0.05])
+
+
+def _estimate(T):
+    return SimpleNamespace(T_cam_obj=T, translation=T[:3, 3])
+
+
+def _pose(rotvec_deg=(0, 0, 0), t=(0.0, 0.0, 0.8)):
+    return pose_matrix(axis_angle_to_matrix(np.radians(rotvec_deg)), np.asarray(t, float))
+
+
+def test_an_agreeing_refined_pose_is_accepted_and_starts_the_next_request():
+    chain = RefinedChain()
+    est = _pose()
+    refined = _pose((5, 0, 0), (0.01, 0.0, 0.8))
+    assert np.array_equal(chain.start_pose(est), est)  # no chain yet: the filter's estimate
+    assert chain.fuse(refined, 0.9, 7, _estimate(est), P, D, None, CENTER)
+    assert np.array_equal(chain.pose_for(7), refined) and chain.pose_for(8) is None
+    assert np.array_equal(chain.start_pose(est), refined)
+    assert chain.counts == {"agreed": 1, "disagreed": 0, "unrefined": 0}
+
+
+@pytest.mark.parametrize("refined, contour, why", [
+    (_pose((0, 0, 0), (0.03, 0.0, 0.8)), 0.9, "3 cm off: beyond 0.1 diameters"),
+    (_pose((0, 25, 0)), 0.9, "25 degrees off"),
+    (_pose((0, 180, 0)), 0.9, "the flip of a near-symmetric view"),
+    (_pose(), 0.3, "contour found on too few lines"),
+])
+def test_a_disagreeing_refined_pose_breaks_the_chain(refined, contour, why):
+    chain = RefinedChain()
+    est = _pose()
+    assert chain.fuse(_pose((2, 0, 0)), 0.9, 1, _estimate(est), P, D, None, CENTER)
+    assert not chain.fuse(refined, contour, 2, _estimate(est), P, D, None, CENTER), why
+    assert chain.pose is None and chain.pose_for(2) is None and chain.counts["disagreed"] == 1
+    assert np.array_equal(chain.start_pose(est), est)
+
+
+def test_no_refined_pose_is_counted_and_resets():
+    chain = RefinedChain()
+    assert chain.fuse(_pose(), 0.9, 1, _estimate(_pose()), P, D, None, CENTER)
+    assert not chain.fuse(None, 0.0, 2, _estimate(_pose()), P, D, None, CENTER)
+    assert chain.pose is None and chain.counts["unrefined"] == 1
+
+
+def test_translations_are_compared_at_the_reference_point():
+    # same centre, rotations 10 degrees apart: the mesh origins differ by R c, the centres do not
+    est = _pose((0, 0, 0), (0.0, 0.0, 0.8))
+    R = axis_angle_to_matrix(np.radians([10, 0, 0]))
+    c = est[:3, :3] @ CENTER + est[:3, 3]
+    refined = pose_matrix(R, c - R @ CENTER)
+    assert RefinedChain().fuse(refined, 0.9, 1, _estimate(est), P, 0.05, None, CENTER)
+
+
+def test_symmetric_angle_ignores_turns_about_the_axis():
+    Ra = axis_angle_to_matrix(np.radians([0, 0, 0]))
+    Rb = axis_angle_to_matrix(np.radians([0, 0, 90]))
+    assert symmetric_angle_deg(Ra, Rb, None) == pytest.approx(90.0)
+    assert symmetric_angle_deg(Ra, Rb, {"type": "continuous", "axis": [0, 0, 1]}) == pytest.approx(0.0, abs=1e-6)
+    Rc = axis_angle_to_matrix(np.radians([30, 0, 0]))
+    assert symmetric_angle_deg(Ra, Rc, {"type": "continuous", "axis": [0, 0, 1]}) == pytest.approx(30.0)
+
+
+def test_recentring_moves_the_lowest_weights_to_the_refined_translation():
+    K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
+    rng = np.random.default_rng(0)
+    uvz = np.c_[rng.uniform(300, 340, 10), rng.uniform(220, 260, 10), rng.uniform(0.7, 0.9, 10)]
+    log_w = np.log(np.arange(1, 11) / 55.0)
+    p = TranslationParticles(uvz, log_w)
+    out = recentred(p, np.array([0.0, 0.0, 0.8]), K, 0.3, rng)
+    moved = np.argsort(log_w)[:3]
+    assert np.allclose(out.uvz[moved, :2], [320, 240], atol=5) and np.allclose(out.uvz[moved, 2], 0.8, rtol=0.02)
+    assert np.array_equal(out.uvz[3:], uvz[3:]) and np.isclose(out.weights.sum(), 1.0)
+    assert recentred(p, np.zeros(3), K, 0.0, rng) is p
+
+
+def test_the_parameters_are_checked():
+    assert FilterParams().refine_gate_d is None  # refinement off by default
+    with pytest.raises(ParamsError, match="refine_gate_d"):
+        FilterParams(refine_gate_d=-1.0)
+    with pytest.raises(ParamsError, match="refine_min_contour"):
+        FilterParams(refine_min_contour=2.0)

@@ -1,0 +1,79 @@
+"""The sparse viewpoint model: contour points on the rendered silhouette's edge, normals outward, files."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from region_fixtures import K
+
+from rbpose.region.refiner import RegionRefiner
+from rbpose.region.viewpoints import (
+    VIEWPOINTS_NPZ,
+    ViewpointModel,
+    build_viewpoint_model,
+    fibonacci_directions,
+)
+
+
+def test_directions_cover_the_sphere_evenly():
+    d = fibonacci_directions(500)
+    assert np.allclose(np.linalg.norm(d, axis=1), 1.0)
+    assert np.abs(d.mean(axis=0)).max() < 0.01
+    nearest = np.sort(d @ d.T, axis=1)[:, -2]  # cos of each direction's nearest neighbour
+    spacing = np.degrees(np.arccos(nearest))
+    assert spacing.max() < 2.0 * spacing.min() + 1.0, (spacing.min(), spacing.max())
+
+
+def test_contour_points_lie_on_the_silhouette_edge_with_outward_normals(mustard_frame, mustard_viewpoints):
+    import cv2
+
+    rgb, T, info = mustard_frame
+    from rbpose.scene.renderer import Renderer, RenderMesh
+
+    with Renderer(640, 480) as r:
+        mask = (r.render([(RenderMesh.from_object(info, max_texture_px=256), T)], K, depth_only=True).depth > 0)
+    m = mask.astype(np.uint8)
+    edge = np.maximum(cv2.distanceTransform(1 - m, cv2.DIST_L2, 5), cv2.distanceTransform(m, cv2.DIST_L2, 5))
+    X, uv, n2, fg_px, bg_px = RegionRefiner(mustard_viewpoints)._project(T, K, mask.shape)
+    ij = np.rint(uv).astype(int)
+    # the nearest stored view is up to ~3 degrees from this one: most points within 2 px of the edge
+    assert np.median(edge[ij[:, 1], ij[:, 0]]) <= 1.5
+    assert np.mean(edge[ij[:, 1], ij[:, 0]] <= 3.0) > 0.9
+    out = np.rint(uv + 4 * n2).astype(int)
+    inside = np.rint(uv - 4 * n2).astype(int)
+    assert np.mean(m[out[:, 1], out[:, 0]] == 0) > 0.9 and np.mean(m[inside[:, 1], inside[:, 0]] == 1) > 0.9
+    assert (fg_px > 0).all() and (bg_px > 0).all()
+
+
+def test_a_small_model_builds_saves_and_loads(tmp_path, mustard_frame):
+    from rbpose.scene.renderer import RenderMesh
+
+    _, _, info = mustard_frame
+    model = build_viewpoint_model(RenderMesh.from_object(info, max_texture_px=64), info.name, info.center_m,
+                                  info.diameter_m, n_views=12, n_points=40, image_px=160, progress=False)
+    assert model.centres.shape == (12, 40, 3) and model.nbytes() == 12 * 3 * 4 + 12 * 40 * 8 * 4
+    # every point lies on the object: within its diameter of the reference point
+    assert np.linalg.norm(model.centres - model.center_m, axis=-1).max() < 0.6 * info.diameter_m
+    model.save(tmp_path)
+    back = ViewpointModel.load(tmp_path)
+    assert np.array_equal(back.centres, model.centres) and back.object_name == info.name
+
+
+def test_a_damaged_file_is_a_clear_error(tmp_path):
+    (tmp_path / VIEWPOINTS_NPZ).write_bytes(b"not a numpy file")
+    with pytest.raises(ValueError, match="damaged viewpoint model"):
+        ViewpointModel.load(tmp_path)
+    with pytest.raises(FileNotFoundError):
+        ViewpointModel.load(tmp_path / "nowhere")
+
+
+def test_wrong_shapes_and_nans_are_refused():
+    ok = dict(directions=np.zeros((2, 3)), centres=np.zeros((2, 5, 3)), normals=np.zeros((2, 5, 3)),
+              fg_dist=np.zeros((2, 5)), bg_dist=np.zeros((2, 5)), center_m=np.zeros(3))
+    ViewpointModel("x", diameter_m=0.1, **ok)
+    with pytest.raises(ValueError, match="fg_dist"):
+        ViewpointModel("x", diameter_m=0.1, **{**ok, "fg_dist": np.zeros((2, 4))})
+    bad = ok["centres"].copy()
+    bad[0, 0, 0] = np.nan
+    with pytest.raises(ValueError, match="centres"):
+        ViewpointModel("x", diameter_m=0.1, **{**ok, "centres": bad})
