@@ -71,6 +71,21 @@ def test_frame_errors_csv_round_trip(tmp_path: Path) -> None:
         r.read_frame_errors_csv(tmp_path / "nope.csv")
 
 
+def test_frame_errors_of_older_runs_read_without_the_later_columns(tmp_path: Path) -> None:
+    errs = metrics.PoseErrors(add_m=0.01, adds_m=0.005, rotation_error_deg=3.5, translation_error_m=0.008)
+    rec = r.FrameRecord.from_errors("006_mustard_bottle", 0, errs, diameter_m=0.2, status="ok", refined=True)
+    path = r.write_frame_errors_csv(tmp_path / "errors.csv", [rec])
+    assert r.read_frame_errors_csv(path)[0].refined is True
+    lines = path.read_text().splitlines()
+    col = lines[0].split(",").index("refined")
+    old = "\n".join(",".join(v for i, v in enumerate(line.split(",")) if i != col) for line in lines)
+    path.write_text(old + "\n")  # a file written before the column existed
+    assert r.read_frame_errors_csv(path)[0].refined is False
+    path.write_text(old.replace("status", "state", 1) + "\n")
+    with pytest.raises(r.ResultsFormatError, match="header"):
+        r.read_frame_errors_csv(path)
+
+
 def _rec(
     obj: str,
     frame: int,

@@ -90,7 +90,8 @@ def test_recentring_moves_the_lowest_weights_to_the_refined_translation():
 
 
 def test_the_parameters_are_checked():
-    assert FilterParams().refine_gate_d is None  # refinement off by default
+    assert FilterParams().refine_gate_d == 0.25  # on by default (RESULTS.md, session 7)
+    assert FilterParams(refine_gate_d=None).refine_gate_d is None  # off
     with pytest.raises(ParamsError, match="refine_gate_d"):
         FilterParams(refine_gate_d=-1.0)
     with pytest.raises(ParamsError, match="refine_min_contour"):

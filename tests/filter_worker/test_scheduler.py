@@ -33,13 +33,14 @@ class Rig:
     requests with the synthetic measurement model for a known true pose."""
 
     def __init__(self, filter_id: str = "f0", gpus=("gpuA",), reply_timeout_ms: float = 250.0, seed: int = 0,
-                 max_in_flight: int = 1):
+                 max_in_flight: int = 1, params: FilterParams | None = None):
         self.t = 100.0
         self.refused: list[tuple[str, str]] = []
         catalog = ModelCatalog()
         catalog.add(OBJ, grid_codebook())
         self.sched = FilterScheduler(
-            FilterOptions(filter_id, reply_timeout_ms=reply_timeout_ms, seed=seed, max_in_flight=max_in_flight),
+            FilterOptions(filter_id, params=params or FilterParams(), reply_timeout_ms=reply_timeout_ms, seed=seed,
+                          max_in_flight=max_in_flight),
             catalog,
             clock=lambda: self.t,
             wall_ns=lambda: int(self.t * 1e9),
@@ -368,6 +369,7 @@ def test_refinement_the_agreed_refined_pose_is_published_a_disagreeing_one_is_no
     (pose,) = poses(rig.sched.on_reply(send.track, send.request.request_id, reply))
     assert np.allclose(pose.translation_m, truth[:3, 3]) and np.allclose(
         quaternion_to_matrix(pose.quaternion_wxyz), truth[:3, :3], atol=1e-9)
+    assert pose.refined
     (send,) = sends(rig.frame(1))
     assert np.allclose(send.request.refine_from, truth)  # the chain's pose, not the filter's
     reply = rig.answer(send)
@@ -375,15 +377,19 @@ def test_refinement_the_agreed_refined_pose_is_published_a_disagreeing_one_is_no
     far[0, 3] += 0.2
     reply.refined, reply.refined_contour = far, 0.95
     (pose,) = poses(rig.sched.on_reply(send.track, send.request.request_id, reply))
-    assert np.linalg.norm(pose.translation_m - far[:3, 3]) > 0.1
+    assert np.linalg.norm(pose.translation_m - far[:3, 3]) > 0.1 and not pose.refined
     assert rig.sched.tracks["t1"].refined.counts == {"agreed": 1, "disagreed": 1, "unrefined": 0}
     (send,) = sends(rig.frame(2))
     est = rig.sched.tracks["t1"].tracker.estimate().T_cam_obj
     assert np.allclose(send.request.refine_from, est)
 
 
-def test_refinement_off_by_default_asks_for_nothing():
-    rig = Rig()
+def test_refinement_turned_off_asks_for_nothing():
+    rig = Rig(params=FilterParams(refine_gate_d=None))
     rig.start()
     (send,) = sends(rig.frame(0))
     assert send.request.refine_from is None
+    rig = Rig()
+    rig.start()
+    (send,) = sends(rig.frame(0))
+    assert send.request.refine_from is not None  # on by default

@@ -65,6 +65,7 @@ class FrameRecord:
     confidence: float = math.nan
     mssd_m: float = math.nan
     mspd_px: float = math.nan
+    refined: bool = False  # the published pose was the refined one (docs/algorithm.md §15.4)
 
     @classmethod
     def from_errors(
@@ -77,6 +78,7 @@ class FrameRecord:
         time_s: float = math.nan,
         status: str = "",
         confidence: float = math.nan,
+        refined: bool = False,
     ) -> FrameRecord:
         """A record from :class:`rbpose.evaluation.metrics.PoseErrors`."""
         return cls(
@@ -93,6 +95,7 @@ class FrameRecord:
             confidence=float(confidence),
             mssd_m=math.nan if errors.mssd_m is None else errors.mssd_m,
             mspd_px=math.nan if errors.mspd_px is None else errors.mspd_px,
+            refined=bool(refined),
         )
 
     @classmethod
@@ -105,6 +108,7 @@ class FrameRecord:
 
 
 _FRAME_FIELDS = [f.name for f in dataclasses.fields(FrameRecord)]
+_LATER_FIELDS = {"refined"}  # written since session 7; absent from older files
 
 
 def write_frame_errors_csv(path: str | Path, records: Iterable[FrameRecord]) -> Path:
@@ -132,7 +136,9 @@ def read_frame_errors_csv(path: str | Path) -> list[FrameRecord]:
     out = []
     with path.open(newline="") as fh:
         reader = csv.DictReader(fh)
-        if reader.fieldnames is None or set(reader.fieldnames) != set(_FRAME_FIELDS):
+        # columns added later (``_LATER_FIELDS``) may be absent: files of older runs read with their defaults
+        if reader.fieldnames is None or not set(_FRAME_FIELDS) - _LATER_FIELDS <= set(reader.fieldnames) \
+                or not set(reader.fieldnames) <= set(_FRAME_FIELDS):
             raise ResultsFormatError(f"{path}: header {reader.fieldnames} is not {_FRAME_FIELDS}")
         for line, row in enumerate(reader, start=2):
             kwargs: dict[str, object] = {}

@@ -148,6 +148,7 @@ def score(
                 time_s=time_s,
                 status=status,
                 confidence=est["confidence"],
+                refined=bool(est.get("refined", False)),
             )
             out.append(ScoredFrame(track, obj, g["frame_id"], time_s, t_gt, R_gt, t, R, status, rec_))
     return out

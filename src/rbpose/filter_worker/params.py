@@ -94,7 +94,11 @@ class FilterParams:
     # each frame's pose on the image and the filter accepts it while its translation is within refine_gate_d
     # diameters and its rotation within refine_gate_deg of the filter's posterior and its contour was found along
     # refine_min_contour of its lines; an accepted pose is reported and re-centres refine_recentre of the particles.
-    refine_gate_d: float | None = None
+    # Measured (lockstep hard-scene benchmark, AMD AVX2 machine, RESULTS.md session 7): the gate 0.25 with no
+    # re-centring beat 0.1 (too tight for the filter's own imprecision: it rejected right refinements) and
+    # re-centring 0.3 (plain · fast · occluded seed 0, ADD AUC 88 · 67 · 17 against 85 · 59 · 13 and 79 · 50 · 15);
+    # over the whole benchmark pooled ADD / ADD-S AUC 44-47 / 55-58 without, 57 / 65 with it.
+    refine_gate_d: float | None = 0.25
     refine_gate_deg: float = 30.0
     refine_min_contour: float = 0.5
     refine_recentre: float = 0.0

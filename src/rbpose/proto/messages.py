@@ -602,6 +602,8 @@ class PoseEstimate(Message):
     modes: np.ndarray | None = wire("array", "alternative rotation modes (unit, wxyz)", dtype="<f8",
                                     shape=(None, 4), max_dims=((0, 64),), optional=True)
     filter_id: str = wire("text", "the filter worker that published it", max_len=64, default="")
+    refined: bool = wire("bool", "the pose was refined on this frame's image and agreed with the filter "
+                         "(docs/algorithm.md §15.4)", default=False, since=2)
 
     def __post_init__(self) -> None:
         if self.latency_ms is None:

@@ -123,7 +123,7 @@ class RegionRefiner:
         self._x = np.arange(p.segments) + 0.5 - half  # segment centres, in segments, outward positive
         self._delta = np.arange(p.positions) - (p.positions - 1) / 2.0  # contour hypotheses, in segments
         xs = self._x[None, :] - self._delta[:, None]  # (positions, segments)
-        self._hf = 0.5 - p.step_amplitude * np.tanh(xs / (2.0 * p.step_slope))  # p(foreground | offset)
+        self._hf = (0.5 - p.step_amplitude * np.tanh(xs / (2.0 * p.step_slope))).astype(np.float32)  # p(fg | offset)
 
     # -- the pieces ---------------------------------------------------------------------------------------
     def _project(self, T: np.ndarray, K: np.ndarray, shape: tuple[int, int]):
@@ -152,10 +152,10 @@ class RegionRefiner:
         """Colour-bin indices and in-image mask at pixel positions ``pts`` (..., 2) (nearest pixel)."""
         h, w = image.shape[:2]
         ij = np.rint(pts).astype(np.int64)
-        inside = (ij[..., 0] >= 0) & (ij[..., 0] < w) & (ij[..., 1] >= 0) & (ij[..., 1] < h)
-        u = np.clip(ij[..., 0], 0, w - 1)
-        v = np.clip(ij[..., 1], 0, h - 1)
-        return _bins(image[v, u]), inside
+        u, v = ij[..., 0], ij[..., 1]
+        inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        flat = np.where(inside, v * w + u, 0)
+        return _bins(image.reshape(-1, 3)[flat]), inside
 
     def histograms(self, image: np.ndarray, K: np.ndarray, T: np.ndarray) -> ColourHistograms | None:
         """Colour histograms learned along the lines of pose ``T``: foreground inside the contour (up to
@@ -188,9 +188,10 @@ class RegionRefiner:
         bins, inside = self._sample(image, pts)
         valid = inside.all(axis=1)
         X, n2, bins = X[valid], n2[valid], bins[valid]
-        pf = np.clip(hist.foreground_probability(bins), 1e-3, 1 - 1e-3)[:, None, :]  # (n, 1, segments)
-        # log p(contour at δ) = Σ_segments log(h_f(x − δ) p_f + (1 − h_f(x − δ)) (1 − p_f))
-        logp = np.log((1.0 - pf) + self._hf[None] * (2.0 * pf - 1.0)).sum(axis=2)  # (n, positions)
+        pf = hist.foreground_probability(bins).astype(np.float32)[:, None, :]  # (n, 1, segments)
+        # log p(contour at δ) = Σ_segments log(h_f(x − δ) p_f + (1 − h_f(x − δ)) (1 − p_f)); h_f stays within
+        # 0.5 ± step_amplitude, so the argument is never 0
+        logp = np.log((1.0 - pf) + self._hf[None] * (2.0 * pf - 1.0)).sum(axis=2, dtype=np.float64)
         logp -= logp.max(axis=1, keepdims=True)
         prob = np.exp(logp)
         prob /= prob.sum(axis=1, keepdims=True)

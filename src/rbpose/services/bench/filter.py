@@ -6,6 +6,11 @@ except waiting for the scorer (see :func:`bench_step` for the replay that separa
 the default parameters (the support settles where the posterior has mass) and supports forced to a fixed
 size (``support_min_mass`` 0, ``support_max_size`` S) to bound the cost of a wide posterior; particle
 counts 50 / 100 / 200 / 400 on a ~15,000-rotation codebook (10° grid).
+
+``refiner``: the region-based refiner's time per track per frame (docs/algorithm.md §15; it runs in the GPU
+worker, on its CPU without a GPU): a shipped model's object rendered moving over a textured background and
+refined frame by frame from the previous refined pose, as a track's chain does (:func:`bench_refiner`);
+process CPU ms per call on one thread, and the chain's final error.
 """
 
 from __future__ import annotations
@@ -30,6 +35,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--supports", type=int, nargs="+", default=[300, 1000, 2000],
                         help="forced support sizes (support_max_size with support_min_mass 0)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--refiner-object", default="006_mustard_bottle",
+                        help="shipped model whose refiner is timed (its viewpoint model is built if missing)")
+    parser.add_argument("--refiner-frames", type=int, default=60, help="rendered frames for the refiner (0: skip)")
 
 
 def _true_pose(k: int, R0: np.ndarray) -> np.ndarray:
@@ -107,6 +115,60 @@ def bench_step(codebook, graph, K, params, frames: int, warmup: int, seed: int) 
     }
 
 
+def bench_refiner(model_folder, frames: int = 60, seed: int = 0) -> dict:
+    """Median / p90 process CPU ms of :meth:`RegionRefiner.refine` per frame on ``frames`` rendered 640×480
+    frames of the folder's object moving 5 mm and turning ~2° per frame at 0.7 m, each refined from the previous
+    frame's refined pose with the track's histograms carried; with the error (mm, translation of the
+    reference point; deg) at the last frame."""
+    import torch
+
+    from rbpose.aae.model import read_model_json
+    from rbpose.aae.target_object import object_from_meta
+    from rbpose.common.geometry import axis_angle_to_matrix, pose_matrix, rotation_angle_deg
+    from rbpose.region.refiner import RegionRefiner
+    from rbpose.region.viewpoints import ensure_viewpoint_model
+    from rbpose.scene.renderer import Renderer
+
+    torch.set_num_threads(1)
+    refiner = RegionRefiner(ensure_viewpoint_model(model_folder, progress=False))
+    target = object_from_meta(read_model_json(model_folder)["object"])
+    c = refiner.model.center_m.astype(np.float64)
+    K = np.array([[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]])
+    rng = np.random.default_rng(seed)
+    bg = rng.uniform(30, 220, (480 // 12 + 1, 640 // 12 + 1, 3)).astype(np.uint8).repeat(12, 0).repeat(12, 1)
+    bg = bg[:480, :640]
+
+    def truth(k: int) -> np.ndarray:
+        R = axis_angle_to_matrix(np.radians([0.6 * k, 2.0 * k, 0.5 * k])) @ axis_angle_to_matrix(
+            np.array([0.4, -0.6, 0.2]))
+        t_c = np.array([-0.15 + 0.005 * min(k, 60), 0.02, 0.7])
+        return pose_matrix(R, t_c - R @ c)
+
+    with Renderer(640, 480) as r:
+        images = []
+        for k in range(frames):
+            out = r.render([(target.render_mesh, truth(k))], K)
+            images.append(np.where(out.depth[..., None] > 0, out.rgb, bg))
+    T, hist, cpu = truth(0), None, []
+    for k in range(frames):
+        c0 = time.process_time()
+        res = refiner.refine(images[k], K, T, hist)
+        cpu.append(time.process_time() - c0)
+        T, hist = res.pose, res.histograms
+    G = truth(frames - 1)
+    ms = np.asarray(cpu[1:]) * 1e3
+    return {
+        "object": target.name,
+        "frames": frames,
+        "lines": refiner.model.n_points,
+        "iterations": len(refiner.params.scales),
+        "median_ms": round(float(np.median(ms)), 3),
+        "p90_ms": round(float(np.percentile(ms, 90)), 3),
+        "final_error_mm": round(1e3 * float(np.linalg.norm((T[:3, :3] - G[:3, :3]) @ c + T[:3, 3] - G[:3, 3])), 2),
+        "final_error_deg": round(float(rotation_angle_deg(T[:3, :3], G[:3, :3])), 2),
+    }
+
+
 def run(args: argparse.Namespace) -> int:
     from rbpose.filter_worker.params import FilterParams
     from rbpose.filter_worker.rotation import RotationGraph
@@ -124,6 +186,11 @@ def run(args: argparse.Namespace) -> int:
             params = FilterParams().override(n_particles=n, **extra)
             r = bench_step(codebook, graph, K, params, args.frames, args.warmup, args.seed)
             results.append({"particles": n, "scenario": name, **r})
+    refiner = None
+    if args.refiner_frames > 0:
+        from rbpose.common.paths import model_folder
+
+        refiner = bench_refiner(model_folder(args.refiner_object), args.refiner_frames, args.seed)
     out = {
         "bench": "filter",
         "what": "process CPU ms per frame of RBPFTracker.plan + update + estimate (scores precomputed)",
@@ -133,6 +200,7 @@ def run(args: argparse.Namespace) -> int:
         "machine": {"cpu_count": os.cpu_count(), "processor": platform.processor() or platform.machine()},
         "numpy": np.__version__,
         "results": results,
+        "refiner": refiner,
     }
     print(json.dumps(out, indent=1))
     return 0

@@ -43,6 +43,7 @@ def pose_to_json(p: PoseEstimate) -> dict:
         "status": p.status,
         "latency_ms": {k: round(v, 3) for k, v in p.latency_ms.items()},
         "filter": p.filter_id,
+        "refined": bool(p.refined),
     }
 
 
