@@ -49,13 +49,16 @@ def test_a_disagreeing_refined_pose_breaks_the_chain(refined, contour, why):
     assert not chain.fuse(refined, contour, 2, _estimate(est), P, D, None, CENTER), why
     assert chain.pose is None and chain.pose_for(2) is None and chain.counts["disagreed"] == 1
     assert np.array_equal(chain.start_pose(est), est)
+    assert chain.contradicts(2) and not chain.contradicts(1)
 
 
 def test_no_refined_pose_is_counted_and_resets():
     chain = RefinedChain()
     assert chain.fuse(_pose(), 0.9, 1, _estimate(_pose()), P, D, None, CENTER)
     assert not chain.fuse(None, 0.0, 2, _estimate(_pose()), P, D, None, CENTER)
-    assert chain.pose is None and chain.counts["unrefined"] == 1
+    assert chain.pose is None and chain.counts["unrefined"] == 1 and chain.contradicts(2)  # did not converge
+    assert not chain.fuse(None, 0.0, 3, _estimate(_pose()), P, D, None, CENTER, available=False)
+    assert not chain.contradicts(3)  # the worker could not refine: no contradiction
 
 
 def test_translations_are_compared_at_the_reference_point():

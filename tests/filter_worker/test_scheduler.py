@@ -365,7 +365,7 @@ def test_refinement_the_agreed_refined_pose_is_published_a_disagreeing_one_is_no
     assert send.request.refine_from is not None and send.request.refine_from.shape == (4, 4)
     truth = rig.obj.pose(0)
     reply = rig.answer(send)
-    reply.refined, reply.refined_contour = truth.copy(), 0.95
+    reply.refined, reply.refined_contour, reply.refine_available = truth.copy(), 0.95, True
     (pose,) = poses(rig.sched.on_reply(send.track, send.request.request_id, reply))
     assert np.allclose(pose.translation_m, truth[:3, 3]) and np.allclose(
         quaternion_to_matrix(pose.quaternion_wxyz), truth[:3, :3], atol=1e-9)
@@ -375,13 +375,22 @@ def test_refinement_the_agreed_refined_pose_is_published_a_disagreeing_one_is_no
     reply = rig.answer(send)
     far = rig.obj.pose(1)
     far[0, 3] += 0.2
-    reply.refined, reply.refined_contour = far, 0.95
+    reply.refined, reply.refined_contour, reply.refine_available = far, 0.95, True
     (pose,) = poses(rig.sched.on_reply(send.track, send.request.request_id, reply))
     assert np.linalg.norm(pose.translation_m - far[:3, 3]) > 0.1 and not pose.refined
+    assert pose.status == "stale"  # the two measurements disagree: not `ok`
     assert rig.sched.tracks["t1"].refined.counts == {"agreed": 1, "disagreed": 1, "unrefined": 0}
     (send,) = sends(rig.frame(2))
     est = rig.sched.tracks["t1"].tracker.estimate().T_cam_obj
     assert np.allclose(send.request.refine_from, est)
+    # a worker without the object's viewpoint model refines nothing: the filter's own status stands
+    (pose,) = poses(rig.reply(send))
+    assert pose.status == "ok" and not pose.refined
+    (send,) = sends(rig.frame(3))
+    reply = rig.answer(send)
+    reply.refine_available = True  # asked and able, but it did not converge: a contradiction
+    (pose,) = poses(rig.sched.on_reply(send.track, send.request.request_id, reply))
+    assert pose.status == "stale"
 
 
 def test_refinement_turned_off_asks_for_nothing():

@@ -276,5 +276,5 @@ def test_a_request_with_a_pose_to_refine_gets_it_back_refined(worker, rendered):
     before = np.linalg.norm(T0[:3, 3] - T[:3, 3])
     after = np.linalg.norm(rep.refined[:3, 3] - T[:3, 3])
     assert after < 0.3 * before, (before, after)
-    assert 0.5 < rep.refined_contour <= 1.0
-    assert plain.ok and plain.refined is None
+    assert 0.5 < rep.refined_contour <= 1.0 and rep.refine_available
+    assert plain.ok and plain.refined is None and not plain.refine_available

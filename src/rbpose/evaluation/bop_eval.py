@@ -212,7 +212,8 @@ def estimates_from_poses(
         if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
             continue
         conf = float(p.get("confidence", math.nan))
-        out.append(BopEstimate(s, i, o, conf if math.isfinite(conf) else 0.0, R, t, image_time[(s, i)]))
+        out.append(BopEstimate(s, i, o, conf if math.isfinite(conf) else 0.0, R, t, image_time[(s, i)],
+                               refined=bool(p.get("refined", False)) and (s, i, o) not in held))
         statuses[(s, i, o)] = "held" if (s, i, o) in held else str(p.get("status", ""))
     return out, statuses
 
@@ -273,7 +274,8 @@ def score_scene(
             )
             status = statuses.get((scene_id, im_id, obj_id), "")
             rec = FrameRecord.from_errors(
-                spec.name, im_id, errors, spec.diameter_m, spec.symmetric, status=status, confidence=est.score
+                spec.name, im_id, errors, spec.diameter_m, spec.symmetric, status=status, confidence=est.score,
+                refined=est.refined,
             )
             out.append(EvalFrame(scene_id, im_id, obj_id, R_gt, t_gt, est, status, rec, image_width))
     return out

@@ -162,7 +162,8 @@ def read_frame_errors_csv(path: str | Path) -> list[FrameRecord]:
 @dataclass(frozen=True)
 class BopEstimate:
     """One BOP results row: ``R`` (3, 3) row-major, ``t_m`` (3,) metres (written as mm), ``time_s`` seconds
-    (BOP wants the same time for every estimate of an image; -1 if unknown)."""
+    (BOP wants the same time for every estimate of an image; -1 if unknown); ``refined``: the tracker published
+    the refined pose (not written to the BOP file)."""
 
     scene_id: int
     im_id: int
@@ -171,6 +172,7 @@ class BopEstimate:
     R: np.ndarray
     t_m: np.ndarray
     time_s: float = -1.0
+    refined: bool = False
 
     def __post_init__(self) -> None:
         R = np.asarray(self.R, dtype=np.float64)

@@ -13,8 +13,10 @@ along at least ``refine_min_contour`` of its lines. An accepted pose
   the filter's translation follows the precise one without losing its spread.
 
 A refined pose that disagrees breaks the chain (the next frame refines the filter's estimate again) and is
-counted: the filter and the refiner disagreeing is the signal that one of them is wrong. The refined pose never
-revives a lost track or overrides the filter's status.
+counted. The filter and the refiner disagreeing is the signal that one of them is wrong: a frame whose refined
+pose was rejected (or did not converge) is not published `ok` (:meth:`RefinedChain.contradicts`; measured on
+the hard-scene benchmark, docs/algorithm.md §15.4). A worker without the object's viewpoint model refines
+nothing and contradicts nothing. The refined pose never revives a lost track.
 """
 
 from __future__ import annotations
@@ -48,6 +50,7 @@ class RefinedChain:
 
     pose: np.ndarray | None = None  # last accepted refined T_cam_obj (4, 4), mesh origin
     accepted_frame: int | None = None  # the frame ``pose`` belongs to
+    rejected_frame: int | None = None  # the last frame whose refined pose was rejected or did not converge
     counts: dict[str, int] = field(default_factory=lambda: {"agreed": 0, "disagreed": 0, "unrefined": 0})
 
     def start_pose(self, estimate_T: np.ndarray) -> np.ndarray:
@@ -58,13 +61,16 @@ class RefinedChain:
         self.pose, self.accepted_frame = None, None
 
     def fuse(self, refined: np.ndarray | None, contour: float, frame_id: int, estimate, params: FilterParams,
-             diameter_m: float, symmetry: dict | None, center: np.ndarray) -> bool:
+             diameter_m: float, symmetry: dict | None, center: np.ndarray, available: bool = True) -> bool:
         """Accept or reject the worker's ``refined`` pose (4, 4) of ``frame_id`` against the filter's
         ``estimate`` (a :class:`~rbpose.filter_worker.rbpf.TrackEstimate` after the update); ``center`` (3,) the
-        codebook's reference point (object frame, m), where the translations are compared. True if accepted."""
+        codebook's reference point (object frame, m), where the translations are compared; ``available``: the
+        worker could refine (False: no refined pose, and no contradiction). True if accepted."""
         if refined is None:
             self.counts["unrefined"] += 1
             self.reset()
+            if available:
+                self.rejected_frame = frame_id
             return False
         gate_t = params.refine_gate_d * diameter_m
         c_ref = refined[:3, :3] @ center + refined[:3, 3]
@@ -79,11 +85,16 @@ class RefinedChain:
             return True
         self.counts["disagreed"] += 1
         self.reset()
+        self.rejected_frame = frame_id
         return False
 
     def pose_for(self, frame_id: int) -> np.ndarray | None:
         """The accepted refined pose of ``frame_id``, or None."""
         return self.pose if self.accepted_frame == frame_id else None
+
+    def contradicts(self, frame_id: int) -> bool:
+        """Whether the refinement of ``frame_id`` was rejected or did not converge (the frame is not `ok`)."""
+        return self.rejected_frame == frame_id
 
 
 def recentred(particles: TranslationParticles, t_center: np.ndarray, K: np.ndarray, share: float,

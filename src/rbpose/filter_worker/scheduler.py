@@ -428,7 +428,7 @@ class FilterScheduler:
         cb = tracker.codebook
         center = np.asarray(getattr(cb, "center_m", (0.0, 0.0, 0.0)), np.float64)
         if tr.refined.fuse(reply.refined, reply.refined_contour, frame_id, tracker.estimate(), p,
-                           float(cb.diameter_m), getattr(cb, "symmetry", None), center):
+                           float(cb.diameter_m), getattr(cb, "symmetry", None), center, reply.refine_available):
             T = tr.refined.pose
             tracker.particles = recentred(tracker.particles, T[:3, :3] @ center + T[:3, 3], tracker.K,
                                           p.refine_recentre, tracker.rng)
@@ -513,6 +513,8 @@ class FilterScheduler:
         if est.status == "lost":
             status = "lost"
         quaternion, translation = est.quaternion, est.translation
+        if status == "ok" and tr.refined.contradicts(info.frame_id):
+            status = "stale"  # the refiner and the filter disagree: one of them is wrong (refinement.py)
         refined = tr.refined.pose_for(info.frame_id) if status != "lost" else None
         if refined is not None:  # the precise pose the filter agreed with (refinement.py)
             quaternion, translation = matrix_to_quaternion(refined[:3, :3]), refined[:3, 3].copy()

@@ -79,13 +79,14 @@ class RefinementService:
         threading.Thread(target=build, name=f"viewpoints-{name}", daemon=True).start()
         return None
 
-    def refine(self, track: str, name: str, image, K: np.ndarray, T0: np.ndarray) -> RefineResult | None:
+    def refine(self, track: str, name: str, image, K: np.ndarray, T0: np.ndarray) -> tuple[RefineResult | None, bool]:
         """Refine ``T0`` (4, 4) of ``track``'s object ``name`` on ``image`` (H, W, 3) uint8 (numpy or a
-        tensor); None when the object has no refiner (yet) or refinement failed (logged, counted)."""
+        tensor): (the result or None, whether the object has a refiner). None with True: the refinement did not
+        converge or failed (logged, counted); None with False: no refiner (yet)."""
         ref = self.refiner(name)
         if ref is None:
             self.counters["unavailable"] += 1
-            return None
+            return None, False
         if not isinstance(image, np.ndarray):
             image = image.detach().cpu().numpy()
         try:
@@ -93,11 +94,11 @@ class RefinementService:
         except (ValueError, np.linalg.LinAlgError) as exc:
             self.counters["failed"] += 1
             log.debug("track %s: refinement failed: %s", track, exc)
-            return None
+            return None, True
         if res.histograms is not None:
             self._histograms[track] = res.histograms
             self._histograms.move_to_end(track)
             while len(self._histograms) > self.max_tracks:
                 self._histograms.popitem(last=False)
         self.counters["refined"] += 1
-        return res if res.converged else None
+        return (res if res.converged else None), True

@@ -195,10 +195,10 @@ class GpuWorker:
         sparse = None
         if r.keep_within > 0 and sims.shape[1] > 0 and s_max > 0 and not r.all_rotations:
             sparse = compact_support(sims, s_max, r.keep_within)
-        refined = None
+        refined, available = None, False
         if r.refine_from is not None:
             t_ref = time.monotonic()
-            refined = self.refinement.refine(r.track, r.object, p.frame.image, p.frame.K, r.refine_from)
+            refined, available = self.refinement.refine(r.track, r.object, p.frame.image, p.frame.K, r.refine_from)
             timings["refine"] = (time.monotonic() - t_ref) * 1e3
         reply = ScoreReply(
             r.request_id,
@@ -215,6 +215,7 @@ class GpuWorker:
             worker=self.options.worker_id,
             refined=None if refined is None else refined.pose,
             refined_contour=0.0 if refined is None else float(np.clip(refined.contour_fraction, 0.0, 1.0)),
+            refine_available=available,
         )
         try:
             payload = reply.encode()

@@ -464,6 +464,8 @@ class ScoreReply(Message):
                                       unit="m", dtype="<f8", shape=(4, 4), when="ok", optional=True, since=2)
     refined_contour: float = wire("float", "share of the refined pose's contour lines that found the image's "
                                   "contour within 2 px (0..1)", lo=0.0, hi=1.0, default=0.0, since=2)
+    refine_available: bool = wire("bool", "refine_from was asked and the worker has the object's viewpoint model "
+                                  "(refined absent then: the refinement did not converge)", default=False, since=2)
 
     def __post_init__(self) -> None:
         if self.timings_ms is None:
