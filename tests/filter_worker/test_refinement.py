@@ -33,7 +33,7 @@ def test_an_agreeing_refined_pose_is_accepted_and_starts_the_next_request():
     assert chain.fuse(refined, 0.9, 7, _estimate(est), P, D, None, CENTER)
     assert np.array_equal(chain.pose_for(7), refined) and chain.pose_for(8) is None
     assert np.array_equal(chain.start_pose(est), refined)
-    assert chain.counts == {"agreed": 1, "disagreed": 0, "unrefined": 0}
+    assert chain.counts == {"agreed": 1, "disagreed": 0, "held": 0, "unrefined": 0}
 
 
 @pytest.mark.parametrize("refined, contour, why", [
@@ -99,3 +99,21 @@ def test_the_parameters_are_checked():
         FilterParams(refine_gate_d=-1.0)
     with pytest.raises(ParamsError, match="refine_min_contour"):
         FilterParams(refine_min_contour=2.0)
+
+
+def test_a_chain_the_filter_agreed_with_is_held_for_a_few_frames_when_the_filter_moves_away():
+    hold = FilterParams(refine_gate_d=0.1, refine_gate_deg=20.0, refine_min_contour=0.5, refine_hold_frames=2)
+    chain = RefinedChain()
+    est = _pose()
+    assert chain.fuse(_pose(), 0.9, 1, _estimate(est), hold, D, None, CENTER) and chain.agreed_on(1)
+    away = _estimate(_pose((0, 0, 0), (0.2, 0.0, 0.8)))  # the filter jumped 20 cm
+    for fid in (2, 3):
+        refined = _pose((1, 0, 0), (0.001 * fid, 0.0, 0.8))
+        assert not chain.fuse(refined, 0.9, fid, away, hold, D, None, CENTER)
+        assert np.array_equal(chain.pose_for(fid), refined) and chain.contradicts(fid) and not chain.agreed_on(fid)
+        assert np.array_equal(chain.start_pose(away.T_cam_obj), refined)
+    assert not chain.fuse(_pose(), 0.9, 4, away, hold, D, None, CENTER)  # held long enough: back to the filter
+    assert chain.pose is None and chain.pose_for(4) is None and chain.counts["held"] == 2
+    # a chain whose contour is lost is not held
+    assert chain.fuse(_pose(), 0.9, 5, _estimate(est), hold, D, None, CENTER)
+    assert not chain.fuse(_pose(), 0.2, 6, away, hold, D, None, CENTER) and chain.pose is None

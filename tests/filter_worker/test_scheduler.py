@@ -379,7 +379,7 @@ def test_refinement_the_agreed_refined_pose_is_published_a_disagreeing_one_is_no
     (pose,) = poses(rig.sched.on_reply(send.track, send.request.request_id, reply))
     assert np.linalg.norm(pose.translation_m - far[:3, 3]) > 0.1 and not pose.refined
     assert pose.status == "stale"  # the two measurements disagree: not `ok`
-    assert rig.sched.tracks["t1"].refined.counts == {"agreed": 1, "disagreed": 1, "unrefined": 0}
+    assert rig.sched.tracks["t1"].refined.counts == {"agreed": 1, "disagreed": 1, "held": 0, "unrefined": 0}
     (send,) = sends(rig.frame(2))
     est = rig.sched.tracks["t1"].tracker.estimate().T_cam_obj
     assert np.allclose(send.request.refine_from, est)

@@ -102,6 +102,8 @@ class FilterParams:
     refine_gate_deg: float = 30.0
     refine_min_contour: float = 0.5
     refine_recentre: float = 0.0
+    # frames in a row a refined chain the filter agreed with is held against a disagreeing filter (0: none)
+    refine_hold_frames: int = 0
     lost_after_frames: int = 5  # consecutive bad frames before the track is "lost"
     lost_noise_factor: float = 3.0  # translation noise multiplier while lost
 
@@ -146,8 +148,10 @@ class FilterParams:
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise ParamsError(f"{name} must be a positive integer, got {v!r}")
-        if not isinstance(self.confirm_frames, int) or isinstance(self.confirm_frames, bool) or self.confirm_frames < 0:
-            raise ParamsError(f"confirm_frames must be a non-negative integer, got {self.confirm_frames!r}")
+        for name in ("confirm_frames", "refine_hold_frames"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+                raise ParamsError(f"{name} must be a non-negative integer, got {v!r}")
         if not isinstance(self.global_top_k, int) or isinstance(self.global_top_k, bool) or not (
             0 <= self.global_top_k <= 64
         ):

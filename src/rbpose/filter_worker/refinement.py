@@ -13,7 +13,11 @@ along at least ``refine_min_contour`` of its lines. An accepted pose
   the filter's translation follows the precise one without losing its spread.
 
 A refined pose that disagrees breaks the chain (the next frame refines the filter's estimate again) and is
-counted. The filter and the refiner disagreeing is the signal that one of them is wrong: a frame whose refined
+counted — unless ``refine_hold_frames`` > 0: a chain the filter agreed with is then *held* for up to that many
+frames in a row while its contour is still found (the filter sliding off under an occluder, or switching to the
+flip of a near-symmetric view, while the refiner stays on the object): its pose is published, not `ok`.
+
+The filter and the refiner disagreeing is the signal that one of them is wrong: a frame whose refined
 pose was rejected (or did not converge) is not published `ok` (:meth:`RefinedChain.contradicts`; measured on
 the hard-scene benchmark, docs/algorithm.md §15.4). A worker without the object's viewpoint model refines
 nothing and contradicts nothing. The refined pose never revives a lost track.
@@ -46,19 +50,21 @@ def symmetric_angle_deg(Ra: np.ndarray, Rb: np.ndarray, symmetry: dict | None) -
 
 @dataclass
 class RefinedChain:
-    """One track's refined-pose chain and its counts (``agreed``, ``disagreed``, ``unrefined``)."""
+    """One track's refined-pose chain and its counts (``agreed``, ``disagreed``, ``held``, ``unrefined``)."""
 
-    pose: np.ndarray | None = None  # last accepted refined T_cam_obj (4, 4), mesh origin
-    accepted_frame: int | None = None  # the frame ``pose`` belongs to
+    pose: np.ndarray | None = None  # the chain's refined T_cam_obj (4, 4), mesh origin
+    accepted_frame: int | None = None  # the frame ``pose`` belongs to (agreed or held)
+    agreed_frame: int | None = None  # the last frame whose refined pose the filter agreed with
     rejected_frame: int | None = None  # the last frame whose refined pose was rejected or did not converge
-    counts: dict[str, int] = field(default_factory=lambda: {"agreed": 0, "disagreed": 0, "unrefined": 0})
+    held: int = 0  # frames in a row the chain has been held against the filter
+    counts: dict[str, int] = field(default_factory=lambda: {"agreed": 0, "disagreed": 0, "held": 0, "unrefined": 0})
 
     def start_pose(self, estimate_T: np.ndarray) -> np.ndarray:
         """The pose the next request asks to refine: the chain's, else the filter's estimate (4, 4)."""
         return np.array(self.pose if self.pose is not None else estimate_T, dtype=np.float64)
 
     def reset(self) -> None:
-        self.pose, self.accepted_frame = None, None
+        self.pose, self.accepted_frame, self.held = None, None, 0
 
     def fuse(self, refined: np.ndarray | None, contour: float, frame_id: int, estimate, params: FilterParams,
              diameter_m: float, symmetry: dict | None, center: np.ndarray, available: bool = True) -> bool:
@@ -81,16 +87,27 @@ class RefinedChain:
         turned = symmetric_angle_deg(refined[:3, :3], estimate.T_cam_obj[:3, :3], symmetry)
         if near and turned <= params.refine_gate_deg and contour >= params.refine_min_contour:
             self.pose, self.accepted_frame = np.array(refined, dtype=np.float64), frame_id
+            self.agreed_frame, self.held = frame_id, 0
             self.counts["agreed"] += 1
             return True
+        self.rejected_frame = frame_id
+        if self.pose is not None and self.held < params.refine_hold_frames and contour >= params.refine_min_contour:
+            # the filter moved away from a chain it agreed with: hold the chain (its pose is published, `stale`)
+            self.pose, self.accepted_frame = np.array(refined, dtype=np.float64), frame_id
+            self.held += 1
+            self.counts["held"] += 1
+            return False
         self.counts["disagreed"] += 1
         self.reset()
-        self.rejected_frame = frame_id
         return False
 
     def pose_for(self, frame_id: int) -> np.ndarray | None:
-        """The accepted refined pose of ``frame_id``, or None."""
+        """The refined pose published for ``frame_id`` (agreed, or held against the filter), or None."""
         return self.pose if self.accepted_frame == frame_id else None
+
+    def agreed_on(self, frame_id: int) -> bool:
+        """Whether the filter agreed with the refined pose of ``frame_id``."""
+        return self.agreed_frame == frame_id
 
     def contradicts(self, frame_id: int) -> bool:
         """Whether the refinement of ``frame_id`` was rejected or did not converge (the frame is not `ok`)."""

@@ -546,7 +546,7 @@ class FilterScheduler:
             latency_ms=latency,
             modes=est.modes[:8] if len(est.modes) else None,
             filter_id=self.options.filter_id,
-            refined=refined is not None,
+            refined=refined is not None and tr.refined.agreed_on(info.frame_id),
         )
         tr.status = status
         tr.published += 1
