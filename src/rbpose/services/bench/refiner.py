@@ -5,6 +5,12 @@ the same cached scenes (``rbpose.scene.hard_scenes``), each kind's target starte
 first frame and refined frame by frame from the previous refined pose, histograms carried — no particles, no
 recovery (docs/algorithm.md §15). In process, lockstep. Per kind: ADD / ADD-S AUC (YCB, 10 cm), ADD(-S) < 0.1 d
 and the refiner's median CPU ms per frame.
+
+``--dataset BOP_DIR --objects 1,5,6,9``: the still camera of ``rbpose eval --per-frame --init perturbed`` for the
+refiner alone — every annotated instance of ``--max-images`` images started at its ground truth moved
+``--perturb-cm`` / ``--perturb-deg`` (the same seeded perturbation) and refined ``--steps`` times on its image;
+per object the median error / diameter by step and the final ADD(-S) < 0.1 d (the models' ``lmo_*`` folders
+for LM-O ids, else ``--model OBJ_ID=DIR``).
 """
 
 from __future__ import annotations
@@ -26,6 +32,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=int, default=240, help="frames per scene (default 240)")
     parser.add_argument("--cache", help="scene cache (default <assets>/bench_accuracy)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    parser.add_argument("--dataset", help="a BOP dataset: the still-camera mode on its images instead")
+    parser.add_argument("--objects", default="1,5,6,9", help="still camera: BOP object ids (default 1,5,6,9)")
+    parser.add_argument("--model", action="append", default=[], metavar="OBJ_ID=DIR",
+                        help="still camera: model folder (or name) of an object (default: the shipped lmo_* model)")
+    parser.add_argument("--max-images", type=int, default=25, help="still camera: evenly spaced images")
+    parser.add_argument("--steps", type=int, default=30, help="still camera: refinements per instance")
+    parser.add_argument("--perturb-cm", type=float, default=2.0)
+    parser.add_argument("--perturb-deg", type=float, default=15.0)
+    parser.add_argument("--seed", type=int, default=0)
 
 
 def refine_scene(scene, obj_id: int, refiner, points: np.ndarray, symmetric: bool) -> dict:
@@ -49,6 +64,54 @@ def refine_scene(scene, obj_id: int, refiner, points: np.ndarray, symmetric: boo
     return {"add_m": add, "adds_m": adds, "cpu_ms": [1e3 * c for c in cpu], "symmetric": symmetric}
 
 
+LMO_MODELS = {1: "lmo_ape", 5: "lmo_can", 6: "lmo_cat", 8: "lmo_driller", 9: "lmo_duck", 10: "lmo_eggbox",
+              11: "lmo_glue", 12: "lmo_holepuncher"}
+
+
+def still_camera(args: argparse.Namespace) -> dict:
+    """The refiner alone on a still image per instance (module docstring)."""
+    from rbpose.common.paths import model_folder
+    from rbpose.evaluation.metrics import add_error, adds_error
+    from rbpose.region.refiner import RegionRefiner
+    from rbpose.region.viewpoints import ensure_viewpoint_model
+    from rbpose.scene.bop import BopDataset
+    from rbpose.services.tools.eval_still import chosen_images, perturbed_pose
+
+    ds = BopDataset(args.dataset)
+    given = dict(item.split("=", 1) for item in args.model)
+    rng = np.random.default_rng(args.seed)
+    out: dict = {}
+    for oid in [int(x) for x in args.objects.split(",") if x.strip()]:
+        folder = model_folder(given.get(str(oid), LMO_MODELS.get(oid, "")))
+        refiner = RegionRefiner(ensure_viewpoint_model(folder, progress=False))
+        pts = ds.model_points(oid)
+        pts = pts[np.random.default_rng(0).choice(len(pts), min(2000, len(pts)), replace=False)]
+        d = ds.diameter_m(oid)
+        by_step, final = [], []
+        for scene in ds.scenes():
+            for im in chosen_images(scene.image_ids, args.max_images):
+                frame = scene.frame(im, load_depth=False)
+                gt = next((g.T_cam_obj for g in frame.gt if g.obj_id == oid), None)
+                if gt is None:
+                    continue
+                T, hist, errs = perturbed_pose(gt, rng, args.perturb_cm / 100.0, args.perturb_deg), None, []
+                for _ in range(args.steps):
+                    res = refiner.refine(frame.rgb, frame.K, T, hist)
+                    T, hist = res.pose, res.histograms
+                    e = add_error(pts, T[:3, :3], T[:3, 3], gt[:3, :3], gt[:3, 3])
+                    if refiner.model.object_name in ("lmo_eggbox", "lmo_glue"):
+                        e = adds_error(pts, T[:3, :3], T[:3, 3], gt[:3, :3], gt[:3, 3])
+                    errs.append(e / d)
+                by_step.append(errs)
+                final.append(errs[-1])
+        med = np.median(np.asarray(by_step), axis=0) if by_step else np.zeros(0)
+        out[folder.name] = {"instances": len(final),
+                            "median_error_over_diameter_by_step": [round(float(x), 4) for x in med],
+                            "final_below_0.1d_fraction": round(float(np.mean(np.asarray(final) < 0.1)), 4)
+                            if final else None}
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
@@ -61,6 +124,12 @@ def run(args: argparse.Namespace) -> int:
     from rbpose.scene.objects import get_object
     from rbpose.services.bench.accuracy import machine_info
 
+    if args.dataset:
+        print(json.dumps({"bench": "refiner", "what": "the refiner alone, still camera from a perturbed pose",
+                          "dataset": args.dataset, "steps": args.steps, "max_images": args.max_images,
+                          "perturbation": {"cm": args.perturb_cm, "deg": args.perturb_deg},
+                          "machine": machine_info(), "objects": still_camera(args)}, indent=1))
+        return 0
     kinds = kinds_by_name([k.strip() for k in args.kinds.split(",") if k.strip()] if args.kinds else None)
     out = {"bench": "refiner", "what": "the region-based refiner alone from the first frame's ground truth",
            "seeds": args.seeds, "frames": args.frames, "machine": machine_info(), "kinds": {}}
