@@ -64,7 +64,7 @@ def test_per_frame_mode_tracks_every_instance_on_its_own(dataset: Path, mustard_
         # camera or pose mix-up puts them a diameter or more away).
         assert still["median_error_over_diameter_by_step"][-1] < 0.5, still
     g = m["gap"]["006_mustard_bottle"]
-    assert g["gap"] == pytest.approx(g["real"] - g["synthetic"])
+    assert g["gap"] == pytest.approx(g["real"] - g["synthetic"], abs=0.011)  # each figure rounded to 0.01
     assert (out / "convergence.png").stat().st_size > 1000
 
 

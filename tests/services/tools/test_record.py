@@ -254,11 +254,12 @@ def test_recorded_demo_replays_through_mcap_camera_to_the_same_poses(tmp_path, m
     print(f"replay vs recording over {n} frames: max {dt_mm:.6f} mm, {dr_deg:.6f} deg")
     assert dt_mm <= 1.0 and dr_deg <= 0.5, (dt_mm, dr_deg)
     # A tracked run, not a lost one. Under the relative `ok` rule a right track's frames that score more than
-    # 0.025 below its level are `stale` (83 % of right frames stay `ok` on the hard-scene benchmark; 65-85 % of
-    # this low-resolution, 50-particle run's poses in two runs): a lost track would show `lost`.
+    # 0.025 below its level are `stale`, and so are frames whose region-based refinement the filter rejected
+    # (87 % of right frames stay `ok` on the hard-scene benchmark; on this low-resolution, 50-particle run 65-85 %
+    # of the poses were `ok` with the relative rule alone, 45 % with both, session 7): a lost track shows `lost`.
     statuses = [p.status for p in replay.values()]
     ok, lost = statuses.count("ok"), statuses.count("lost")
-    assert lost == 0 and ok >= 0.5 * n, f"{ok} of {n} replayed poses ok, {lost} lost"
+    assert lost == 0 and ok >= 0.25 * n, f"{ok} of {n} replayed poses ok, {lost} lost"
     stamps = [replay[i].stamp_ns - recorded[i].stamp_ns for i in range(n)]
     assert len(set(stamps)) == 1, "replayed stamps are the recorded ones shifted by one constant"
 
