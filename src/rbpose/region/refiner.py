@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from rbpose.common.geometry import axis_angle_to_matrix
 from rbpose.region.viewpoints import ViewpointModel
 
 __all__ = ["RefinerParams", "ColourHistograms", "RefineResult", "RegionRefiner"]
@@ -101,15 +102,6 @@ def _skew(v: np.ndarray) -> np.ndarray:
     o[:, 0, 1], o[:, 0, 2], o[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
     o[:, 1, 0], o[:, 2, 0], o[:, 2, 1] = v[:, 2], -v[:, 1], v[:, 0]
     return o
-
-
-def _exp_so3(w: np.ndarray) -> np.ndarray:
-    a = float(np.linalg.norm(w))
-    if a < 1e-12:
-        return np.eye(3)
-    k = w / a
-    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(a) * Kx + (1 - np.cos(a)) * Kx @ Kx
 
 
 class RegionRefiner:
@@ -256,7 +248,7 @@ class RegionRefiner:
     def _apply(T: np.ndarray, theta: np.ndarray, c_body: np.ndarray) -> np.ndarray:
         R, t = T[:3, :3], T[:3, 3]
         c_cam = R @ c_body + t
-        dR = _exp_so3(theta[:3])
+        dR = axis_angle_to_matrix(theta[:3])
         out = np.eye(4)
         out[:3, :3] = dR @ R
         out[:3, 3] = dR @ (t - c_cam) + c_cam + theta[3:]
