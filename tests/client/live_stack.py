@@ -137,9 +137,12 @@ def live_stack(
     scorer=None,
     worker_id: str = "gpu0",
     filter_id: str = "filter0",
+    budget_fraction: float | None = None,
 ) -> Iterator[Stack]:
     """Hub + (optionally) a GPU worker serving ``model_folders`` (or the given ``scorer``) + a filter worker,
-    all on a fresh loopback endpoint. Services are stopped and sessions closed on exit."""
+    all on a fresh loopback endpoint. Services are stopped and sessions closed on exit. The filter's compute
+    budget is off unless ``budget_fraction`` is given: what the tests check (a replay equal to its recording,
+    a client's poses) must not depend on the machine's speed; the budget has its own tests."""
     import torch
 
     from rbpose.filter_worker.service import FilterOptions, FilterWorker
@@ -160,7 +163,8 @@ def live_stack(
             stack.threads.append(threading.Thread(target=stack.gpu.run, args=(stop,), daemon=True))
         if filter:
             f = es.enter_context(session(peer_config(ep)))
-            stack.filter = FilterWorker(f, FilterOptions(filter_id, reply_timeout_ms=400, seed=0))
+            stack.filter = FilterWorker(f, FilterOptions(filter_id, reply_timeout_ms=400, seed=0,
+                                                         budget_fraction=budget_fraction))
             stack.threads.append(threading.Thread(target=stack.filter.run, args=(stop,), daemon=True))
         for t in stack.threads:
             t.start()

@@ -428,3 +428,24 @@ def test_a_region_rejected_again_is_hidden_twice_as_long():
     assert hidden_searches() == 2 * lookalikes.HIDE_SEARCHES
     tracker.lookalikes.reject(np.array([600.0, 50.0, 0.8]))  # a new region: the base count
     assert tracker.lookalikes.regions[-1].searches_left == lookalikes.HIDE_SEARCHES
+
+
+def test_a_plan_for_fewer_or_more_particles_resamples_to_that_count_and_keeps_tracking():
+    """The compute budget's choice (docs/algorithm.md §16): the particles are resampled to the count asked for,
+    weights uniform, the rotation posterior carried with them; tracking goes on at any count."""
+    rng = np.random.default_rng(4)
+    obj = MovingObject(seed=5)
+    model = SyntheticSimilarity(grid_codebook(), K)
+    tracker = _tracker()
+    tracker.init_from_pose(obj.pose(0))
+    counts = [100] * 5 + [40] * 10 + [25] * 10 + [80] * 10
+    for k, n in enumerate(counts, start=1):
+        T = obj.pose(k)
+        plan = tracker.plan(DT, k, n_particles=n)
+        assert plan.translations.shape == (n, 3)
+        assert tracker.particles.n == n and tracker.rotations.prob.shape[1] == n
+        tracker.update(score(model, plan, T, rng), k)
+        est = tracker.estimate()
+        assert np.isclose(tracker.particles.weights.sum(), 1.0)
+    assert tracker.counters["resizes"] == 3  # 100 → 40 → 25 → 80, the first five at the configured count
+    assert np.linalg.norm(est.translation - T[:3, 3]) < 0.02 and est.status == "ok"

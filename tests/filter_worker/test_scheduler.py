@@ -33,14 +33,14 @@ class Rig:
     requests with the synthetic measurement model for a known true pose."""
 
     def __init__(self, filter_id: str = "f0", gpus=("gpuA",), reply_timeout_ms: float = 250.0, seed: int = 0,
-                 max_in_flight: int = 1, params: FilterParams | None = None):
+                 max_in_flight: int = 1, params: FilterParams | None = None, budget_fraction: float | None = 0.8):
         self.t = 100.0
         self.refused: list[tuple[str, str]] = []
         catalog = ModelCatalog()
         catalog.add(OBJ, grid_codebook())
         self.sched = FilterScheduler(
             FilterOptions(filter_id, params=params or FilterParams(), reply_timeout_ms=reply_timeout_ms, seed=seed,
-                          max_in_flight=max_in_flight),
+                          max_in_flight=max_in_flight, budget_fraction=budget_fraction),
             catalog,
             clock=lambda: self.t,
             wall_ns=lambda: int(self.t * 1e9),
@@ -74,7 +74,7 @@ class Rig:
                          publish_ns=int(self.t * 1e9))
         return self.sched.on_frame(info, received_ns=int(self.t * 1e9))
 
-    def answer(self, send: SendScore, present: bool = True) -> ScoreReply:
+    def answer(self, send: SendScore, present: bool = True, encode_ms: float = 15.0) -> ScoreReply:
         req = send.request
         T = self.obj.pose(req.frame_id) if present else None
         full = self.model.similarities(req.translations, T, self.rng)
@@ -85,10 +85,10 @@ class Rig:
         return ScoreReply(req.request_id, req.track, req.frame_id, ok=True, support_sims=sims.astype(np.float16),
                           top_idx=top, top_sims=np.take_along_axis(full, top, 1).astype(np.float16),
                           best=full.max(axis=1).astype(np.float32), worker=send.worker,
-                          timings_ms={"queue": 1.0, "crop": 2.0, "encode": 15.0, "compare": 3.0})  # 20 ms of work
+                          timings_ms={"queue": 1.0, "crop": 2.0, "encode": encode_ms, "compare": 3.0})  # 20 ms of work
 
-    def reply(self, send: SendScore, present: bool = True) -> list:
-        return self.sched.on_reply(send.track, send.request.request_id, self.answer(send, present))
+    def reply(self, send: SendScore, present: bool = True, encode_ms: float = 15.0) -> list:
+        return self.sched.on_reply(send.track, send.request.request_id, self.answer(send, present, encode_ms))
 
 
 def sends(actions) -> list[SendScore]:
@@ -402,3 +402,38 @@ def test_refinement_turned_off_asks_for_nothing():
     rig.start()
     (send,) = sends(rig.frame(0))
     assert send.request.refine_from is not None  # on by default
+
+
+def test_the_compute_budget_fits_the_round_trip_to_the_camera_period_and_says_so():
+    """A worker computing 0.5 ms per RoI (crop + encode + compare) behind 10 ms of bus and queue, on a 30 Hz
+    camera: 100 particles take 60 ms, so every other frame would be skipped; the budget brings the round trip
+    under 0.8 × 33 ms. Each pose says the count it scored and the target; turned off, every frame scores 100."""
+    for fraction in (0.8, None):
+        rig = Rig(budget_fraction=fraction)
+        rig.start()
+        fid = 0
+        (send,) = sends(rig.frame(fid))
+        counts, published = [], []
+        for _ in range(40):
+            n = send.request.translations.shape[0]
+            counts.append(n)
+            rtt_s = 0.010 + 0.0005 * n
+            rig.t += rtt_s
+            for _ in range(int(rtt_s * 30)):  # the camera's frames meanwhile: latest wins
+                fid += 1
+                assert not sends(rig.frame(fid))
+            actions = rig.reply(send, encode_ms=0.5 * n - 5.0)
+            published += poses(actions)
+            if not sends(actions):  # no frame waiting: the next one
+                fid += 1
+                actions = rig.frame(fid)
+            (send,) = sends(actions)
+        last = published[-1]
+        if fraction is None:
+            assert counts == [100] * len(counts) and last.n_particles == 100 and last.budget_ms == 0.0
+            continue
+        fit = int((0.8 / 30 - 0.010) / 0.0005)  # what fits the target: 33
+        assert counts[:3] == [100, 75, 56] and counts[-10:] == [fit] * 10, counts  # one step at a time, then there
+        assert last.n_particles == fit and last.budget_ms == pytest.approx(0.8 / 30 * 1e3, rel=0.02)
+        truth = rig.obj.pose(last.frame_id)[:3, 3]
+        assert last.status != "lost" and np.linalg.norm(last.translation_m - truth) < 0.03

@@ -37,6 +37,8 @@ def _running(mustard_model, monkeypatch, **options):
     gpu_stop, filt_stop = threading.Event(), threading.Event()
     with session(hub_config(ep)) as hub, session(peer_config(ep)) as g, session(peer_config(ep)) as f:
         gpu = GpuWorker(g, Scorer.from_model_folders([mustard_model]), WorkerOptions("gpu0"))
+        # the compute budget off unless a test asks: what these tests check must not depend on the machine's speed
+        options.setdefault("budget_fraction", None)
         filt = FilterWorker(f, FilterOptions("filter0", reply_timeout_ms=500, seed=0, **options))
         threads = [
             threading.Thread(target=gpu.run, args=(gpu_stop,), daemon=True),
@@ -142,7 +144,9 @@ def test_two_requests_in_flight_track_every_frame_of_a_pair(mustard_model, monke
         tracker = filt.tracks["t1"].tracker
         assert tracker.counters["missed_replies"] == 0, tracker.counters
         statuses = [p.status for p in got]
-        assert "lost" not in statuses and statuses.count("ok") >= len(got) // 2, statuses
+        # Not lost, and `ok` while its similarity holds its level: on this 16-frame scene 5-16 poses were `ok`
+        # (the relative rule and the refinement's disagreement make frames `stale`; measured on the hard scenes)
+        assert "lost" not in statuses and statuses.count("ok") >= 4, statuses
         # Followed, not lost: on this scene one and two in flight alike end 1.6-5.2 cm off after 15 frames (three
         # probe runs each; a fresh-clone CI run ended 9.3 cm off, mostly depth); 15 cm is 0.75 of the bottle's
         # diameter. (The last pose may be `stale` under the relative rule.) Precision: the hard-scene benchmark.

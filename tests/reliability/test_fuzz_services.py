@@ -54,7 +54,8 @@ def _run(model, frames, fuzz: bool) -> tuple[list[tuple[int, str, np.ndarray, np
     stop = threading.Event()
     with session(hub_config(ep)) as hub, session(peer_config(ep)) as g, session(peer_config(ep)) as f:
         gpu = GpuWorker(g, Scorer.from_model_folders([model]), WorkerOptions("gpu0"))
-        filt = FilterWorker(f, FilterOptions("filter0", reply_timeout_ms=5000, seed=1))
+        # budget off: the two runs must give the same poses bit for bit, whatever the round trips took
+        filt = FilterWorker(f, FilterOptions("filter0", reply_timeout_ms=5000, seed=1, budget_fraction=None))
         threads = [threading.Thread(target=w.run, args=(stop,), daemon=True) for w in (gpu, filt)]
         for t in threads:
             t.start()

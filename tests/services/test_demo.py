@@ -37,6 +37,11 @@ def test_demo_writes_summary(tmp_path, mustard_model):
     assert summary["latency_ms"]["p50"] is not None and summary["latency_ms"]["p99"] >= summary["latency_ms"]["p50"]
     assert 0 <= summary["adds_auc"] <= 100 and 0 <= summary["add_auc"] <= summary["adds_auc"] + 1e-9
     assert summary["object"] == "006_mustard_bottle" and summary["particles"] == 100
+    # the compute budget is on by default: every pose says what it scored, and the round trip it aimed at is
+    # 0.8 of the camera's period (however many particles this machine could afford)
+    scored = summary["particles_scored"]
+    assert summary["budget"] == "default" and 25 <= scored["min"] <= scored["p50"] <= scored["max"] <= 100, scored
+    assert abs(scored["budget_ms_p50"] - 800.0 / summary["frame_rate_hz"]) < 0.25 * 800.0 / summary["frame_rate_hz"]
     for name in ("trajectory.png", "errors.png", "frame_errors.csv"):
         assert (out / name).stat().st_size > 0, name
     video = out / summary["video"]

@@ -182,7 +182,21 @@ def timing(rec: Recording) -> dict:
             "max": round(float(lat.max()), 2) if lat.size else None,
         },
         "poses_by_status": statuses,
+        "particles": particle_counts(rec.poses),
     }
+
+
+def particle_counts(poses: list[dict]) -> dict:
+    """What the compute budget chose (docs/algorithm.md §16) over recorded poses: particle counts min / p10 /
+    p50 / max and the median round-trip target (ms); empty for recordings without them (budget unsaid)."""
+    n = np.array([p.get("n_particles", 0) for p in poses], dtype=float)
+    n = n[n > 0]
+    if not n.size:
+        return {}
+    target = np.array([p.get("budget_ms", 0.0) for p in poses], dtype=float)
+    target = target[target > 0]
+    return {"min": int(n.min()), "p10": float(np.percentile(n, 10)), "p50": float(np.median(n)), "max": int(n.max()),
+            "budget_ms_p50": round(float(np.median(target)), 2) if target.size else None}
 
 
 def summary(scored: list[ScoredFrame]) -> dict:

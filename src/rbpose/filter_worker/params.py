@@ -32,7 +32,9 @@ class FilterParams:
     """Configuration of one RBPF track. Units: px (pixels), m (metres), s (seconds), deg (degrees)."""
 
     # --- particles (docs/algorithm.md §6, §11.2)
-    n_particles: int = 100  # N translation particles while tracking
+    n_particles: int = 100  # N translation particles while tracking (at most: the compute budget may use fewer)
+    # the compute budget's floor (docs/algorithm.md §16): below it a track skips frames instead of thinning further
+    min_particles: int = 25
     n_init: int = 300  # candidates scored against the full codebook when initialising from a 2D box
 
     # --- measurement (§8)
@@ -142,7 +144,7 @@ class FilterParams:
 
     def validate(self) -> None:
         """Raise :class:`ParamsError` naming the first field that is out of range."""
-        ints_pos = ("n_particles", "n_init", "estimate_top_k", "max_modes", "lost_after_frames",
+        ints_pos = ("n_particles", "min_particles", "n_init", "estimate_top_k", "max_modes", "lost_after_frames",
                     "support_max_size", "max_diffusion_steps", "search_max_rois", "search_interval_frames")
         for name in ints_pos:
             v = getattr(self, name)

@@ -85,6 +85,7 @@ COUNTERS = (
     "updates",
     "predictions",
     "resamples",
+    "resizes",
     "support_cuts",
     "duplicate_frames",
     "older_frames",
@@ -330,7 +331,9 @@ class RBPFTracker:
         return True
 
     # ------------------------------------------------------------------------------------------------ frames
-    def plan(self, dt: float, frame_id: int | None = None, pipelined: bool = False) -> ScoringPlan | None:
+    def plan(
+        self, dt: float, frame_id: int | None = None, pipelined: bool = False, n_particles: int | None = None
+    ) -> ScoringPlan | None:
         """Predict the state by ``dt`` seconds and say what to score for frame ``frame_id``.
 
         Resamples first when ESS < ess_threshold · N. Returns None (and counts it) for a frame id not newer
@@ -339,7 +342,8 @@ class RBPFTracker:
         and counted — unless ``pipelined`` and it is the one tracking plan pending: then this frame is planned
         on top of its unmeasured prediction, without resampling, and both stay pending (docs/algorithm.md
         §11.7); the older reply reweights the particles it was made for and this prediction is replayed from
-        that posterior with the same translation draws.
+        that posterior with the same translation draws. ``n_particles``: resample to this count first (the
+        compute budget's choice, §16; not on a pipelined frame, whose ancestors are the plan's below it).
         """
         keep = pipelined and self.pipelinable
         if not self._begin_frame("plan", dt, frame_id, keep_pending=keep):
@@ -352,7 +356,7 @@ class RBPFTracker:
             return plan
         if keep:
             self._pending[0].base = (self.particles, self.rotations, self._elapsed_s)
-        ancestors = self._predict(dt)
+        ancestors = self._predict(dt, None if keep else n_particles)
         if self.life.lost:
             # docs/algorithm.md §11.4. Scoring the drifting particles of a lost track lets the relative likelihood pull
             # them to whatever looks most like the object, and revive the track there: measured in the demo,
@@ -451,14 +455,17 @@ class RBPFTracker:
         self._last_mean_uvz = None
         self._elapsed_s = 0.0
 
-    def _predict(self, dt: float) -> np.ndarray | None:
-        """Advance the current state by ``dt`` s: resample when ESS is low, move, diffuse the rotations. Returns
-        the resampled particles' ancestors (N,), None when not resampled."""
+    def _predict(self, dt: float, n_particles: int | None = None) -> np.ndarray | None:
+        """Advance the current state by ``dt`` s: resample when ESS is low (or to ``n_particles`` when that is not
+        the current count), move, diffuse the rotations. Returns the resampled particles' ancestors (N',), None
+        when not resampled."""
         p = self.params
         particles, rotations = self.particles, self.rotations
         idx = None
-        if particles.ess < p.ess_threshold * particles.n:
-            idx = systematic_resample(particles.weights, self.rng)
+        resize = n_particles is not None and n_particles != particles.n
+        if resize or particles.ess < p.ess_threshold * particles.n:
+            idx = systematic_resample(particles.weights, self.rng, n_particles if resize else None)
+            self.counters["resizes"] += resize
             particles, rotations = particles.resampled(idx), rotations.resampled(idx)
             self.counters["resamples"] += 1
         lost = self.life.lost

@@ -40,6 +40,7 @@ from rbpose.common.geometry import matrix_to_quaternion, pose_matrix, quaternion
 from rbpose.proto import FrameInfo, PoseEstimate, ScoreReply, ScoreRequest, TrackCommand, TrackList, keys
 from rbpose.proto.messages import MAX_TOP_K
 
+from .budget import BudgetChoice, ParticleBudget
 from .likelihood import likelihood_reach
 from .params import FilterParams
 from .rbpf import RBPFTracker, ScoreError, ScoringPlan
@@ -84,10 +85,16 @@ class FilterOptions:
     # frame is planned before the reply is in; for a GPU worker across a slow link, docs/algorithm.md §11.7)
     max_in_flight: int = 1
     search_timeout_factor: float = 8.0  # global searches and box initialisations may take this much longer
+    # the adaptive compute budget (docs/algorithm.md §16): a track's scoring round trip aims at this fraction of
+    # its camera's period, with between params.min_particles and params.n_particles particles; None: off (every
+    # frame scores n_particles — lockstep evaluation turns it off, machine speed must not matter there)
+    budget_fraction: float | None = 0.8
     seed: int | None = None
 
     def __post_init__(self) -> None:
         keys.check_id(self.filter_id, "filter id")
+        if self.budget_fraction is not None and not (0.0 < self.budget_fraction <= 4.0):
+            raise ValueError(f"budget_fraction must be in (0, 4] or None (off), got {self.budget_fraction!r}")
         if self.max_in_flight not in (1, 2):
             raise ValueError(f"max_in_flight must be 1 or 2, got {self.max_in_flight!r}")
 
@@ -160,6 +167,9 @@ class HostedTrack:
     last_published_fid: int = -1
     counters: dict[str, int] = field(default_factory=lambda: {"skipped_frames": 0, "stale": 0, "errors": 0})
     refined: RefinedChain = field(default_factory=RefinedChain)  # region-based refinement (refinement.py)
+    budget: ParticleBudget | None = None  # the compute budget (budget.py), made with the tracker
+    budget_choice: BudgetChoice | None = None  # its latest choice, said with the poses
+    seen_stamp_ns: int | None = None  # capture stamp of the newest frame seen (planned or not): the camera period
 
 
 class ModelCatalog:
@@ -279,6 +289,9 @@ class FilterScheduler:
             key = "duplicate_frames" if info.frame_id == tr.last_frame_id else "old_frames"
             tr.counters[key] = tr.counters.get(key, 0) + 1  # a camera replaying or reordering: ignored, counted
             return
+        if tr.budget is not None and tr.seen_stamp_ns is not None and info.stamp_ns > tr.seen_stamp_ns:
+            tr.budget.observe_period((info.stamp_ns - tr.seen_stamp_ns) / 1e9)
+        tr.seen_stamp_ns = max(info.stamp_ns, tr.seen_stamp_ns or 0)
         live = [o for o in tr.in_flight if not self._give_up(o)]
         given_up = len(tr.in_flight) - len(live)
         tr.in_flight = live
@@ -321,7 +334,9 @@ class FilterScheduler:
         if tracker.particles is None:  # waiting for a search result
             self._mark(tr, info)
             return
-        plan = tracker.plan(dt, info.frame_id, pipelined=bool(tr.in_flight))
+        if not tr.in_flight:  # a pipelined frame keeps the count of the plan below it
+            tr.budget_choice = tr.budget.choose()
+        plan = tracker.plan(dt, info.frame_id, pipelined=bool(tr.in_flight), n_particles=tr.budget_choice.n_particles)
         self._mark(tr, info)
         if plan is not None:
             self.counters["pipelined"] += bool(tr.in_flight)
@@ -354,6 +369,9 @@ class FilterScheduler:
         params = self._params_for(cmd)
         codebook, graph = self.catalog.get(cmd.object, params)
         tr.tracker = RBPFTracker(codebook, info.K, params, np.random.default_rng(self._rng.integers(1 << 63)), graph)
+        tr.budget = ParticleBudget(self.options.budget_fraction, min(params.min_particles, params.n_particles),
+                                   params.n_particles)
+        tr.budget_choice = BudgetChoice(params.n_particles)
         if cmd.quaternion_wxyz is not None:
             tr.tracker.init_from_pose(pose_matrix(quaternion_to_matrix(cmd.quaternion_wxyz), cmd.translation_m))
         elif cmd.bbox is not None:
@@ -458,6 +476,8 @@ class FilterScheduler:
         if reply is not None and out.plan.kind == "track":
             w = sum(reply.timings_ms.get(k, 0.0) for k in ("crop", "encode", "compare")) / 1e3
             tr.worker_s = w if tr.worker_s is None else 0.8 * tr.worker_s + 0.2 * w
+            tr.budget.observe_reply(len(out.plan.translations), t_reply - out.sent_s,
+                                    w if "encode" in reply.timings_ms else None)
         status = None
         if reply is None:
             tr.counters["errors"] += 1
@@ -547,6 +567,8 @@ class FilterScheduler:
             modes=est.modes[:8] if len(est.modes) else None,
             filter_id=self.options.filter_id,
             refined=refined is not None and tr.refined.agreed_on(info.frame_id),
+            n_particles=tr.tracker.particles.n if tr.tracker.particles is not None else 0,
+            budget_ms=tr.budget_choice.target_ms if tr.budget_choice is not None else 0.0,
         )
         tr.status = status
         tr.published += 1

@@ -606,6 +606,10 @@ class PoseEstimate(Message):
     filter_id: str = wire("text", "the filter worker that published it", max_len=64, default="")
     refined: bool = wire("bool", "the pose was refined on this frame's image and agreed with the filter "
                          "(docs/algorithm.md §15.4)", default=False, since=2)
+    n_particles: int = wire("int", "particles scored for this frame, the compute budget's choice (docs/algorithm.md "
+                            "§16); 0: not said", lo=0, hi=1 << 20, default=0, since=3)
+    budget_ms: float = wire("float", "the scoring round trip the budget aimed at (fraction × camera period); 0: no "
+                            "budget", unit="ms", lo=0.0, hi=1e6, default=0.0, since=3)
 
     def __post_init__(self) -> None:
         if self.latency_ms is None:

@@ -28,6 +28,7 @@ from rbpose.common.bus import StopFlag, session
 from rbpose.common.config import BusConfig
 from rbpose.common.paths import model_folder, runs_dir
 
+from .filter_worker import budget_arguments
 from .launcher import ProcessGroup, bus_env, free_port
 
 log = logging.getLogger("rbpose.demo")
@@ -51,6 +52,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="NAME=VALUE",
         help="filter parameter override (repeatable), e.g. likelihood_sigma=0.02",
     )
+    parser.add_argument("--budget", metavar="FRACTION|off",
+                        help="the filter's adaptive compute budget (as rbpose filter-worker --budget; default: the "
+                             "filter's, off with --lockstep)")
     parser.add_argument(
         "--gpu-arg",
         action="append",
@@ -171,7 +175,8 @@ def _start_processes(group: ProcessGroup, args: argparse.Namespace, folder: Path
     params = [a for p in args.param for a in ("--param", p)]
     group.start(
         "filter",
-        ["filter-worker", "--id", "filter0", "--particles", str(args.particles), "--seed", str(args.seed), *params],
+        ["filter-worker", "--id", "filter0", "--particles", str(args.particles), "--seed", str(args.seed), *params,
+         *budget_arguments(args.budget, 0.0 if args.lockstep else args.fps)],
     )
     group.start("consumer", ["watch", "--record", str(out / "recording")])
     group.start("camera", ["camera", "--source", "synthetic", "--camera", "cam0", *_scene_args(args),
@@ -249,6 +254,9 @@ def write_report(out: Path, args: argparse.Namespace, scene, folder: Path) -> di
         "occlusion_s": occ,
         "reacquired_after_s": reacquisition_s(scored, occ, 0.1 * info.diameter_m) if occ else None,
         "particles": args.particles,
+        "budget": args.budget or ("off" if args.lockstep else "default"),
+        # what the compute budget chose per frame (docs/algorithm.md §16): counts and the round trip aimed at
+        "particles_scored": tm["particles"],
         "device": worker.get("device", "unknown"),
         "profile": model_json.get("profile"),
         "model": str(folder),

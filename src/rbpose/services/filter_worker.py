@@ -40,6 +40,38 @@ def checked_params(items: list[str]) -> dict:
     return given
 
 
+def budget_value(text: str) -> float | str:
+    """``--budget``'s value: a fraction in (0, 4] of the camera period, or ``off``."""
+    if text.strip().lower() in ("off", "none"):
+        return "off"
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a fraction of the camera period or 'off', got {text!r}") from None
+    if not (0.0 < v <= 4.0):
+        raise argparse.ArgumentTypeError(f"budget fraction must be in (0, 4], got {text!r}")
+    return v
+
+
+def budget_arguments(budget: str | None, fps: float) -> list[str]:
+    """The filter worker's ``--budget`` for an evaluation at ``fps``: the one given, else off in lockstep
+    (``fps`` 0: every frame waits for its poses, so the round trip is no constraint and the figures must not
+    depend on the machine's speed), else the filter's default (nothing passed)."""
+    if budget is not None:
+        return ["--budget", str(budget)]
+    return ["--budget", "off"] if fps == 0 else []
+
+
+def _budget_fraction(given: float | str | None, section: dict) -> float | None:
+    """The budget fraction from ``--budget`` (wins), else the config file's ``budget_fraction`` (``off``/null:
+    off), else the default 0.8."""
+    if given is None:
+        given = section.get("budget_fraction", 0.8)
+    if given is None or (isinstance(given, str) and given.lower() == "off"):
+        return None
+    return float(given)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_bus_arguments(parser)
     parser.add_argument("--id", dest="filter_id", help="filter id (default filter-<host>-<pid>)")
@@ -48,6 +80,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--in-flight", type=int, choices=(1, 2), dest="max_in_flight",
                         help="tracking requests in flight per track (default 1; 2 plans the next frame before the "
                              "reply is in: for a GPU worker across a slow link, docs/algorithm.md §11.7)")
+    parser.add_argument("--budget", type=budget_value, default=None, metavar="FRACTION|off",
+                        help="adaptive compute budget: each track's scoring round trip aims at FRACTION of its "
+                             "camera's period, with min_particles to n_particles particles (default 0.8; off: "
+                             "always n_particles, as lockstep evaluation runs; docs/algorithm.md §16)")
     parser.add_argument("--seed", type=int, help="random seed (reproducible runs)")
     parser.add_argument(
         "--param",
@@ -74,6 +110,7 @@ def run(args: argparse.Namespace) -> int:
         object_params=section.get("objects", {}),
         reply_timeout_ms=args.reply_timeout_ms or section.get("reply_timeout_ms", 250.0),
         max_in_flight=args.max_in_flight or section.get("max_in_flight", 1),
+        budget_fraction=_budget_fraction(args.budget, section),
         seed=args.seed if args.seed is not None else section.get("seed"),
     )
     stop = StopFlag()

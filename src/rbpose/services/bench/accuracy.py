@@ -48,6 +48,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="filter parameter for every track (repeatable; as rbpose eval --param)")
     parser.add_argument("--in-flight", type=int, choices=(1, 2), default=1, dest="in_flight",
                         help="tracking requests in flight per track (as rbpose eval --in-flight; real time only)")
+    parser.add_argument("--budget", metavar="FRACTION|off",
+                        help="the filter's compute budget (as rbpose eval --budget; default off in lockstep)")
     parser.add_argument("--lost-within", type=int, default=30, help="frames after a slide-off (default 30)")
     parser.add_argument("--models", help="folder of model folders to use instead of the shipped ones")
     parser.add_argument("--cache", help="scene cache (default <assets>/bench_accuracy)")
@@ -282,7 +284,7 @@ def _run_eval(dataset: Path, out: Path, scene_ids: list[int], obj_ids: list[int]
            "--scenes", ",".join(map(str, scene_ids)), "--objects", ",".join(map(str, obj_ids)),
            "--init", "first-pose", "--fps", f"{args.fps:g}", "--particles", str(args.particles), "--out", str(out),
            "--no-plots", "--no-bop-metrics", "--json", "--in-flight", str(args.in_flight),
-           *(f"--param={p}" for p in args.param)]
+           *(f"--param={p}" for p in args.param), *(["--budget", args.budget] if args.budget else [])]
     env = dict(os.environ)
     env.setdefault("PYOPENGL_PLATFORM", "egl")
     env.setdefault("OMP_WAIT_POLICY", "PASSIVE")
@@ -344,7 +346,8 @@ def run(args: argparse.Namespace) -> int:
     report = {
         "bench": "accuracy", "command": _command(args), "date": date, "fps": args.fps, "frames": args.frames,
         "seeds": args.seeds, "particles": args.particles, "filter_params": list(args.param),
-        "in_flight": args.in_flight, "lost_within": args.lost_within,
+        "in_flight": args.in_flight, "budget": args.budget or ("off" if args.fps == 0 else "default"),
+        "lost_within": args.lost_within,
         "models": str(args.models) if args.models else None, "machine": machine, "git": git_info(),
         "wall_s": round(time.monotonic() - t0, 1), "generation_s": round(generation_s, 1),
         "evaluation_s": round(evaluation_s, 1), "out": str(out),

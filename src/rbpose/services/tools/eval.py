@@ -40,6 +40,7 @@ from rbpose.common.bus import StopFlag, session
 from rbpose.common.config import BusConfig
 from rbpose.common.paths import model_folder, runs_dir
 from rbpose.evaluation.bop_eval import ObjectSpec, camera_id, track_id
+from rbpose.services import filter_worker
 from rbpose.services.launcher import ProcessGroup, bus_env, free_port
 
 log = logging.getLogger("rbpose.eval")
@@ -68,6 +69,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--in-flight", type=int, choices=(1, 2), default=1, dest="in_flight",
                         help="tracking requests in flight per track (as rbpose filter-worker --in-flight; matters "
                              "in real time only: lockstep publishes a frame once the last one's poses are out)")
+    parser.add_argument("--budget", metavar="FRACTION|off",
+                        help="the filter's adaptive compute budget (as rbpose filter-worker --budget; default: off "
+                             "in lockstep, where machine speed must not matter, the filter's default in real time)")
     parser.add_argument("--no-bop-metrics", dest="bop_metrics", action="store_false", help="skip MSSD / MSPD")
     parser.add_argument("--no-plots", dest="plots", action="store_false", help="skip the plots")
     parser.add_argument("--json", action="store_true", help="print metrics.json to stdout")
@@ -387,6 +391,7 @@ def running_services(plan: EvalPlan, args: argparse.Namespace, out: Path, record
             group.start("gpu", gpu_args)
             group.start("filter", ["filter-worker", "--id", "filter0", "--particles", str(args.particles),
                                    "--seed", str(args.seed), "--in-flight", str(getattr(args, "in_flight", 1)),
+                                   *filter_worker.budget_arguments(getattr(args, "budget", None), args.fps),
                                    *(f"--param={p}" for p in getattr(args, "param", []))])
             if recorder:
                 group.start("consumer", ["watch", "--record", str(out / "recording"), "--quiet"])

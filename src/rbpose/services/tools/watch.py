@@ -44,6 +44,8 @@ def pose_to_json(p: PoseEstimate) -> dict:
         "latency_ms": {k: round(v, 3) for k, v in p.latency_ms.items()},
         "filter": p.filter_id,
         "refined": bool(p.refined),
+        "n_particles": int(p.n_particles),
+        "budget_ms": round(float(p.budget_ms), 2),
     }
 
 
@@ -80,17 +82,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 class _Stats:
     def __init__(self) -> None:
-        self.poses: dict[str, list[tuple[float, float, str, float]]] = {}
+        self.poses: dict[str, list[tuple[float, float, str, float, int, float]]] = {}
         self.frames = 0
 
     def add(self, p: PoseEstimate) -> None:
         self.poses.setdefault(p.track, []).append(
-            (time.monotonic(), p.latency_ms.get("total", float("nan")), p.status, p.confidence)
+            (time.monotonic(), p.latency_ms.get("total", float("nan")), p.status, p.confidence, p.n_particles,
+             p.budget_ms)
         )
 
     def table(self) -> str:
         now = time.monotonic()
-        rows = [f"{'track':<16}{'rate Hz':>8}{'p50 ms':>9}{'p99 ms':>9}{'status':>14}{'conf':>7}"]
+        rows = [f"{'track':<16}{'rate Hz':>8}{'p50 ms':>9}{'p99 ms':>9}{'status':>14}{'conf':>7}"
+                f"{'N':>6}{'budget ms':>10}"]
         for track, items in sorted(self.poses.items()):
             recent = [x for x in items if now - x[0] <= 2.0]
             lat = np.array([x[1] for x in recent if np.isfinite(x[1])])
@@ -98,7 +102,9 @@ class _Stats:
             last = items[-1]
             p50 = f"{np.percentile(lat, 50):9.1f}" if lat.size else f"{'-':>9}"
             p99 = f"{np.percentile(lat, 99):9.1f}" if lat.size else f"{'-':>9}"
-            rows.append(f"{track:<16}{rate:8.1f}{p50}{p99}{last[2]:>14}{last[3]:7.3f}")
+            n = f"{last[4]:6d}" if last[4] else f"{'-':>6}"  # particles scored: the compute budget's choice
+            budget = f"{last[5]:10.1f}" if last[5] else f"{'off':>10}"
+            rows.append(f"{track:<16}{rate:8.1f}{p50}{p99}{last[2]:>14}{last[3]:7.3f}{n}{budget}")
         return "\n".join(rows)
 
 
