@@ -9,8 +9,9 @@ The decoder mirrors the encoder: FC → (C4, S/16, S/16) → 4 × transposed con
 reversed, a sigmoid on the last layer (RGB in [0, 1]).
 
 Inference goes through :class:`Encoder` (``load_encoder(folder)``): crops (B, S, S, 3) uint8 RGB in, (B, D)
-float32 unit rows out, on the device / precision chosen by :func:`select_device` (CUDA; else CPU bf16 with
-channels_last when the CPU has AMX tiles; else CPU fp32).
+float32 unit rows out, on the device chosen by :func:`select_device` (CUDA if present, else CPU); on a CPU
+in the precision measured fastest for the model on this machine (``rbpose.aae.precision``: bf16 where it is
+≥ 1.2× faster, as with AMX tiles or AVX-512 BF16; else fp32).
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ __all__ = [
     "AutoEncoder",
     "DeviceChoice",
     "select_device",
+    "forced_dtype",
     "Encoder",
     "load_encoder",
     "read_model_json",
@@ -185,7 +187,8 @@ def select_device(device: str | torch.device | None = None) -> DeviceChoice:
     """Choose device and dtype for inference / training.
 
     ``device`` None: CUDA if available (bf16 where supported, else fp16); else CPU with bf16 when the CPU has
-    AMX (4–5× faster than fp32 there), else CPU fp32 (bf16 without AMX is slower). An explicit ``device``
+    AMX (4–5× faster than fp32 there), else CPU fp32 — a rule of thumb for networks that are not a model
+    folder's (training, random weights); :func:`load_encoder` measures the CPU precision instead. An explicit ``device``
     ("cpu", "cuda", "cuda:1") forces the device; the dtype follows the same rules. ``$RBPOSE_DEVICE`` and
     ``$RBPOSE_DTYPE`` (``float32``/``bfloat16``/``float16``) override both.
     """
@@ -208,14 +211,22 @@ def select_device(device: str | torch.device | None = None) -> DeviceChoice:
     elif cpu_has_amx():
         dtype, why2 = torch.bfloat16, "bf16 + channels_last (CPU has AMX tiles)"
     else:
-        dtype, why2 = torch.float32, "fp32 (CPU without AMX: bf16 would be slower)"
-    env_dtype = os.environ.get("RBPOSE_DTYPE")
-    if env_dtype:
-        names = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
-        if env_dtype not in names:
-            raise ValueError(f"RBPOSE_DTYPE must be one of {sorted(names)}, got {env_dtype!r}")
-        dtype, why2 = names[env_dtype], f"{env_dtype} ($RBPOSE_DTYPE)"
+        dtype, why2 = torch.float32, "fp32 (CPU without AMX)"
+    forced = forced_dtype()
+    if forced is not None:
+        dtype, why2 = forced, f"{os.environ['RBPOSE_DTYPE']} ($RBPOSE_DTYPE)"
     return DeviceChoice(dev, dtype, f"{dev.type}: {why}; {why2}")
+
+
+def forced_dtype() -> torch.dtype | None:
+    """The precision ``$RBPOSE_DTYPE`` forces (``float32``/``bfloat16``/``float16``), or None when unset."""
+    env_dtype = os.environ.get("RBPOSE_DTYPE")
+    if not env_dtype:
+        return None
+    names = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
+    if env_dtype not in names:
+        raise ValueError(f"RBPOSE_DTYPE must be one of {sorted(names)}, got {env_dtype!r}")
+    return names[env_dtype]
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -345,7 +356,9 @@ def load_encoder(folder: str | os.PathLike, device: str | torch.device | None = 
     """The inference :class:`Encoder` of a model folder (``model.json`` + ``encoder.pt``).
 
     Checks the weights file against ``model.json``'s ``encoder_sha256`` (a mismatch raises
-    :class:`ModelFolderError`). ``device`` None: :func:`select_device`'s choice.
+    :class:`ModelFolderError`). ``device`` None: :func:`select_device`'s choice; on a CPU the precision is the
+    one measured fastest for these weights on this machine (``rbpose.aae.precision``) unless ``$RBPOSE_DTYPE``
+    forces one.
     """
     folder = Path(folder)
     meta = read_model_json(folder)
@@ -365,4 +378,9 @@ def load_encoder(folder: str | os.PathLike, device: str | torch.device | None = 
     except RuntimeError as e:
         raise ModelFolderError(f"{path} does not match the architecture in {MODEL_JSON}: {e}") from e
     choice = select_device(device)
+    if choice.device.type == "cpu" and forced_dtype() is None:
+        from rbpose.aae.precision import cpu_precision
+
+        probe = cpu_precision(net, digest)  # measured once per machine and model, then cached
+        choice = DeviceChoice(choice.device, probe.dtype, f"cpu: {probe.reason}")
     return Encoder(net, choice.device, choice.dtype, sha256=digest, reason=choice.reason)

@@ -14,7 +14,6 @@
 from __future__ import annotations
 
 import os
-import time
 from pathlib import Path
 
 import numpy as np
@@ -22,11 +21,12 @@ import torch
 
 from rbpose.aae.augment import AugmentConfig, augment_batch
 from rbpose.aae.model_folder import geometry_from_meta, load_model
+from rbpose.aae.precision import encoder_throughput
 from rbpose.aae.target_object import object_from_meta
 from rbpose.aae.views import ViewRenderer
 from rbpose.common.geometry import quaternion_to_matrix, random_rotations, rotation_angle_deg
 
-__all__ = ["rotation_errors_deg", "model_report", "encoder_throughput", "BOX_AND_DRILL"]
+__all__ = ["rotation_errors_deg", "model_report", "BOX_AND_DRILL"]
 
 # Objects for which the augmented-retrieval bar (< 20°) applies.
 BOX_AND_DRILL = ("003_cracker_box", "004_sugar_box", "008_pudding_box", "009_gelatin_box", "010_potted_meat_can",
@@ -58,29 +58,6 @@ def _nearest_grid_error(R_q: np.ndarray, R_cb: np.ndarray, symmetry: dict) -> np
         return np.degrees(np.arccos(np.clip(cos.max(1), -1.0, 1.0)))
     tr = np.einsum("nij,mij->nm", R_q, R_cb)  # trace(R_q^T R_cb)
     return np.degrees(np.arccos(np.clip((tr.max(1) - 1.0) / 2.0, -1.0, 1.0)))
-
-
-def encoder_throughput(encoder, batch_sizes: tuple[int, ...] = (1, 100), seconds: float = 1.0) -> dict:
-    """RoIs/s of ``encoder.encode`` on random uint8 crops for each batch size (median of repeated calls)."""
-    out = {}
-    s = encoder.input_size
-    rng = np.random.default_rng(0)
-    for b in batch_sizes:
-        crops = torch.from_numpy(rng.integers(0, 256, (b, s, s, 3), dtype=np.uint8))
-        for _ in range(3):
-            encoder.encode(crops)
-        times = []
-        t_end = time.perf_counter() + seconds
-        while time.perf_counter() < t_end or len(times) < 5:
-            t0 = time.perf_counter()
-            z = encoder.encode(crops)
-            if z.is_cuda:
-                torch.cuda.synchronize()
-            times.append(time.perf_counter() - t0)
-        med = float(np.median(times))
-        out[f"batch{b}_ms"] = round(med * 1000, 3)
-        out[f"batch{b}_rois_per_s"] = round(b / med, 1)
-    return out
 
 
 def _encode_views(encoder, views_rgba: np.ndarray) -> torch.Tensor:

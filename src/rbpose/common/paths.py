@@ -62,6 +62,12 @@ def viewpoint_cache_dir() -> Path:
     return assets_dir() / "viewpoints"
 
 
+def precision_cache_dir() -> Path:
+    """Where the encoder's measured CPU precision is kept per machine and model (``rbpose.aae.precision``):
+    ``<assets>/precision/<key>.json``."""
+    return assets_dir() / "precision"
+
+
 def shipped_model_folders() -> dict[str, Path]:
     """``{object name: model folder}`` for every model folder (``model.json`` + ``encoder.pt``) under
     :func:`models_dir`; its codebook is in the folder or built on first use (:func:`codebook_cache_dir`)."""

@@ -316,6 +316,9 @@ class GpuWorker:
         status_pub = data_publisher(self.session, keys.worker_status(wid))
         token = self.session.liveliness().declare_token(keys.alive("gpu", wid))
         log.info("gpu worker %s serving %s on %s (%s)", wid, self.scorer.object_names, self.device, self.dtype)
+        for name, obj in self.scorer.objects.items():
+            log.info("encoder of %s: %s %s (%s)", name, obj.device, str(obj.encoder.dtype).replace("torch.", ""),
+                     getattr(obj.encoder, "reason", "") or "chosen by the caller")
         status_stop = threading.Event()
         status_thread = threading.Thread(target=self._publish_status, args=(status_pub, status_stop),
                                          name=f"{wid}-status", daemon=True)

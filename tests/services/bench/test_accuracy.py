@@ -83,8 +83,9 @@ def _row(kind: str, errors: list[float], status: list[str], visib: list[float], 
 
 
 def test_pooled_figures_and_markdown_section() -> None:
+    from rbpose.common.machine import machine_info
     from rbpose.evaluation import metrics
-    from rbpose.services.bench.accuracy import machine_info, markdown_section, summarise_rows
+    from rbpose.services.bench.accuracy import markdown_section, summarise_rows
 
     a = _row("plain", [0.01] * 20, ["ok"] * 20, [1.0] * 20)
     # hidden for 5 frames, back ok and right 3 frames after it is visible again; ok but wrong for 10 frames later

@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import shlex
 import subprocess
 import sys
@@ -33,7 +32,9 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["add_arguments", "run", "machine_info", "score_family", "summarise_rows", "markdown_section"]
+from rbpose.common.machine import machine_info
+
+__all__ = ["add_arguments", "run", "score_family", "summarise_rows", "markdown_section"]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -57,28 +58,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json-out", help="also write the JSON report here")
     parser.add_argument("--results-md", help="append a Markdown section to this file")
     parser.add_argument("--quiet", action="store_true", help="no progress bars, no eval output")
-
-
-# ------------------------------------------------------------------------------------------------ machine
-
-
-def machine_info() -> dict:
-    """CPU model, cores, whether it has AMX (``/proc/cpuinfo`` flags), load average, OS, Python."""
-    model, flags = "", set()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            key, _, value = line.partition(":")
-            if key.strip() == "model name" and not model:
-                model = value.strip()
-            elif key.strip() == "flags" and not flags:
-                flags = set(value.split())
-    except OSError:
-        pass
-    model = model or platform.processor() or platform.machine()
-    amx = sorted(f for f in flags if f.startswith("amx"))
-    return {"cpu": model, "cores": os.cpu_count(), "amx": bool(amx), "amx_flags": amx,
-            "load_average_1min": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None,
-            "platform": platform.platform(), "python": platform.python_version()}
 
 
 def git_info() -> dict:
@@ -228,7 +207,8 @@ def markdown_section(report: dict) -> str:
         f"## Hard scenes, {mode}: `{report['command']}`",
         "",
         f"{report['date']}; git {g.get('revision')}{dirty}; "
-        f"{m['cpu']}, {m['cores']} cores, AMX {'yes' if m['amx'] else 'no'}, load average {m['load_average_1min']} "
+        f"{m['cpu']}, {m['cores']} cores, {'AMX' if m['amx'] else 'no AMX'} (vector ISA {m.get('isa', '?')}), "
+        f"load average {m['load_average_1min']} "
         f"at the start; wall time {report['wall_s'] / 60:.1f} min (scene generation {report['generation_s'] / 60:.1f} "
         f"min, evaluation {report['evaluation_s'] / 60:.1f} min); {report['seeds']} seeds x {report['frames']} frames "
         f"per kind, {report['particles']} particles, `--init first-pose`, shipped models"

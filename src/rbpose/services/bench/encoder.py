@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -28,7 +27,8 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from rbpose.aae.model import PROFILES, Encoder, EncoderNet, load_encoder, select_device
-    from rbpose.aae.report import encoder_throughput
+    from rbpose.aae.precision import encoder_throughput
+    from rbpose.common.machine import machine_info
 
     torch.set_num_threads(max(1, args.threads))
     choice = select_device(args.device)
@@ -37,20 +37,22 @@ def run(args: argparse.Namespace) -> int:
     sources = [("model", args.model)] if args.model else [("profile", p) for p in args.profiles]
     for kind, what in sources:
         for dt in args.dtypes:
-            dtype = choice.dtype if dt == "auto" else names[dt]
             if kind == "model":
-                enc = load_encoder(what, device=choice.device)
+                enc = load_encoder(what, device=choice.device)  # auto: the precision measured for it here
+                dtype = enc.dtype if dt == "auto" else names[dt]
                 if dtype != enc.dtype:
                     enc = Encoder(enc.net.float(), choice.device, dtype, enc.sha256)
             else:
+                dtype = choice.dtype if dt == "auto" else names[dt]
                 if what not in PROFILES:
                     raise ValueError(f"unknown profile {what!r}; choose from {sorted(PROFILES)}")
                 torch.manual_seed(0)
                 enc = Encoder(EncoderNet(PROFILES[what]), choice.device, dtype)
             r = encoder_throughput(enc, tuple(args.batch), seconds=args.seconds)
             cases.append({"source": what, "profile": enc.profile.name, "input_size": enc.input_size,
-                          "filters": list(enc.profile.filters), "dtype": str(dtype).replace("torch.", ""), **r})
+                          "filters": list(enc.profile.filters), "dtype": str(dtype).replace("torch.", ""),
+                          "chosen_by": enc.reason if dt == "auto" else "--dtypes", **r})
     print(json.dumps({"bench": "encoder", "device": str(choice.device), "reason": choice.reason,
-                      "threads": torch.get_num_threads(), "cpu": platform.processor() or platform.machine(),
+                      "threads": torch.get_num_threads(), "machine": machine_info(),
                       "cases": cases}, indent=1))
     return 0

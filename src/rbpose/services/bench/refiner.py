@@ -115,6 +115,7 @@ def still_camera(args: argparse.Namespace) -> dict:
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
+    from rbpose.common.machine import machine_info
     from rbpose.common.paths import model_folder
     from rbpose.evaluation.metrics import auc_ycb
     from rbpose.region.refiner import RegionRefiner
@@ -122,7 +123,6 @@ def run(args: argparse.Namespace) -> int:
     from rbpose.scene.bop import BopScene, read_ply_points
     from rbpose.scene.hard_scenes import FAMILIES, ensure_dataset, kinds_by_name
     from rbpose.scene.objects import get_object
-    from rbpose.services.bench.accuracy import machine_info
 
     if args.dataset:
         print(json.dumps({"bench": "refiner", "what": "the refiner alone, still camera from a perturbed pose",
