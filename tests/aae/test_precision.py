@@ -8,7 +8,14 @@ import pytest
 import torch
 
 from rbpose.aae.model import PROFILES, EncoderNet, load_encoder
-from rbpose.aae.precision import AGREEMENT_MIN, SPEEDUP_MIN, choose_precision, cpu_precision, probe_cpu_precision
+from rbpose.aae.precision import (
+    AGREEMENT_MIN,
+    CANDIDATES,
+    SPEEDUP_MIN,
+    choose_precision,
+    cpu_encoder,
+    probe_cpu_precision,
+)
 
 
 def _net() -> EncoderNet:
@@ -16,44 +23,61 @@ def _net() -> EncoderNet:
     return EncoderNet(PROFILES["fast"]).requires_grad_(False)
 
 
-def test_the_rule_takes_a_faster_candidate_only_when_it_agrees_and_pays():
-    assert choose_precision({"float32": 1000.0, "bfloat16": 2000.0}, {"float32": 1.0, "bfloat16": 0.9999})[0] == \
-        "bfloat16"
-    assert choose_precision({"float32": 1000.0, "bfloat16": 1000.0 * SPEEDUP_MIN * 0.99},
-                            {"float32": 1.0, "bfloat16": 0.9999})[0] == "float32"
-    chosen, why = choose_precision({"float32": 1000.0, "bfloat16": 5000.0},
-                                   {"float32": 1.0, "bfloat16": AGREEMENT_MIN - 0.01})
-    assert chosen == "float32" and "refused" in why and "5,000" in why
+def test_the_rule_takes_the_fastest_candidate_that_agrees_and_pays():
+    agree = {"float32": 1.0, "bfloat16": 0.9999, "int8": 0.9998}
+    assert choose_precision({"float32": 1000.0, "bfloat16": 2000.0, "int8": 3000.0}, agree)[0] == "int8"
+    assert choose_precision({"float32": 1000.0, "bfloat16": 2000.0, "int8": 2000.0 * SPEEDUP_MIN * 0.99},
+                            agree)[0] == "bfloat16"
+    assert choose_precision({"float32": 1000.0, "bfloat16": 1000.0 * SPEEDUP_MIN * 0.99}, agree)[0] == "float32"
+    chosen, why = choose_precision({"float32": 1000.0, "bfloat16": 1500.0, "int8": 5000.0},
+                                   {**agree, "int8": AGREEMENT_MIN - 0.01})
+    assert chosen == "bfloat16" and "int8 refused" in why and "5,000" in why
 
 
 def test_the_probe_measures_every_candidate_and_leaves_the_weights_exact():
     net = _net()
     before = {k: v.clone() for k, v in net.state_dict().items()}
-    probe = probe_cpu_precision(net, seconds=0.02)
-    assert set(probe.rois_per_s) == {"float32", "bfloat16"} and min(probe.rois_per_s.values()) > 0
+    probe, encoders = probe_cpu_precision(net, seconds=0.02)
+    assert set(probe.rois_per_s) | set(probe.skipped) == set(CANDIDATES) and min(probe.rois_per_s.values()) > 0
+    assert "int8" in probe.rois_per_s, probe.skipped  # onnxruntime is a dependency: it must be measured
     assert probe.agreement["float32"] == pytest.approx(1.0, abs=1e-5)
-    assert probe.agreement["bfloat16"] >= AGREEMENT_MIN  # bf16 is a usable precision for this network
-    assert probe.dtype in (torch.float32, torch.bfloat16) and probe.machine["cores"] >= 1
+    for name in ("bfloat16", "int8"):  # both usable precisions for this network
+        assert probe.agreement[name] >= AGREEMENT_MIN, (name, probe.agreement)
+    assert probe.chosen in probe.rois_per_s and encoders[probe.chosen].precision == probe.chosen
     for k, v in net.state_dict().items():  # the probe worked on copies: no bf16 rounding left behind
         assert v.dtype == torch.float32 and torch.equal(v, before[k]), k
 
 
 def test_the_choice_is_cached_per_machine_and_model_and_a_damaged_entry_is_measured_again(tmp_path, caplog):
     net = _net()
-    first = cpu_precision(net, "model-a", cache_dir=tmp_path)
-    files = list(tmp_path.glob("*.json"))
-    assert len(files) == 1 and "cached" not in first.reason
-    entry = json.loads(files[0].read_text())
-    assert entry["chosen"] == first.chosen and entry["key"]["model"] == "model-a"
-    again = cpu_precision(net, "model-a", cache_dir=tmp_path)
-    assert again.chosen == first.chosen and again.rois_per_s == first.rois_per_s and "cached" in again.reason
-    cpu_precision(net, "model-b", cache_dir=tmp_path)  # another model: measured apart
+    first = cpu_encoder(net, "model-a", cache_dir=tmp_path)
+    (entry_file,) = tmp_path.glob("*.json")
+    assert "cached" not in first.reason and first.sha256 == "model-a"
+    entry = json.loads(entry_file.read_text())
+    assert entry["chosen"] == first.precision and entry["key"]["model"] == "model-a"
+    assert (entry_file.with_suffix(".int8.onnx").is_file()) == (first.precision == "int8")
+    again = cpu_encoder(net, "model-a", cache_dir=tmp_path)
+    assert again.precision == first.precision and "cached" in again.reason
+    cpu_encoder(net, "model-b", cache_dir=tmp_path)  # another model: measured apart
     assert len(list(tmp_path.glob("*.json"))) == 2
-    files[0].write_text("{not json")
+    entry_file.write_text("{not json")
     with caplog.at_level("WARNING", logger="rbpose.precision"):
-        redone = cpu_precision(net, "model-a", cache_dir=tmp_path)
+        redone = cpu_encoder(net, "model-a", cache_dir=tmp_path)
     assert "cached" not in redone.reason and "damaged" in caplog.text
-    assert json.loads(files[0].read_text())["key"]["model"] == "model-a"  # rewritten whole
+    assert json.loads(entry_file.read_text())["key"]["model"] == "model-a"  # rewritten whole
+
+
+def test_forced_int8_keeps_its_quantised_model_and_a_damaged_one_is_quantised_again(tmp_path, caplog):
+    net = _net()
+    enc = cpu_encoder(net, "model-c", cache_dir=tmp_path, only="int8")
+    (onnx_file,) = tmp_path.glob("*.int8.onnx")
+    assert enc.precision == "int8" and "$RBPOSE_DTYPE" in enc.reason
+    again = cpu_encoder(net, "model-c", cache_dir=tmp_path, only="int8")
+    assert again.model_bytes == enc.model_bytes == onnx_file.read_bytes()
+    onnx_file.write_bytes(b"\x00broken")
+    with caplog.at_level("WARNING", logger="rbpose.precision"):
+        redone = cpu_encoder(net, "model-c", cache_dir=tmp_path, only="int8")
+    assert "damaged" in caplog.text and redone.precision in CANDIDATES  # measured instead, never an error
 
 
 def test_loading_a_model_uses_the_measurement_unless_rbpose_dtype_forces(mustard_model, tmp_path, monkeypatch):
@@ -62,12 +86,12 @@ def test_loading_a_model_uses_the_measurement_unless_rbpose_dtype_forces(mustard
     monkeypatch.delenv("RBPOSE_DEVICE", raising=False)
     enc = load_encoder(mustard_model)
     entry = json.loads(next((tmp_path / "precision").glob("*.json")).read_text())
-    assert str(enc.dtype) == f"torch.{entry['chosen']}" and "measured" in enc.reason
+    assert enc.precision == entry["chosen"] and "measured" in enc.reason
     assert entry["key"]["model"] == enc.sha256
-    for name in ("bfloat16", "float32"):
+    for name in ("bfloat16", "float32", "int8"):
         monkeypatch.setenv("RBPOSE_DTYPE", name)
         forced = load_encoder(mustard_model)
-        assert str(forced.dtype) == f"torch.{name}" and "$RBPOSE_DTYPE" in forced.reason
+        assert forced.precision == name and "$RBPOSE_DTYPE" in forced.reason
     monkeypatch.setenv("RBPOSE_DTYPE", "int3")
     with pytest.raises(ValueError, match="RBPOSE_DTYPE must be one of"):
         load_encoder(mustard_model)

@@ -38,9 +38,11 @@ __all__ = [
     "AutoEncoder",
     "DeviceChoice",
     "select_device",
-    "forced_dtype",
+    "forced_precision",
+    "PRECISIONS",
     "Encoder",
     "load_encoder",
+    "load_encoder_net",
     "read_model_json",
     "sha256_file",
     "MODEL_JSON",
@@ -188,9 +190,10 @@ def select_device(device: str | torch.device | None = None) -> DeviceChoice:
 
     ``device`` None: CUDA if available (bf16 where supported, else fp16); else CPU with bf16 when the CPU has
     AMX (4–5× faster than fp32 there), else CPU fp32 — a rule of thumb for networks that are not a model
-    folder's (training, random weights); :func:`load_encoder` measures the CPU precision instead. An explicit ``device``
+    folder's (training, random weights); :func:`load_encoder` measures the CPU precision instead. An explicit
+    ``device``
     ("cpu", "cuda", "cuda:1") forces the device; the dtype follows the same rules. ``$RBPOSE_DEVICE`` and
-    ``$RBPOSE_DTYPE`` (``float32``/``bfloat16``/``float16``) override both.
+    ``$RBPOSE_DTYPE`` (:data:`PRECISIONS`) override both.
     """
     env_dev = os.environ.get("RBPOSE_DEVICE")
     if device is None and env_dev:
@@ -212,21 +215,26 @@ def select_device(device: str | torch.device | None = None) -> DeviceChoice:
         dtype, why2 = torch.bfloat16, "bf16 + channels_last (CPU has AMX tiles)"
     else:
         dtype, why2 = torch.float32, "fp32 (CPU without AMX)"
-    forced = forced_dtype()
-    if forced is not None:
-        dtype, why2 = forced, f"{os.environ['RBPOSE_DTYPE']} ($RBPOSE_DTYPE)"
+    forced = forced_precision()
+    if forced in TORCH_PRECISIONS:
+        dtype, why2 = TORCH_PRECISIONS[forced], f"{forced} ($RBPOSE_DTYPE)"
     return DeviceChoice(dev, dtype, f"{dev.type}: {why}; {why2}")
 
 
-def forced_dtype() -> torch.dtype | None:
-    """The precision ``$RBPOSE_DTYPE`` forces (``float32``/``bfloat16``/``float16``), or None when unset."""
+TORCH_PRECISIONS = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
+PRECISIONS = (*TORCH_PRECISIONS, "int8")
+"""What ``$RBPOSE_DTYPE`` may name: a torch dtype, or ``int8`` (ONNX Runtime, a model's encoder on a CPU only:
+``rbpose.aae.onnx_int8``; elsewhere it leaves the rule's dtype)."""
+
+
+def forced_precision() -> str | None:
+    """The precision ``$RBPOSE_DTYPE`` forces (one of :data:`PRECISIONS`), or None when unset."""
     env_dtype = os.environ.get("RBPOSE_DTYPE")
     if not env_dtype:
         return None
-    names = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
-    if env_dtype not in names:
-        raise ValueError(f"RBPOSE_DTYPE must be one of {sorted(names)}, got {env_dtype!r}")
-    return names[env_dtype]
+    if env_dtype not in PRECISIONS:
+        raise ValueError(f"RBPOSE_DTYPE must be one of {sorted(PRECISIONS)}, got {env_dtype!r}")
+    return env_dtype
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -280,6 +288,11 @@ class Encoder:
         self.net = net.to(device=self.device, dtype=dtype, memory_format=torch.channels_last).eval()
         for p in self.net.parameters():
             p.requires_grad_(False)
+
+    @property
+    def precision(self) -> str:
+        """The convolutions' precision by name (``float32``, ``bfloat16``, ...; ``int8`` for ONNX Runtime)."""
+        return str(self.dtype).replace("torch.", "")
 
     def encode(self, crops: np.ndarray | torch.Tensor) -> torch.Tensor:
         """Codes (B, D) float32 with unit rows (on ``self.device``) of crops (B, S, S, 3) uint8 RGB.
@@ -352,14 +365,9 @@ def load_state_dict_file(path: Path) -> dict[str, torch.Tensor]:
     return sd
 
 
-def load_encoder(folder: str | os.PathLike, device: str | torch.device | None = None) -> Encoder:
-    """The inference :class:`Encoder` of a model folder (``model.json`` + ``encoder.pt``).
-
-    Checks the weights file against ``model.json``'s ``encoder_sha256`` (a mismatch raises
-    :class:`ModelFolderError`). ``device`` None: :func:`select_device`'s choice; on a CPU the precision is the
-    one measured fastest for these weights on this machine (``rbpose.aae.precision``) unless ``$RBPOSE_DTYPE``
-    forces one.
-    """
+def load_encoder_net(folder: str | os.PathLike) -> tuple[EncoderNet, str]:
+    """The fp32 :class:`EncoderNet` of a model folder and the sha256 of its ``encoder.pt``, checked against
+    ``model.json``'s ``encoder_sha256`` (a mismatch, a missing or foreign file raise :class:`ModelFolderError`)."""
     folder = Path(folder)
     meta = read_model_json(folder)
     profile = profile_from_meta(meta)
@@ -377,10 +385,25 @@ def load_encoder(folder: str | os.PathLike, device: str | torch.device | None = 
         net.load_state_dict({k: v.float() for k, v in sd.items()})
     except RuntimeError as e:
         raise ModelFolderError(f"{path} does not match the architecture in {MODEL_JSON}: {e}") from e
-    choice = select_device(device)
-    if choice.device.type == "cpu" and forced_dtype() is None:
-        from rbpose.aae.precision import cpu_precision
+    return net, digest
 
-        probe = cpu_precision(net, digest)  # measured once per machine and model, then cached
-        choice = DeviceChoice(choice.device, probe.dtype, f"cpu: {probe.reason}")
+
+def load_encoder(folder: str | os.PathLike, device: str | torch.device | None = None) -> Encoder:
+    """The inference :class:`Encoder` of a model folder (``model.json`` + ``encoder.pt``).
+
+    Checks the weights file against ``model.json``'s ``encoder_sha256`` (a mismatch raises
+    :class:`ModelFolderError`). ``device`` None: :func:`select_device`'s choice; on a CPU the precision is the
+    one measured fastest for these weights on this machine (``rbpose.aae.precision``) unless ``$RBPOSE_DTYPE``
+    forces one.
+    """
+    net, digest = load_encoder_net(folder)
+    profile = net.profile
+    choice = select_device(device)
+    if choice.device.type == "cpu" and forced_precision() in (None, "int8"):
+        from rbpose.aae.onnx_int8 import calibration_crops
+        from rbpose.aae.precision import cpu_encoder
+
+        # measured once per machine and model, then cached; int8 is calibrated on renders of the object
+        return cpu_encoder(net, digest, lambda: calibration_crops(folder, profile.input_size),
+                           only=forced_precision())
     return Encoder(net, choice.device, choice.dtype, sha256=digest, reason=choice.reason)

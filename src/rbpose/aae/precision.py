@@ -1,17 +1,19 @@
 """The encoder's CPU precision, chosen by measurement (docs/algorithm.md §17).
 
-Whether bf16 beats fp32 on a CPU is a property of the machine, not of a flag: with AMX tiles bf16 is 4–5×
-faster; with AVX-512 BF16 (AMD Zen 4) about 2× at a batch of 100; with AVX2 only, slower. So the first time a
-model is loaded on a machine, :func:`cpu_precision` times ``Encoder.encode`` in each candidate precision on
-the model's own weights (a batch of 25 and one of 100, the sizes a track's request has, :data:`PROBE_BATCHES`)
-and checks that the candidate's codes agree with fp32's (median cosine ≥ :data:`AGREEMENT_MIN` over
-:data:`PROBE_CROPS` smooth random crops); a candidate other than fp32 is taken when it is at least
-:data:`SPEEDUP_MIN` × faster. The result is cached per machine (CPU model, vector flags, torch version, torch
-threads) and model (encoder sha256) in ``<assets>/precision/`` (:func:`rbpose.common.paths.precision_cache_dir`),
-so later loads cost nothing. ``$RBPOSE_DTYPE`` forces a precision and skips the probe.
+Whether bf16 or int8 beats fp32 on a CPU is a property of the machine, not of one flag: with AMX tiles bf16 is
+4–5× faster; on an AMD EPYC with AVX-512 BF16 and VNNI (Zen 4) bf16 is 2× and int8 on ONNX Runtime 2.9×
+faster at a batch of 100; with AVX2 only bf16 is slower. So the first time a model is loaded on a machine,
+:func:`cpu_encoder` builds the model's encoder in each of :data:`CANDIDATES`, times ``Encoder.encode`` (a
+batch of 25 and one of 100, the sizes a track's request has, :data:`PROBE_BATCHES`) and checks that each
+candidate's codes agree with fp32's (median cosine ≥ :data:`AGREEMENT_MIN` over crops of the object rendered
+over smooth random backgrounds, which also calibrate int8); a candidate replaces the current choice (fp32
+first) when it agrees and is at least :data:`SPEEDUP_MIN` × faster. The result (and the int8 model, when
+chosen) is cached per machine (CPU model, vector flags, torch version, torch threads) and model (encoder
+sha256) in ``<assets>/precision/`` (:func:`rbpose.common.paths.precision_cache_dir`), so later loads cost
+nothing. ``$RBPOSE_DTYPE`` forces a precision and skips the probe.
 
-Codebooks are built by the same rule, so a machine's codebook and queries share a precision; a bf16 query
-against an fp32 codebook (a cache copied between machines) agrees to the same tolerance.
+Codebooks are built through the same loader, so a machine's codebook and queries share a precision; a query in
+one precision against a codebook built in another (a cache copied between machines) agrees to the tolerance.
 """
 
 from __future__ import annotations
@@ -22,14 +24,15 @@ import json
 import logging
 import os
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
-__all__ = ["encoder_throughput", "PrecisionProbe", "probe_cpu_precision", "choose_precision", "cpu_precision",
-           "AGREEMENT_MIN", "SPEEDUP_MIN", "PROBE_BATCHES"]
+__all__ = ["encoder_throughput", "smooth_crops", "PrecisionProbe", "probe_cpu_precision", "choose_precision",
+           "cpu_encoder", "AGREEMENT_MIN", "SPEEDUP_MIN", "PROBE_BATCHES", "CANDIDATES"]
 
 PROBE_BATCHES = (25, 100)
 """Batch sizes timed by the probe (RoIs): the budget's floor and the default particle count."""
@@ -41,8 +44,9 @@ AGREEMENT_MIN = 0.995
 SPEEDUP_MIN = 1.2
 """A candidate replaces fp32 only when at least this much faster (fp32 is exact; within the probe's noise of
 ±10 %, it stays)."""
-CANDIDATES = (torch.float32, torch.bfloat16)
-PROBE_VERSION = 1
+CANDIDATES = ("float32", "bfloat16", "int8")
+"""torch fp32 (the reference), torch bf16, int8 convolutions on ONNX Runtime (``rbpose.aae.onnx_int8``)."""
+PROBE_VERSION = 2
 
 log = logging.getLogger("rbpose.precision")
 
@@ -75,71 +79,92 @@ def encoder_throughput(encoder, batch_sizes: tuple[int, ...] = (1, 100), seconds
 class PrecisionProbe:
     """What the probe measured and chose.
 
-    ``rois_per_s``: {dtype name: RoIs/s over one batch of each of :data:`PROBE_BATCHES`}; ``agreement``:
-    {dtype name: median cosine of its codes with fp32's}; ``chosen``: a dtype name; ``reason``: one line.
+    ``rois_per_s``: {candidate: RoIs/s over one batch of each of :data:`PROBE_BATCHES`}; ``agreement``:
+    {candidate: median cosine of its codes with fp32's}; ``skipped``: {candidate: why it was not measured};
+    ``chosen``: a candidate name; ``reason``: one line.
     """
 
     chosen: str
     rois_per_s: dict[str, float]
     agreement: dict[str, float]
+    skipped: dict[str, str]
     reason: str
     machine: dict
     measured_at: str
 
-    @property
-    def dtype(self) -> torch.dtype:
-        """The chosen precision as a torch dtype."""
-        return getattr(torch, self.chosen)
 
-
-def _name(dtype: torch.dtype) -> str:
-    return str(dtype).replace("torch.", "")
-
-
-def _probe_crops(size: int, n: int = PROBE_CROPS) -> torch.Tensor:
-    """(n, size, size, 3) uint8 smooth random images (upsampled noise: blobs and edges, like a crop)."""
-    g = torch.Generator().manual_seed(0)
+def smooth_crops(size: int, n: int = PROBE_CROPS, seed: int = 0) -> torch.Tensor:
+    """(n, size, size, 3) uint8 smooth random images (upsampled noise: blobs and edges, like a background)."""
+    g = torch.Generator().manual_seed(seed)
     low = torch.rand((n, 3, 8, 8), generator=g)
     img = torch.nn.functional.interpolate(low, size=(size, size), mode="bicubic", align_corners=False)
     return (img.clamp(0, 1) * 255).round().to(torch.uint8).permute(0, 2, 3, 1).contiguous()
 
 
-def probe_cpu_precision(net, seconds: float = 0.3) -> PrecisionProbe:
-    """Time and check each of :data:`CANDIDATES` for ``net`` (an ``EncoderNet``) on the CPU; the current torch
-    thread count applies. About ``2 × len(CANDIDATES) × seconds`` plus warm-up."""
-    from rbpose.aae.model import Encoder
+def candidate_encoder(name: str, net, crops: np.ndarray | None = None, int8_model: bytes | None = None):
+    """An encoder of ``net``'s weights (copied: ``Module.to`` converts in place) in the candidate precision
+    ``name``; ``int8`` is quantised on ``crops`` unless its model bytes are given."""
+    from rbpose.aae.model import TORCH_PRECISIONS, Encoder
+
+    if name == "int8":
+        from rbpose.aae.onnx_int8 import Int8Encoder, quantise
+
+        if int8_model is None:
+            int8_model = quantise(copy.deepcopy(net).float(), np.asarray(crops))
+        return Int8Encoder(copy.deepcopy(net).float(), int8_model)
+    return Encoder(copy.deepcopy(net).float(), torch.device("cpu"), TORCH_PRECISIONS[name])
+
+
+def probe_cpu_precision(net, crops: np.ndarray | None = None, seconds: float = 0.3,
+                        candidates: tuple[str, ...] = CANDIDATES) -> tuple[PrecisionProbe, dict]:
+    """Time and check each candidate for ``net`` (an ``EncoderNet``) on the CPU at the current torch thread
+    count; ``crops`` (N, S, S, 3) uint8 (default :func:`smooth_crops`) calibrate int8 and measure agreement.
+    Returns the probe and {candidate: its encoder}. About ``2 × len(candidates) × seconds`` plus warm-up."""
+    from rbpose.aae.onnx_int8 import available
     from rbpose.common.machine import machine_info
 
-    crops = _probe_crops(net.profile.input_size)
+    crops = smooth_crops(net.profile.input_size).numpy() if crops is None else np.asarray(crops)
     rates: dict[str, float] = {}
     agreement: dict[str, float] = {}
-    reference = None
-    for dtype in CANDIDATES:
-        enc = Encoder(copy.deepcopy(net).float(), torch.device("cpu"), dtype)  # a copy: .to() is in place
-        r = encoder_throughput(enc, PROBE_BATCHES, seconds=seconds)
+    skipped: dict[str, str] = {}
+    encoders: dict = {}
+    reference = candidate_encoder("float32", net).encode(crops)
+    for name in candidates:
+        why_not = available() if name == "int8" else None
+        if why_not is None:
+            try:
+                encoders[name] = candidate_encoder(name, net, crops)
+            except Exception as exc:  # noqa: BLE001 - a backend that fails here is not a candidate
+                why_not = f"{type(exc).__name__}: {exc}"
+        if why_not is not None:
+            skipped[name] = why_not[:200]
+            continue
+        r = encoder_throughput(encoders[name], PROBE_BATCHES, seconds=seconds)
         total_s = sum(r[f"batch{b}_ms"] for b in PROBE_BATCHES) / 1000.0
-        rates[_name(dtype)] = round(sum(PROBE_BATCHES) / total_s, 1)
-        codes = enc.encode(crops)
-        if reference is None:
-            reference = codes
-        agreement[_name(dtype)] = round(float((codes * reference).sum(1).median()), 5)
+        rates[name] = round(sum(PROBE_BATCHES) / total_s, 1)
+        agreement[name] = round(float((encoders[name].encode(crops) * reference).sum(1).median()), 5)
     chosen, reason = choose_precision(rates, agreement)
-    return PrecisionProbe(chosen, rates, agreement, reason, machine_info(), time.strftime("%Y-%m-%dT%H:%M:%S%z"))
+    if skipped:
+        reason += "; not measured: " + ", ".join(f"{n} ({w})" for n, w in skipped.items())
+    probe = PrecisionProbe(chosen, rates, agreement, skipped, reason, machine_info(),
+                           time.strftime("%Y-%m-%dT%H:%M:%S%z"))
+    return probe, encoders
 
 
 def choose_precision(rates: dict[str, float], agreement: dict[str, float]) -> tuple[str, str]:
-    """The precision to run (a dtype name) and why, from measured ``rates`` {name: RoIs/s} (``float32`` among
-    them) and ``agreement`` {name: median cosine with fp32's codes}: the fastest candidate that agrees to
+    """The precision to run (a candidate name) and why, from measured ``rates`` {name: RoIs/s} (``float32``
+    among them) and ``agreement`` {name: median cosine with fp32's codes}: the fastest candidate that agrees to
     :data:`AGREEMENT_MIN` and beats the current choice (fp32 first) by :data:`SPEEDUP_MIN`."""
-    chosen, why = "float32", "fp32"
-    for name, rate in rates.items():
+    chosen, refused = "float32", []
+    for name, rate in sorted(rates.items(), key=lambda kv: kv[1]):
         if name == "float32":
             continue
         if agreement[name] < AGREEMENT_MIN:
-            why = f"fp32 ({name} refused: its codes agree with fp32's to {agreement[name]:.4f} < {AGREEMENT_MIN})"
+            refused.append(f"{name} refused: its codes agree with fp32's to {agreement[name]:.4f} < {AGREEMENT_MIN}")
         elif rate >= SPEEDUP_MIN * rates[chosen]:
-            chosen, why = name, name
+            chosen = name
     measured = ", ".join(f"{n} {v:,.0f}" for n, v in rates.items())
+    why = chosen + (f" ({'; '.join(refused)})" if refused else "")
     return chosen, f"{why}, measured {measured} RoIs/s (batches {'+'.join(map(str, PROBE_BATCHES))})"
 
 
@@ -149,35 +174,74 @@ def _cache_key(model_key: str) -> tuple[str, dict]:
     model, flags = cpu_model_and_flags()
     what = {"version": PROBE_VERSION, "cpu": model, "flags": sorted(f for f in VECTOR_FLAGS if f in flags),
             "torch": torch.__version__, "threads": torch.get_num_threads(), "model": model_key,
-            "candidates": [_name(d) for d in CANDIDATES]}
+            "candidates": list(CANDIDATES)}
     return hashlib.sha256(json.dumps(what, sort_keys=True).encode()).hexdigest()[:20], what
 
 
-def cpu_precision(net, model_key: str, cache_dir: str | os.PathLike | None = None) -> PrecisionProbe:
-    """The measured CPU precision for ``net`` (an ``EncoderNet``) whose weights are named by ``model_key`` (the
-    encoder file's sha256): read from the cache when this machine measured it before, else probed and cached.
-    A cache that cannot be read or written costs a probe, never an error."""
+def _write_atomic(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.part")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+def cpu_encoder(net, sha256: str, calibration: Callable[[], np.ndarray] | None = None,
+                cache_dir: str | os.PathLike | None = None, only: str | None = None):
+    """The CPU encoder of ``net`` (an ``EncoderNet``) whose weights have checksum ``sha256``, in the precision
+    measured fastest for it on this machine: read from the cache (``<key>.json``, the int8 model
+    ``<key>.int8.onnx``) when this machine measured it before, else probed (``calibration()``: crops for int8
+    and the agreement check; default smooth random crops) and cached. ``only``: that precision without a probe
+    (``$RBPOSE_DTYPE=int8``; its quantised model cached all the same). A cache that cannot be read or written
+    costs a probe, never an error."""
     from rbpose.common.paths import precision_cache_dir
 
-    key, what = _cache_key(model_key)
+    key, what = _cache_key(sha256)
     folder = Path(cache_dir) if cache_dir is not None else precision_cache_dir()
-    path = folder / f"{key}.json"
+    entry_path, int8_path = folder / f"{key}.json", folder / f"{key}.int8.onnx"
+    encoder, reason = None, ""
     try:
-        entry = json.loads(path.read_text())
-        if entry.get("key") == what and entry.get("chosen") in {_name(d) for d in CANDIDATES}:
-            fields = {k: entry[k] for k in PrecisionProbe.__dataclass_fields__}
-            return PrecisionProbe(**{**fields, "reason": fields["reason"] + f" (cached {path.name})"})
+        if only is not None:
+            model = int8_path.read_bytes() if only == "int8" and int8_path.is_file() else None
+            if model is None and only == "int8":
+                model = _quantised(net, calibration)
+                _try(lambda: (folder.mkdir(parents=True, exist_ok=True), _write_atomic(int8_path, model)), folder)
+            encoder = candidate_encoder(only, net, int8_model=model)
+            reason = f"{only} ($RBPOSE_DTYPE)"
+        else:
+            entry = json.loads(entry_path.read_text())
+            if entry.get("key") == what and entry.get("chosen") in CANDIDATES:
+                model = int8_path.read_bytes() if entry["chosen"] == "int8" else None
+                encoder = candidate_encoder(entry["chosen"], net, int8_model=model)
+                reason = f"{entry['reason']} (cached {entry_path.name})"
     except FileNotFoundError:
         pass
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        log.warning("ignoring the damaged precision cache entry %s: %s", path, exc)
-    probe = probe_cpu_precision(net)
-    log.info("encoder precision on this CPU: %s", probe.reason)
+    except Exception as exc:  # noqa: BLE001 - a damaged entry (JSON, ONNX) is measured again
+        log.warning("ignoring the damaged precision cache entry %s: %s", entry_path, exc)
+    if encoder is None:
+        crops = calibration() if calibration is not None else None
+        probe, encoders = probe_cpu_precision(net, crops)
+        log.info("encoder precision on this CPU: %s", probe.reason)
+        encoder, reason = encoders[probe.chosen], probe.reason
+
+        def save() -> None:
+            folder.mkdir(parents=True, exist_ok=True)
+            if probe.chosen == "int8":
+                _write_atomic(int8_path, encoder.model_bytes)
+            _write_atomic(entry_path, json.dumps({"key": what, **asdict(probe)}, indent=1).encode())
+
+        _try(save, folder)
+    encoder.sha256, encoder.reason = sha256, f"cpu: {reason}"
+    return encoder
+
+
+def _quantised(net, calibration: Callable[[], np.ndarray] | None) -> bytes:
+    from rbpose.aae.onnx_int8 import quantise
+
+    crops = calibration() if calibration is not None else smooth_crops(net.profile.input_size).numpy()
+    return quantise(copy.deepcopy(net).float(), crops)
+
+
+def _try(fn: Callable[[], object], folder: Path) -> None:
     try:
-        folder.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.part")
-        tmp.write_text(json.dumps({"key": what, **asdict(probe)}, indent=1))
-        os.replace(tmp, path)
+        fn()
     except OSError as exc:
         log.warning("could not cache the precision probe in %s: %s", folder, exc)
-    return probe

@@ -128,7 +128,7 @@ def model_report(folder: str | os.PathLike, n_queries: int = 300, n_depth: int =
         "confidence": confidence,
         "depth_cue": {"crop_scales": list(DEPTH_SCALES), "mean_best_similarity": [round(s, 5) for s in depth_curve],
                       "peak_scale": round(float(peak), 4), "n_rotations": n_depth},
-        "throughput": {"device": str(enc.device), "dtype": str(enc.dtype).replace("torch.", ""),
+        "throughput": {"device": str(enc.device), "dtype": enc.precision,
                        "reason": enc.reason, "threads": torch.get_num_threads(), **thr},
         "training": meta.get("train_stats", {}),
     }

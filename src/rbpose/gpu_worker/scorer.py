@@ -253,11 +253,12 @@ class ObjectScorer:
         Batch invariant: the convolutions (most of the work) run on chunks of ``chunk_rois`` rows without
         padding — their per-row results do not depend on the batch size (measured, and tested bit for bit) —
         and only the fully connected head, whose kernels do, runs on chunks zero-padded to ``chunk_rois`` rows
-        (cheap). So a 1-RoI job costs one RoI of convolution, not a whole chunk.
+        (cheap). So a 1-RoI job costs one RoI of convolution, not a whole chunk. An encoder that is batch
+        invariant by itself (``encoder.batch_invariant``: int8 on ONNX Runtime) encodes the batch in one call.
         """
         n = int(crops.shape[0])
-        if not self.batch_invariant or n == 0:
-            return self.encoder.encode(crops)
+        if not self.batch_invariant or n == 0 or getattr(self.encoder, "batch_invariant", False):
+            return self.encoder.encode(crops)  # an encoder invariant by itself (int8 on ONNX Runtime) runs whole
         C = self.chunk_rois
         feats = torch.cat([self.encoder.features(crops[start : start + C]) for start in range(0, n, C)])
         out = []

@@ -67,7 +67,7 @@ class GpuWorker:
         self._arrived: DeferredQueryable | None = None  # queries received, not yet taken in (set by run)
         first = next(iter(scorer.objects.values()), None)
         self.device = str(first.device) if first is not None else "cpu"
-        self.dtype = str(getattr(first.encoder, "dtype", "float32")).replace("torch.", "") if first else "-"
+        self.dtype = getattr(first.encoder, "precision", "float32") if first else "-"
         # On a GPU each frame is uploaded once, on arrival; every job cropping it then reads the device copy.
         self._upload_to = first.device if first is not None and first.device.type == "cuda" else None
 
@@ -317,7 +317,7 @@ class GpuWorker:
         token = self.session.liveliness().declare_token(keys.alive("gpu", wid))
         log.info("gpu worker %s serving %s on %s (%s)", wid, self.scorer.object_names, self.device, self.dtype)
         for name, obj in self.scorer.objects.items():
-            log.info("encoder of %s: %s %s (%s)", name, obj.device, str(obj.encoder.dtype).replace("torch.", ""),
+            log.info("encoder of %s: %s %s (%s)", name, obj.device, getattr(obj.encoder, "precision", "?"),
                      getattr(obj.encoder, "reason", "") or "chosen by the caller")
         status_stop = threading.Event()
         status_thread = threading.Thread(target=self._publish_status, args=(status_pub, status_stop),

@@ -100,7 +100,7 @@ def _bench_object(obj: ObjectScorer, sizes: list[int], repeats: int) -> dict:
         "object": obj.name,
         "encoder": repr(obj.encoder),
         "device": str(obj.device),
-        "encoder_dtype": str(getattr(obj.encoder, "dtype", "?")),
+        "encoder_dtype": str(getattr(obj.encoder, "precision", "?")),
         "code_dtype": str(obj.code_dtype),
         "codebook_size": obj.num_codes,
         "input_size": obj.geometry.input_size,
