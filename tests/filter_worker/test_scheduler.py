@@ -437,3 +437,19 @@ def test_the_compute_budget_fits_the_round_trip_to_the_camera_period_and_says_so
         assert last.n_particles == fit and last.budget_ms == pytest.approx(0.8 / 30 * 1e3, rel=0.02)
         truth = rig.obj.pose(last.frame_id)[:3, 3]
         assert last.status != "lost" and np.linalg.norm(last.translation_m - truth) < 0.03
+
+
+def test_a_tracks_random_numbers_depend_on_the_seed_and_its_id_not_on_which_tracks_started_first():
+    """Evaluation runs several scenes on one filter at once, and which track starts first depends on timing: a
+    track's draws must not (else lockstep runs are not reproducible)."""
+    alone, after_another, other_seed = Rig(seed=0), Rig(seed=0), Rig(seed=1)
+    after_another.start("t0")
+    after_another.frame(0)  # t0's tracker is made (and draws) first
+    for rig in (alone, after_another, other_seed):
+        rig.start("t1")
+    first = {}
+    for name, rig in (("alone", alone), ("after", after_another), ("other", other_seed)):
+        (send,) = [s for s in sends(rig.frame(1)) if s.track == "t1"]
+        first[name] = send.request.translations
+    assert np.array_equal(first["alone"], first["after"])
+    assert not np.array_equal(first["alone"], first["other"])

@@ -222,7 +222,7 @@ class FilterScheduler:
         self.gpus: list[str] = []
         self._received_ns: dict[tuple[str, int], int] = {}  # (camera, frame id) -> when its notice was taken
         self._request_id = 0
-        self._rng = np.random.default_rng(self.options.seed)
+        self._rng = np.random.default_rng(self.options.seed)  # for tracks when no seed is set
 
     # -- membership and commands ---------------------------------------------------------------------------
     def set_live(self, filters: Iterable[str], gpus: Iterable[str]) -> None:
@@ -364,11 +364,19 @@ class FilterScheduler:
         late = self.clock() - o.sent_s > reply_limits(self.options, o.plan.kind).late_s
         return late or o.worker not in self.gpus
 
+    def _track_rng(self, track: str) -> np.random.Generator:
+        """A track's random generator: with a seed, from (seed, track id) alone — the same track draws the same
+        numbers whichever tracks started before it (evaluation runs several scenes at once, in an order that
+        depends on timing); without one, fresh entropy."""
+        if self.options.seed is None:
+            return np.random.default_rng(self._rng.integers(1 << 63))
+        return np.random.default_rng([int(self.options.seed), zlib.crc32(track.encode())])
+
     def _start_tracker(self, tr: HostedTrack, info: FrameInfo) -> None:
         cmd = tr.cmd
         params = self._params_for(cmd)
         codebook, graph = self.catalog.get(cmd.object, params)
-        tr.tracker = RBPFTracker(codebook, info.K, params, np.random.default_rng(self._rng.integers(1 << 63)), graph)
+        tr.tracker = RBPFTracker(codebook, info.K, params, self._track_rng(cmd.track), graph)
         tr.budget = ParticleBudget(self.options.budget_fraction, min(params.min_particles, params.n_particles),
                                    params.n_particles)
         tr.budget_choice = BudgetChoice(params.n_particles)

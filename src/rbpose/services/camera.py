@@ -10,13 +10,20 @@ Timing and stamps by source: ``realsense`` frames go out as the device delivers 
 capture time; ``mcap`` frames keep their recorded frame ids and the recorded intervals between their stamps
 (all stamps shifted by one constant so that the first frame is stamped "now"), and are paced by those
 intervals unless ``--fps`` is given (``--fps 0``: as fast as possible; with ``--lockstep``: as fast as the
-tracks follow); every other source is paced at ``--fps`` (default 30) and stamped at publication.
+tracks follow); every other source is paced at ``--fps`` (default 30) and stamped at publication — except with
+``--lockstep``, where a frame's time is the scene's, not the machine's: frames without capture stamps are
+stamped on a virtual clock at ``--stamp-fps`` (default: ``--fps`` when > 0, else 30 Hz) from the first
+publication, so the filter's motion model (its time step is the stamp difference) and every figure in seconds
+are the same on a fast and a slow machine (stamped at publication, a lockstep frame's interval was the
+pipeline's processing time: measured, the fast-motion scenes then tracked worse on a faster CPU and differently
+in every run).
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import math
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -167,6 +174,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lockstep", type=float, metavar="TIMEOUT_S",
                         help="publish the next frame only once every track on this camera published a pose for "
                              "this one (or after TIMEOUT_S): accuracy runs independent of speed")
+    parser.add_argument("--stamp-fps", type=float,
+                        help="with --lockstep: the rate of the virtual clock that stamps frames without capture "
+                             "stamps (the scene's capture rate; default --fps when > 0, else 30)")
     parser.add_argument("--wait-roles", help="comma-separated service roles (gpu,filter,...) to wait for first")
     parser.add_argument(
         "--wait-subscribers",
@@ -278,6 +288,9 @@ def run(args: argparse.Namespace) -> int:
     from rbpose.client import CameraClient
 
     stop = StopFlag()
+    stamp_fps = args.stamp_fps if args.stamp_fps is not None else (args.fps if args.fps else 30.0)
+    if not (math.isfinite(stamp_fps) and stamp_fps > 0):
+        raise ValueError(f"--stamp-fps must be a positive number of frames per second, got {stamp_fps}")
     frames = frames_for(args)
     first = next(frames, None)  # renders / opens the source before connecting
     if first is None:
@@ -300,6 +313,7 @@ def run(args: argparse.Namespace) -> int:
         frame = first
         lock = _Lockstep(s, args.camera) if args.lockstep else None
         shift: int | None = None  # mcap: recorded stamp -> published stamp
+        virtual_t0: int | None = None  # lockstep: the virtual clock's start
         last_stamp = -1
         pacer = _pacer(args)
         pacer.delay(first)
@@ -310,6 +324,9 @@ def run(args: argparse.Namespace) -> int:
                 stamp = frame.stamp_ns + shift
             elif frame.stamp_ns is not None:
                 stamp = frame.stamp_ns
+            elif lock is not None:  # the scene's time (module docstring)
+                virtual_t0 = time.time_ns() if virtual_t0 is None else virtual_t0
+                stamp = virtual_t0 + round(n * 1e9 / stamp_fps)
             else:
                 stamp = time.time_ns()
             last_stamp = stamp

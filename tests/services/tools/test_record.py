@@ -173,8 +173,8 @@ def _rotation_deg(a: PoseEstimate, b: PoseEstimate) -> float:
 def test_recorded_demo_replays_through_mcap_camera_to_the_same_poses(tmp_path, mustard_model):
     """A 10 s synthetic demo (150 frames at 15 Hz, 320x240, 50 particles: sized for a 2-core test machine; the
     30 Hz, 100-particle demo replays the same way) tracked in lockstep and recorded by ``rbpose watch --record``;
-    then, on fresh services (a new filter, seed 0 as before), ``rbpose camera --source mcap --lockstep`` replays
-    it and the poses must agree within 1 mm / 0.5 degrees frame by frame. No occlusion: a lost track's global
+    then, on fresh services (a new filter, seed 0 as before, the same track id), ``rbpose camera --source mcap
+    --lockstep`` replays it and the poses must agree within 1 mm / 0.5 degrees frame by frame. No occlusion: a lost track's global
     searches are not held by lockstep (their results land on a frame that depends on timing), see the README."""
     import argparse
 
@@ -242,9 +242,9 @@ def test_recorded_demo_replays_through_mcap_camera_to_the_same_poses(tmp_path, m
             env = _env(stack.endpoint, models)
             with TrackerClient(session=stack.session) as client:
                 client.wait_ready(20)
-                poses = client.poses(track="replay")
-                client.start("replay", OBJECT, "camR", pose=T0, image_size=size, params=params)
-                assert client.wait_track("replay", timeout=10)
+                poses = client.poses(track="rec")  # the same id: a track's random numbers come from (seed, id)
+                client.start("rec", OBJECT, "camR", pose=T0, image_size=size, params=params)
+                assert client.wait_track("rec", timeout=10)
                 _run_camera(["--source", "mcap", "--path", str(path), "--camera", "camR", "--lockstep", "5",
                              "--fps", "0"], env)
                 replay = _collect(poses, n)
