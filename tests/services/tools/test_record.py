@@ -174,8 +174,9 @@ def test_recorded_demo_replays_through_mcap_camera_to_the_same_poses(tmp_path, m
     """A 10 s synthetic demo (150 frames at 15 Hz, 320x240, 50 particles: sized for a 2-core test machine; the
     30 Hz, 100-particle demo replays the same way) tracked in lockstep and recorded by ``rbpose watch --record``;
     then, on fresh services (a new filter, seed 0 as before, the same track id), ``rbpose camera --source mcap
-    --lockstep`` replays it and the poses must agree within 1 mm / 0.5 degrees frame by frame. No occlusion: a lost track's global
-    searches are not held by lockstep (their results land on a frame that depends on timing), see the README."""
+    --lockstep`` replays it and the poses must agree within 1 mm / 0.5 degrees frame by frame. No occlusion: a
+    lost track's global searches are not held by lockstep (their results land on a frame that depends on timing),
+    see the README."""
     import argparse
 
     from rbpose.client import TrackerClient
