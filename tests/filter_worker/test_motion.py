@@ -14,7 +14,7 @@ from tests.filter_worker.filter_fixtures import DT, K, grid_codebook, grid_graph
 
 @pytest.mark.parametrize("ratio", [0.25, 1.0, 4.0])
 def test_random_walk_noise_grows_with_sqrt_of_the_interval(ratio):
-    p = FilterParams()
+    p = FilterParams(motion_model="random_walk")
     rng = np.random.default_rng(0)
     uvz = np.tile([320.0, 240.0, 1.0], (40000, 1))
     out = predict_uvz(uvz, ratio * p.frame_interval_s, p, rng)
@@ -35,7 +35,7 @@ def test_constant_velocity_drift_is_damped_and_proportional_to_the_interval(rati
 
 
 def test_random_walk_ignores_velocity_and_depth_is_clipped():
-    p = FilterParams(sigma_z_m=5.0)
+    p = FilterParams(motion_model="random_walk", sigma_z_m=5.0)
     out = predict_uvz(np.tile([0.0, 0.0, 0.1], (1000, 1)), DT, p, np.random.default_rng(1), np.ones(3))
     assert out[:, 2].min() >= p.min_depth_m and out[:, 2].max() <= p.max_depth_m
 

@@ -14,7 +14,7 @@ def test_reference_defaults():
     assert (p.sigma_uv_px, p.sigma_z_m, p.velocity_damping) == (5.0, 0.015, 0.5)
     # confidence_threshold is calibrated to our encoder (0.85), not the reference 0.6: see params.py.
     assert (p.ess_threshold, p.estimate_top_k, p.confidence_threshold) == (0.5, 300, 0.85)
-    assert p.motion_model == "random_walk" and p.rotation_diffusion_deg == 10.0
+    assert p.motion_model == "constant_velocity" and p.rotation_diffusion_deg == 10.0
     assert p.frame_interval_s == pytest.approx(1 / 30)
 
 

@@ -49,7 +49,10 @@ class FilterParams:
     reply_likelihood_floor: float = 1e-12
 
     # --- translation motion (§7), per reference frame interval
-    motion_model: str = "random_walk"  # "random_walk" | "constant_velocity"
+    # constant_velocity since session 9, chosen on the hard-scene benchmark in lockstep with scene-time stamps
+    # (rbpose bench accuracy, 7 kinds x 3 seeds, pooled ADD-S AUC): random_walk 58.8, constant_velocity 63.2,
+    # constant_velocity with 1.5x the noise 60.6 (benchmarks/RESULTS.md, Session 9)
+    motion_model: str = "constant_velocity"  # "random_walk" | "constant_velocity"
     sigma_uv_px: float = 5.0  # image-centre noise (px) per reference interval
     sigma_z_m: float = 0.015  # depth noise (m) per reference interval
     velocity_damping: float = 0.5  # α of the damped constant-velocity model: uvz += α · Δuvz̄ per interval
