@@ -26,8 +26,8 @@ def _net() -> EncoderNet:
 def test_the_rule_takes_the_fastest_candidate_that_agrees_and_pays():
     agree = {"float32": 1.0, "bfloat16": 0.9999, "int8": 0.9998}
     assert choose_precision({"float32": 1000.0, "bfloat16": 2000.0, "int8": 3000.0}, agree)[0] == "int8"
-    assert choose_precision({"float32": 1000.0, "bfloat16": 2000.0, "int8": 2000.0 * SPEEDUP_MIN * 0.99},
-                            agree)[0] == "bfloat16"
+    assert choose_precision({"float32": 1000.0, "bfloat16": 2000.0, "int8": 1900.0}, agree)[0] == "bfloat16"
+    assert choose_precision({"float32": 1000.0, "bfloat16": 1500.0, "int8": 1600.0}, agree)[0] == "int8"
     assert choose_precision({"float32": 1000.0, "bfloat16": 1000.0 * SPEEDUP_MIN * 0.99}, agree)[0] == "float32"
     chosen, why = choose_precision({"float32": 1000.0, "bfloat16": 1500.0, "int8": 5000.0},
                                    {**agree, "int8": AGREEMENT_MIN - 0.01})

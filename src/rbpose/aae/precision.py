@@ -6,9 +6,9 @@ faster at a batch of 100; with AVX2 only bf16 is slower. So the first time a mod
 :func:`cpu_encoder` builds the model's encoder in each of :data:`CANDIDATES`, times ``Encoder.encode`` (a
 batch of 25 and one of 100, the sizes a track's request has, :data:`PROBE_BATCHES`) and checks that each
 candidate's codes agree with fp32's (median cosine ≥ :data:`AGREEMENT_MIN` over crops of the object rendered
-over smooth random backgrounds, which also calibrate int8); a candidate replaces the current choice (fp32
-first) when it agrees and is at least :data:`SPEEDUP_MIN` × faster. The result (and the int8 model, when
-chosen) is cached per machine (CPU model, vector flags, torch version, torch threads) and model (encoder
+over smooth random backgrounds, which also calibrate int8); the fastest candidate that agrees and is at least
+:data:`SPEEDUP_MIN` × faster than fp32 is taken, else fp32. The result (and the int8 model, when chosen) is
+cached per machine (CPU model, vector flags, torch version, torch threads) and model (encoder
 sha256) in ``<assets>/precision/`` (:func:`rbpose.common.paths.precision_cache_dir`), so later loads cost
 nothing. ``$RBPOSE_DTYPE`` forces a precision and skips the probe.
 
@@ -36,13 +36,15 @@ __all__ = ["encoder_throughput", "smooth_crops", "PrecisionProbe", "probe_cpu_pr
 
 PROBE_BATCHES = (25, 100)
 """Batch sizes timed by the probe (RoIs): the budget's floor and the default particle count."""
+PROBE_ROUNDS = 2
+"""Interleaved timing rounds per candidate (the best counts)."""
 PROBE_CROPS = 64
 """Crops on which a candidate's codes are compared with fp32's."""
 AGREEMENT_MIN = 0.995
 """Median cosine between a candidate's codes and fp32's below which the candidate is refused (bf16 measures
 0.9999 on the shipped models; a broken kernel would measure far less)."""
 SPEEDUP_MIN = 1.2
-"""A candidate replaces fp32 only when at least this much faster (fp32 is exact; within the probe's noise of
+"""A candidate is taken over fp32 only when at least this much faster (fp32 is exact; within the probe's noise of
 ±10 %, it stays)."""
 CANDIDATES = ("float32", "bfloat16", "int8")
 """torch fp32 (the reference), torch bf16, int8 convolutions on ONNX Runtime (``rbpose.aae.onnx_int8``)."""
@@ -119,7 +121,8 @@ def probe_cpu_precision(net, crops: np.ndarray | None = None, seconds: float = 0
                         candidates: tuple[str, ...] = CANDIDATES) -> tuple[PrecisionProbe, dict]:
     """Time and check each candidate for ``net`` (an ``EncoderNet``) on the CPU at the current torch thread
     count; ``crops`` (N, S, S, 3) uint8 (default :func:`smooth_crops`) calibrate int8 and measure agreement.
-    Returns the probe and {candidate: its encoder}. About ``2 × len(candidates) × seconds`` plus warm-up."""
+    Returns the probe and {candidate: its encoder}. About ``2 × PROBE_ROUNDS × len(candidates) × seconds`` plus
+    warm-up and the int8 calibration (3–5 s in all)."""
     from rbpose.aae.onnx_int8 import available
     from rbpose.common.machine import machine_info
 
@@ -139,10 +142,12 @@ def probe_cpu_precision(net, crops: np.ndarray | None = None, seconds: float = 0
         if why_not is not None:
             skipped[name] = why_not[:200]
             continue
-        r = encoder_throughput(encoders[name], PROBE_BATCHES, seconds=seconds)
-        total_s = sum(r[f"batch{b}_ms"] for b in PROBE_BATCHES) / 1000.0
-        rates[name] = round(sum(PROBE_BATCHES) / total_s, 1)
         agreement[name] = round(float((encoders[name].encode(crops) * reference).sum(1).median()), 5)
+    for _ in range(PROBE_ROUNDS):  # interleaved rounds, the best of each: a moment of load or a cold start
+        for name, enc in encoders.items():  # (ONNX Runtime's first calls) does not decide
+            r = encoder_throughput(enc, PROBE_BATCHES, seconds=seconds)
+            rate = sum(PROBE_BATCHES) / (sum(r[f"batch{b}_ms"] for b in PROBE_BATCHES) / 1000.0)
+            rates[name] = round(max(rate, rates.get(name, 0.0)), 1)
     chosen, reason = choose_precision(rates, agreement)
     if skipped:
         reason += "; not measured: " + ", ".join(f"{n} ({w})" for n, w in skipped.items())
@@ -154,15 +159,16 @@ def probe_cpu_precision(net, crops: np.ndarray | None = None, seconds: float = 0
 def choose_precision(rates: dict[str, float], agreement: dict[str, float]) -> tuple[str, str]:
     """The precision to run (a candidate name) and why, from measured ``rates`` {name: RoIs/s} (``float32``
     among them) and ``agreement`` {name: median cosine with fp32's codes}: the fastest candidate that agrees to
-    :data:`AGREEMENT_MIN` and beats the current choice (fp32 first) by :data:`SPEEDUP_MIN`."""
+    :data:`AGREEMENT_MIN` and is at least :data:`SPEEDUP_MIN` × as fast as fp32, else fp32."""
     chosen, refused = "float32", []
-    for name, rate in sorted(rates.items(), key=lambda kv: kv[1]):
+    for name, rate in sorted(rates.items(), key=lambda kv: -kv[1]):  # the fastest first
         if name == "float32":
-            continue
+            break  # nothing faster qualified
         if agreement[name] < AGREEMENT_MIN:
             refused.append(f"{name} refused: its codes agree with fp32's to {agreement[name]:.4f} < {AGREEMENT_MIN}")
-        elif rate >= SPEEDUP_MIN * rates[chosen]:
+        elif rate >= SPEEDUP_MIN * rates["float32"]:
             chosen = name
+            break
     measured = ", ".join(f"{n} {v:,.0f}" for n, v in rates.items())
     why = chosen + (f" ({'; '.join(refused)})" if refused else "")
     return chosen, f"{why}, measured {measured} RoIs/s (batches {'+'.join(map(str, PROBE_BATCHES))})"
