@@ -167,3 +167,22 @@ def test_bad_inputs_raise_clear_errors(renderer, textured_box, K_320):
         renderer.render([(mesh, POSES[0])], K_320, width=0)
     with pytest.raises(ValueError, match="intensity"):
         Light(intensity=-1)
+
+
+def test_closing_one_renderer_leaves_the_others_working(textured_box, K_320):
+    """Renderers of one process share an EGL display; closing one (say, a short-lived renderer inside the
+    precision probe) must not invalidate a long-lived one (training's, the codebook build's)."""
+    from rbpose.scene.renderer import Renderer
+
+    mesh = RenderMesh.from_trimesh(textured_box, "box")
+    K = K_320.copy()
+    K[:2] /= 2
+    with Renderer(160, 120) as long_lived:
+        before = long_lived.render([(mesh, POSES[0])], K)
+        for _ in range(2):
+            with Renderer(80, 60) as short_lived:
+                assert (short_lived.render([(mesh, POSES[0])], K, width=80, height=60).mask > 0).any()
+        after = long_lived.render([(mesh, POSES[0])], K)  # EGL_BAD_DISPLAY here before the fix
+        assert np.array_equal(before.rgb, after.rgb) and np.array_equal(before.mask, after.mask)
+    with Renderer(80, 60) as fresh:  # the last one closed terminated the display: a new one opens it again
+        assert (fresh.render([(mesh, POSES[0])], K, width=80, height=60).mask > 0).any()

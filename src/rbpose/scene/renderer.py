@@ -30,6 +30,7 @@ from __future__ import annotations
 import itertools
 import os
 import sys
+import threading
 import types
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -68,6 +69,8 @@ def opencv_to_opengl_camera_pose() -> np.ndarray:
 
 _pyrender = None
 _msaa_samples = 4  # read by the wrapper below while a framebuffer is (re)allocated
+_open_renderers = 0  # Renderers alive in this process (they share one EGL display: Renderer.close)
+_open_lock = threading.Lock()
 
 
 def _import_pyrender():
@@ -278,6 +281,16 @@ def _check_pose(T: np.ndarray, i: int) -> np.ndarray:
 # Renderer
 
 
+def _destroy_context_only(platform) -> None:
+    """pyrender's EGL ``delete_context`` without ``eglTerminate`` (the display stays valid for the others)."""
+    from OpenGL.EGL import eglDestroyContext
+
+    if platform._egl_display is not None and platform._egl_context is not None:
+        eglDestroyContext(platform._egl_display, platform._egl_context)
+    platform._egl_context = None
+    platform._egl_display = None
+
+
 class Renderer:
     """Offscreen renderer (one OpenGL context), reusable and resizable.
 
@@ -308,6 +321,9 @@ class Renderer:
             self._offscreen = pyrender.OffscreenRenderer(self.width, self.height)
         except Exception as e:  # noqa: BLE001
             raise RendererUnavailableError(_gl_help(os.environ.get("PYOPENGL_PLATFORM", "egl"), e)) from e
+        global _open_renderers
+        with _open_lock:
+            _open_renderers += 1
         self._scene = pyrender.Scene(bg_color=[*bg_color, 0.0], ambient_light=[0.3, 0.3, 0.3])
         self._camera = pyrender.IntrinsicsCamera(1.0, 1.0, 0.0, 0.0, znear=self.znear, zfar=self.zfar)
         self._scene.add(self._camera, pose=_CV_FROM_GL)
@@ -511,9 +527,20 @@ class Renderer:
         return out
 
     def close(self) -> None:
-        """Free the OpenGL context (the renderer cannot be used afterwards)."""
+        """Free the OpenGL context (the renderer cannot be used afterwards).
+
+        Every renderer of a process shares one EGL display, and pyrender's ``delete`` terminates it, which
+        invalidates the other renderers' contexts (measured: ``EGL_BAD_DISPLAY`` at their next render). So while
+        other renderers are open only this one's context is destroyed; the last one to close terminates."""
+        global _open_renderers
         if not self._closed:
             self._closed = True
+            with _open_lock:
+                _open_renderers -= 1
+                others = _open_renderers > 0
+            platform = getattr(self._offscreen, "_platform", None)
+            if others and hasattr(platform, "_egl_display"):
+                platform.delete_context = types.MethodType(_destroy_context_only, platform)
             try:
                 self._offscreen.delete()
             except Exception:  # noqa: BLE001 - context may already be gone at interpreter exit
