@@ -96,7 +96,8 @@ def test_mcap_source_errors_are_clear(tmp_path, extra, message):
     assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr, proc.stderr[-2000:]
 
 
-def _stamps(endpoint: str, bus_env: dict, extra: list[str], n: int = 6) -> list[int]:
+def _stamps(endpoint: str, bus_env: dict, extra: list[str], n: int = 6, least: int | None = None) -> list[int]:
+    """Stamps of the frames a camera process published (all ``n``, or at least ``least`` of them)."""
     with session(hub_config(endpoint)) as s:
         frames = FifoSubscriber(s, keys.frame("camL"))
         proc = subprocess.run(
@@ -104,20 +105,25 @@ def _stamps(endpoint: str, bus_env: dict, extra: list[str], n: int = 6) -> list[
              "--width", "160", "--height", "120", "--camera", "camL", "--wait-subscribers", "20", *extra],
             env=bus_env, capture_output=True, text=True, timeout=120)
         assert proc.returncode == 0, proc.stderr[-3000:]
-        wait_until(lambda: frames.queue.qsize() >= n, 10)
-        return [Frame.decode(frames.get(timeout=0)[1]).stamp_ns for _ in range(n)]
+        wait_until(lambda: frames.queue.qsize() >= (n if least is None else least), 10)
+        got = []
+        while (it := frames.get(timeout=0.2)) is not None:
+            got.append(Frame.decode(it[1]).stamp_ns)
+        return got
 
 
 def test_lockstep_frames_carry_the_scenes_time_not_the_machines(endpoint, bus_env):
     """In lockstep a frame waits for its poses as long as the machine takes; its stamp must still say when the
     scene captured it (the filter's time step is the stamp difference), so stamps advance by exactly 1 / fps."""
     stamps = _stamps(endpoint, bus_env, ["--fps", "15", "--lockstep", "0.3"])  # no track: each waits 0.3 s
-    assert set(np.diff(stamps)) <= {66_666_666, 66_666_667}, np.diff(stamps)
+    assert len(stamps) == 6 and set(np.diff(stamps)) <= {66_666_666, 66_666_667}, np.diff(stamps)
     assert abs(stamps[0] - time.time_ns()) < 600e9
     assert set(np.diff(_stamps(endpoint, bus_env, ["--fps", "0", "--lockstep", "0.3", "--stamp-fps", "40"]))) == {
         25_000_000}
-    paced = np.diff(_stamps(endpoint, bus_env, ["--fps", "0"]))  # real time, as fast as possible: wall clock
-    assert paced.max() < 66_000_000, paced
+    # paced in real time: stamped at publication (wall clock), so not all on the 30 Hz grid to the nanosecond
+    # (a frame published before the subscription reached the camera may be missed: at least three)
+    paced = np.diff(_stamps(endpoint, bus_env, ["--fps", "30"], n=10, least=3))
+    assert len(paced) >= 2 and not set(paced) <= {33_333_333, 33_333_334}, paced
 
 
 def test_a_bad_stamp_rate_is_a_clear_error(bus_env):
