@@ -23,6 +23,8 @@ def test_every_shipped_model_has_its_codebook_after_install():
     listed = {json.loads(line)["model"]: json.loads(line) for line in r.stdout.splitlines() if line.startswith("{")}
     assert set(listed) == set(shipped_model_folders())
     assert all(m["size"] > 1000 for m in listed.values())
+    # and each one's encoder precision measured (and cached) at the thread count a GPU worker uses
+    assert all(m["precision"] in ("float32", "bfloat16", "int8") for m in listed.values()), listed
     for folder in shipped_model_folders().values():
         assert (codebook_location(folder) / "codebook.json").is_file() or (folder / "codebook.json").is_file()
 

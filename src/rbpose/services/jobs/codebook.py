@@ -7,7 +7,10 @@ Example::
     rbpose codebook --shipped    # every shipped model that ships no codebook: built once into the cache
 
 ``--shipped`` is what ``install.sh`` runs after fetching the meshes, so that no service pays the first-use
-build (a minute or two per model on a CPU, plus ~25 s for the viewpoint model) while it starts.
+build (a minute or two per model on a CPU, plus ~25 s for the viewpoint model) while it starts; it also runs the
+encoder's precision probe of every shipped model (``rbpose.aae.precision``, 3–5 s each) at the thread count a GPU
+worker uses, on the idle machine of the install: probed by a worker while other services start, it measured
+int8 below bf16 for some models (session 9).
 """
 
 from __future__ import annotations
@@ -36,9 +39,10 @@ def run(args: argparse.Namespace) -> int:
     from rbpose.aae.codebook_build import build_codebook
     from rbpose.region.viewpoints import ensure_viewpoint_model
 
+    serving_threads = torch.get_num_threads()  # torch's default: what a GPU worker runs with
     torch.set_num_threads(max(1, args.threads))
     if args.shipped:
-        return _ensure_shipped(args)
+        return _ensure_shipped(args, serving_threads)
     t0 = time.perf_counter()
     cb = build_codebook(args.model, spacing_deg=args.spacing, k_neighbours=args.neighbours, device=args.device,
                         progress=not args.no_progress)
@@ -50,10 +54,14 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _ensure_shipped(args: argparse.Namespace) -> int:
-    """Every shipped model's codebook available (built into the cache where the folder ships none); one JSON line
-    per model. A model whose mesh is missing is an error naming it (fetch its assets first)."""
+def _ensure_shipped(args: argparse.Namespace, serving_threads: int) -> int:
+    """Every shipped model's codebook available (built into the cache where the folder ships none) and its encoder
+    precision measured at ``serving_threads``; one JSON line per model. A model whose mesh is missing is an error
+    naming it (fetch its assets first)."""
+    import torch
+
     from rbpose.aae.codebook_build import ensure_codebook
+    from rbpose.aae.model import load_encoder
     from rbpose.common.paths import shipped_model_folders
     from rbpose.region.viewpoints import ensure_viewpoint_model
 
@@ -62,7 +70,11 @@ def _ensure_shipped(args: argparse.Namespace) -> int:
         try:
             cb = ensure_codebook(folder, device=args.device, progress=not args.no_progress)
             ensure_viewpoint_model(folder, progress=not args.no_progress)
+            torch.set_num_threads(serving_threads)
+            precision = load_encoder(folder, device=args.device).precision  # probed once, cached
+            torch.set_num_threads(max(1, args.threads))
         except FileNotFoundError as exc:
             raise SystemExit(f"rbpose codebook --shipped: {name}: {exc}") from None
-        print(json.dumps({"model": name, "size": cb.size, "seconds": round(time.perf_counter() - t0, 1)}), flush=True)
+        print(json.dumps({"model": name, "size": cb.size, "precision": precision,
+                          "seconds": round(time.perf_counter() - t0, 1)}), flush=True)
     return 0
