@@ -206,11 +206,13 @@ def cpu_encoder(net, sha256: str, calibration: Callable[[], np.ndarray] | None =
     encoder, reason = None, ""
     try:
         if only is not None:
-            model = int8_path.read_bytes() if only == "int8" and int8_path.is_file() else None
-            if model is None and only == "int8":
-                model = _quantised(net, calibration)
-                _try(lambda: (folder.mkdir(parents=True, exist_ok=True), _write_atomic(int8_path, model)), folder)
-            encoder = candidate_encoder(only, net, int8_model=model)
+            if only == "int8" and not int8_path.is_file():
+                crops = calibration() if calibration is not None else smooth_crops(net.profile.input_size).numpy()
+                encoder = candidate_encoder(only, net, crops)
+                _try(lambda: (folder.mkdir(parents=True, exist_ok=True),
+                              _write_atomic(int8_path, encoder.model_bytes)), folder)
+            else:
+                encoder = candidate_encoder(only, net, int8_model=int8_path.read_bytes() if only == "int8" else None)
             reason = f"{only} ($RBPOSE_DTYPE)"
         else:
             entry = json.loads(entry_path.read_text())
@@ -237,13 +239,6 @@ def cpu_encoder(net, sha256: str, calibration: Callable[[], np.ndarray] | None =
         _try(save, folder)
     encoder.sha256, encoder.reason = sha256, f"cpu: {reason}"
     return encoder
-
-
-def _quantised(net, calibration: Callable[[], np.ndarray] | None) -> bytes:
-    from rbpose.aae.onnx_int8 import quantise
-
-    crops = calibration() if calibration is not None else smooth_crops(net.profile.input_size).numpy()
-    return quantise(copy.deepcopy(net).float(), crops)
 
 
 def _try(fn: Callable[[], object], folder: Path) -> None:
