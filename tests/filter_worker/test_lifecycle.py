@@ -175,3 +175,25 @@ def test_the_relative_rule_is_the_default():
     assert life.status == "ok"
     life.measured(0.92)  # above the confidence threshold, below the track's level − ok_margin
     assert life.status == "stale" and not life.lost
+
+
+def test_a_frame_whose_depth_disagrees_is_bad_whatever_its_similarity():
+    """depth_ok_min (docs/algorithm.md §18.2): a frame with a good similarity but a depth agreement below the
+    floor is `stale`, leaves the level alone and counts towards loss; without depth (None) nothing changes."""
+    p = P.override(depth_ok_min=0.5)
+    life = Lifecycle(p)
+    life.start(from_outside=True)
+    life.measured(GOOD, 0.9)
+    life.measured(GOOD, None)
+    assert life.status == "ok" and life.reference == pytest.approx(GOOD)
+    outcomes = ()
+    for _ in range(p.lost_after_frames):
+        assert life.status != "lost"
+        outcomes = life.measured(0.99, 0.3)
+        assert life.status in ("stale", "lost")
+    assert outcomes == (Outcome.LOST,) and life.status == "lost"
+    assert life.reference == pytest.approx(GOOD)
+    off = Lifecycle(P)
+    off.start(from_outside=True)
+    off.measured(GOOD, 0.0)
+    assert off.status == "ok"  # depth_ok_min None: the depth agreement plays no part

@@ -449,3 +449,81 @@ def test_a_plan_for_fewer_or_more_particles_resamples_to_that_count_and_keeps_tr
         assert np.isclose(tracker.particles.weights.sum(), 1.0)
     assert tracker.counters["resizes"] == 3  # 100 → 40 → 25 → 80, the first five at the configured count
     assert np.linalg.norm(est.translation - T[:3, 3]) < 0.02 and est.status == "ok"
+
+
+def _with_depth(result: SimilarityScores, depth: np.ndarray | None):
+    """The synthetic reply as a decoded ScoreReply carries it: with a ``depth_scores`` attribute."""
+    import dataclasses
+
+    @dataclasses.dataclass
+    class WithDepth(SimilarityScores):
+        depth_scores: np.ndarray | None = None
+
+    return WithDepth(result.support_sims, result.top_idx, result.top_sims, result.best, depth_scores=depth)
+
+
+def _run_with_depth(params: FilterParams, depth_of, frames: int = 30, seed: int = 4,
+                    scale_sigma: float = 0.1) -> list[np.ndarray]:
+    """Estimated translations of a tracker over ``frames`` frames whose replies carry ``depth_of(plan, T)``
+    (``scale_sigma``: how sharply the synthetic colour similarity tells depth, in log-depth)."""
+    rng = np.random.default_rng(seed)
+    obj = MovingObject(seed=3)
+    model = SyntheticSimilarity(grid_codebook(), K, scale_sigma=scale_sigma)
+    tracker = _tracker(params, seed=seed)
+    tracker.init_from_pose(obj.pose(0))
+    out = []
+    for k in range(1, frames):
+        T = obj.pose(k)
+        plan = tracker.plan(DT, k)
+        tracker.update(_with_depth(score(model, plan, T, rng), depth_of(plan, T)), k)
+        out.append(tracker.estimate().translation.copy())
+    return out
+
+
+def test_replies_without_depth_give_bit_identical_poses():
+    """A frame without depth (no ``depth_scores``), or depth with the depth term off, leaves the RGB path bit for
+    bit as it was (docs/algorithm.md §18)."""
+    def z_depth(plan, T):
+        return np.clip(1 - np.abs(plan.translations[:, 2] - T[2, 3]) / 0.02, 0, 1)
+
+    plain = _run_with_depth(FilterParams(), lambda plan, T: None)
+    off = _run_with_depth(FilterParams(depth_sigma=None), z_depth)
+    on = _run_with_depth(FilterParams(), z_depth)
+    assert all(np.array_equal(a, b) for a, b in zip(plain, off, strict=True))
+    assert not all(np.array_equal(a, b) for a, b in zip(plain, on, strict=True))
+
+
+def test_depth_scores_pull_the_particles_to_the_right_depth():
+    """With a colour similarity nearly blind to depth (scale σ 1 in log-depth), depth scores that say where the
+    surface is (here: 1 − |Δz| / 2 cm of the particle's reference point) tighten the depth estimate; a particle
+    without a reading (-1) is left alone."""
+    obj = MovingObject(seed=3)
+
+    def z_depth(plan, T):
+        # the synthetic object's reference point is its origin (grid codebook centre 0)
+        d = np.clip(1 - np.abs(plan.translations[:, 2] - T[2, 3]) / 0.02, 0, 1)
+        d[::7] = -1.0
+        return d
+
+    def z_err(run):
+        return np.mean([abs(t[2] - obj.pose(k + 1)[2, 3]) for k, t in enumerate(run)][5:])
+
+    rgb = _run_with_depth(FilterParams(), lambda plan, T: None, scale_sigma=1.0)
+    rgbd = _run_with_depth(FilterParams(), z_depth, scale_sigma=1.0)
+    assert z_err(rgbd) < 0.6 * z_err(rgb), (z_err(rgbd), z_err(rgb))
+
+
+def test_bad_depth_scores_are_refused():
+    rng = np.random.default_rng(0)
+    obj = MovingObject(seed=3)
+    model = SyntheticSimilarity(grid_codebook(), K)
+    tracker = _tracker()
+    tracker.init_from_pose(obj.pose(0))
+    plan = tracker.plan(DT, 1)
+    res = score(model, plan, obj.pose(1), rng)
+    n = plan.translations.shape[0]
+    for bad, what in ((np.full(n - 1, 0.5), "shape"), (np.full(n, 1.5), r"\[0, 1\]"), (np.full(n, np.nan), r"\[0, 1\]"),
+                      (np.full(n, -0.5), r"\[0, 1\]")):
+        with pytest.raises(ScoreError, match=what):
+            tracker.update(_with_depth(res, bad), 1)
+    assert tracker.update(_with_depth(res, np.full(n, 0.5)), 1)

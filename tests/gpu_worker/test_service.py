@@ -278,3 +278,58 @@ def test_a_request_with_a_pose_to_refine_gets_it_back_refined(worker, rendered):
     assert after < 0.3 * before, (before, after)
     assert 0.5 < rep.refined_contour <= 1.0 and rep.refine_available
     assert plain.ok and plain.refined is None and not plain.refine_available
+
+
+def test_a_frame_with_depth_gets_depth_scores_and_one_without_none(worker, rendered):
+    """The depth measurement (docs/algorithm.md §18) beside the colour scores: for a frame with depth every
+    particle gets a depth score, the true translation above ones 2 cm deeper and 2 cm nearer; the same frame
+    without depth gets a reply without any."""
+    from rbpose.scene.renderer import Renderer, RenderMesh
+
+    _, c, w = worker
+    rgb, T, info = rendered
+    r = Renderer(640, 480)
+    depth = r.render([(RenderMesh.from_object(info, max_texture_px=256), T)], K, depth_only=True).depth
+    r.close()
+    depth = np.where(depth > 0, depth, np.float32(1.8)).astype(np.float32)  # a wall behind
+    wait_until(lambda: w.depth.views(info.name) is not None, 120,
+               what=f"the depth views of {info.name} (loaded from the cache, or rendered once)")
+    t = T[:3, :3] @ info.center_m + T[:3, 3]
+    tr = np.array([t, t + [0, 0, 0.02], t - [0, 0, 0.02]], np.float32)
+    with CameraClient("camD", session=c) as cam:
+        wait_for_matching(cam, what="the GPU worker")
+        fid = cam.publish(rgb, K, depth=depth)
+        wait_until(lambda: w.frames.get("camD", fid) is not None, 20, what="the depth frame at the worker")
+        fid_plain = _publish(cam, rgb, w)
+        rep = score(c, ScoreRequest(50, "td", info.name, "camD", fid, tr, top_k=2))
+        plain = score(c, ScoreRequest(51, "td", info.name, "camD", fid_plain, tr, top_k=2))
+    assert rep.ok and rep.depth_scores is not None and rep.depth_scores.shape == (3,) and "depth" in rep.timings_ms
+    assert rep.depth_scores[0] > rep.depth_scores[1] + 0.2 and rep.depth_scores[0] > rep.depth_scores[2] + 0.2
+    assert plain.ok and plain.depth_scores is None and "depth" not in plain.timings_ms
+    assert np.array_equal(plain.best, rep.best)  # colour scores do not depend on the depth
+
+
+def test_a_frame_with_broken_depth_is_counted_and_tracked_on_its_colour(worker, rendered):
+    """Depth with NaN or negative readings (a raw publisher, not the client, which sends 0 for NaN) is refused
+    as ``frame_depth``, counted and logged; the frame itself is kept without depth, so the colour track goes
+    on: its request is scored, with no depth scores."""
+    from rbpose.proto import Frame
+
+    _, c, w = worker
+    rgb, T, info = rendered
+    before = w.bad.counts.get("frame_depth", 0)
+    t = T[:3, :3] @ info.center_m + T[:3, 3]
+    pub = c.declare_publisher(keys.frame("camBad"))
+    ids = []
+    for fid, bad in ((900, np.nan), (901, -1.0)):
+        depth = np.full(rgb.shape[:2], 0.8, np.float32)
+        depth[10:20, 10:20] = bad
+        pub.put(Frame.from_rgb("camBad", fid, 1, K, rgb, depth=depth).encode())
+        ids.append(fid)
+    wait_until(lambda: all(w.frames.get("camBad", f) is not None for f in ids), 20,
+               what="the frames with broken depth at the worker, without their depth")
+    assert w.bad.counts.get("frame_depth", 0) - before == 2
+    assert all(w.frames.get("camBad", f).depth is None for f in ids)
+    rep = score(c, ScoreRequest(60, "tb", info.name, "camBad", 901, np.array([t], np.float32), top_k=2))
+    assert rep.ok and rep.depth_scores is None
+    pub.undeclare()

@@ -278,3 +278,32 @@ def test_a_sparse_reply_may_not_describe_more_than_a_dense_one_could_carry():
     d = _wire(_sparse_reply(_tracking_sims(n=600, s=300)))
     d.update(support_size=65536)
     assert "exceed" in str(_refused(ScoreReply, d, "support_size"))
+
+
+@pytest.mark.parametrize(
+    ("depth", "dtype", "why"),
+    [(np.full((4, 5), np.nan), "<f4", "NaN"), (np.full((4, 5), -0.5), "<f4", "negative"),
+     (np.ones((5, 4)), "<f4", "dimension"), (np.ones((4, 5, 1)), "<f4", "dimensions"),
+     (np.ones((4, 5)), "<f8", "dtype")],
+    ids=["nan", "negative", "wrong-shape", "wrong-rank", "wrong-dtype"],
+)
+def test_bad_depth_is_refused_naming_the_field(depth, dtype, why):
+    d = _wire(examples()["frame_depth"])
+    d["depth"] = array_to_wire(depth, dtype)
+    err = _refused(Frame, d, "depth")
+    assert why in str(err), str(err)
+
+
+def test_depth_scores_are_checked_and_absent_without_depth():
+    """A reply for a frame without depth has no depth_scores on the wire (revision-4 field left out)."""
+    plain = examples()["score_reply"]
+    assert b"depth_scores" not in plain.encode() and ScoreReply.decode(plain.encode()).depth_scores is None
+    with_depth = dataclasses.replace(plain, support_sims=plain.support_sims[:4], top_idx=plain.top_idx[:4],
+                                     top_sims=plain.top_sims[:4], best=plain.best[:4],
+                                     depth_scores=np.array([0.9, 0.0, -1.0, 1.0], np.float32))
+    assert np.array_equal(ScoreReply.decode(with_depth.encode()).depth_scores, with_depth.depth_scores)
+    for bad, why in ((np.array([0.5, 0.5, 0.5], np.float32), "dimension"), (np.array([0.5, 1.5, 0, 0]), "outside"),
+                     (np.array([0.5, -0.5, 0, 0]), "outside")):
+        d = _wire(with_depth)
+        d["depth_scores"] = array_to_wire(bad, "<f4")
+        assert why in str(_refused(ScoreReply, d, "depth_scores"))

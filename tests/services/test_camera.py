@@ -21,14 +21,16 @@ K = np.array([[300.0, 0.0, 16.0], [0.0, 300.0, 12.0], [0.0, 0.0, 1.0]])
 STEP_NS = 50_000_000
 
 
-def _recording(path, first_id: int = 7, n: int = 5) -> list[Frame]:
+def _recording(path, first_id: int = 7, n: int = 5, smooth: bool = False) -> list[Frame]:
+    """An MCAP file of ``n`` random frames with depth (random per pixel, or a smooth ramp) and ground truth."""
     rng = np.random.default_rng(1)
+    ramp = np.linspace(0.6, 0.9, 32, dtype=np.float32)[None].repeat(24, 0)
     frames = []
     with McapRecorder(path) as rec:
         for i in range(n):
             fid, stamp = first_id + i, 1_700_000_000_000_000_000 + i * STEP_NS + (i == 3) * 1234
             f = Frame.from_rgb("cam0", fid, stamp, K, rng.integers(0, 255, (24, 32, 3), dtype=np.uint8),
-                               depth=rng.uniform(0.4, 1.0, (24, 32)).astype(np.float32))
+                               depth=ramp + 0.01 * i if smooth else rng.uniform(0.4, 1.0, (24, 32)).astype(np.float32))
             rec.add(keys.frame("cam0"), f.encode())
             rec.add(keys.ground_truth("cam0"), GroundTruth("cam0", fid, stamp, [
                 ObjectPose("obj", np.array([1.0, 0, 0, 0]), np.array([0.0, 0.0, 0.5 + 0.01 * i]), 1.0)]).encode())
@@ -131,3 +133,35 @@ def test_a_bad_stamp_rate_is_a_clear_error(bus_env):
         [sys.executable, "-m", "rbpose.services.cli", "camera", "--source", "synthetic", "--frames", "2",
          "--lockstep", "1", "--stamp-fps", "nan"], env=bus_env, capture_output=True, text=True, timeout=120)
     assert proc.returncode != 0 and "--stamp-fps must be a positive number" in proc.stderr, proc.stderr[-2000:]
+
+
+def test_a_stereo_sensors_errors_are_added_to_the_depth_when_asked(tmp_path, endpoint, bus_env):
+    """``--depth-noise stereo``: the published depth is the source's with a stereo camera's errors (1 mm steps,
+    noise, holes), the same in two runs with the same seed; without it the depth goes out as recorded."""
+    path = tmp_path / "rec.mcap"
+    recorded = _recording(path, smooth=True)
+
+    def depths(extra: list[str]) -> list[np.ndarray]:
+        with session(hub_config(endpoint)) as s:
+            frames = FifoSubscriber(s, keys.frame("camN"))
+            proc = subprocess.run(
+                [sys.executable, "-m", "rbpose.services.cli", "camera", "--source", "mcap", "--path", str(path),
+                 "--camera", "camN", "--depth", "--wait-subscribers", "20", *extra],
+                env=bus_env, capture_output=True, text=True, timeout=120)
+            assert proc.returncode == 0, proc.stderr[-3000:]
+            wait_until(lambda: frames.queue.qsize() >= len(recorded), 10, what="every frame")
+            out = []
+            while (it := frames.get(timeout=0)) is not None:
+                out.append(Frame.decode(it[1]).depth)
+        return out
+
+    plain = depths([])
+    noisy = depths(["--depth-noise", "stereo", "--seed", "3"])
+    again = depths(["--depth-noise", "stereo", "--seed", "3"])
+    assert all(np.array_equal(p, r.depth) for p, r in zip(plain, recorded, strict=True))
+    assert all(np.array_equal(a, b) for a, b in zip(noisy, again, strict=True))
+    for n, r in zip(noisy, recorded, strict=True):
+        have = n > 0
+        assert have.mean() > 0.9 and not np.array_equal(n, r.depth)
+        assert np.allclose(n[have] * 1000, np.round(n[have] * 1000), atol=1e-2)
+        assert np.abs(n[have] - r.depth[have]).max() < 0.03

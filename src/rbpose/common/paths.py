@@ -62,6 +62,12 @@ def viewpoint_cache_dir() -> Path:
     return assets_dir() / "viewpoints"
 
 
+def depth_view_cache_dir() -> Path:
+    """Where the codebook's depth views (``rbpose.aae.depth_views``) are built on first use and kept:
+    ``<assets>/depth_views/<model folder name>-<sha256[:16]>.npz``."""
+    return assets_dir() / "depth_views"
+
+
 def precision_cache_dir() -> Path:
     """Where the encoder's measured CPU precision is kept per machine and model (``rbpose.aae.precision``):
     ``<assets>/precision/<key>.json``."""

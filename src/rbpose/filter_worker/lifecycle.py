@@ -121,6 +121,7 @@ class Lifecycle:
     measured_last: bool = False  # whether the last frame was measured (ok) or only predicted (stale)
     confidence: float = 0.0  # the last measured frame's best similarity
     confirmed: bool = False  # whether the last measured frame confirmed the pose (its status is `ok`)
+    depth_agreement: float | None = None  # the last measured frame's (docs/algorithm.md §18.2); None: no depth
     level: TrackLevel | None = None  # the relative `ok` rule's state (from the params when None)
 
     def __post_init__(self) -> None:
@@ -188,15 +189,23 @@ class Lifecycle:
         if self.phase is Phase.LOST:
             self.frames_since_search += 1
 
-    def measured(self, confidence: float) -> tuple[Outcome, ...]:
+    def measured(self, confidence: float, depth_agreement: float | None = None) -> tuple[Outcome, ...]:
         """A measured frame of best similarity ``confidence``: classify it, take the transition, and say what
         the filter must do about it (none, one, or CONFIRMED then LOST: a find confirmed on a bad frame that
-        was the last one allowed). Then judge whether the frame is reported `ok` (:attr:`status`)."""
-        outcomes = self._transition(confidence)
-        self.confirmed = self._passes_thresholds() and self.level.judge(self.confidence)
+        was the last one allowed). Then judge whether the frame is reported `ok` (:attr:`status`).
+
+        ``depth_agreement``: the frame's weighted depth score (docs/algorithm.md §18.2), None without depth. Below
+        ``depth_ok_min`` the frame is a bad one whatever its similarity: the object is not where the colour
+        says (a lookalike, a slide onto the background or an occluder), so it is neither `ok` nor counted as
+        confident, and enough such frames lose the track."""
+        p = self.params
+        self.depth_agreement = depth_agreement
+        depth_bad = depth_agreement is not None and p.depth_ok_min is not None and depth_agreement < p.depth_ok_min
+        outcomes = self._transition(confidence, depth_bad)
+        self.confirmed = not depth_bad and self._passes_thresholds() and self.level.judge(self.confidence)
         return outcomes
 
-    def _transition(self, confidence: float) -> tuple[Outcome, ...]:
+    def _transition(self, confidence: float, depth_bad: bool = False) -> tuple[Outcome, ...]:
         p = self.params
         self.confidence = float(confidence)
         self.measured_last = True
@@ -211,10 +220,10 @@ class Lifecycle:
                     self._go(Event.REJECTED)
                     self.frames_since_search = p.search_interval_frames  # search again at once
                     return (Outcome.REJECTED,)
-        elif self.phase is Phase.TRACKING and confidence >= p.confidence_threshold:
+        elif self.phase is Phase.TRACKING and confidence >= p.confidence_threshold and not depth_bad:
             ref = self.reference
             self.reference = float(confidence) if ref is None else 0.9 * ref + 0.1 * float(confidence)
-        if confidence >= p.confidence_threshold:
+        if confidence >= p.confidence_threshold and not depth_bad:
             self.bad_frames = 0
             self._go(Event.CONFIDENT)
             return outcomes

@@ -25,6 +25,7 @@ __all__ = [
     "similarity_likelihood",
     "log_similarity_likelihood",
     "likelihood_reach",
+    "depth_log_likelihood",
 ]
 
 SIMILARITY_LIMIT = 1.001  # cosine similarities beyond ±this are invalid (float16 rounding allowed)
@@ -88,3 +89,22 @@ def log_similarity_likelihood(sims: np.ndarray, s_max: float, sigma: float) -> n
     _check(s_max, sigma)
     x = np.asarray(sims, dtype=np.float64) / s_max - 1.0
     return x * x * (-0.5 / (sigma * sigma))
+
+
+def depth_log_likelihood(scores: np.ndarray, sigma: float) -> np.ndarray:
+    """log L (N,) float64 of particles' depth scores ``scores`` (N,) in [0, 1] (docs/algorithm.md §18):
+    ``-(D / D_max - 1)² / (2σ²)`` relative to the frame's best D_max; 0 (no information) for a particle without
+    a score (negative: its RoI had no depth reading) and for every particle when no score exceeds 0.01."""
+    if not np.isfinite(sigma) or sigma <= 0:
+        raise ValueError(f"depth sigma must be positive, got {sigma!r}")
+    d = np.asarray(scores, dtype=np.float64)
+    out = np.zeros(d.shape)
+    have = d >= 0
+    if not have.any():
+        return out
+    d_max = float(d[have].max())
+    if d_max <= 0.01:
+        return out
+    x = d[have] / d_max - 1.0
+    out[have] = x * x * (-0.5 / (sigma * sigma))
+    return out

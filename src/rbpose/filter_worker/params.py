@@ -47,6 +47,14 @@ class FilterParams:
     # Tracking replies leave out the support similarities whose likelihood is below this fraction of the best
     # support entry's (they move no particle's marginal by more than that; docs/algorithm.md §8.1); 0: dense.
     reply_likelihood_floor: float = 1e-12
+    # σ of the depth likelihood exp(-(D/D_max - 1)² / (2σ²)) of each particle's depth score D (frames with depth;
+    # docs/algorithm.md §18.2), D_max the frame's best; None: depth is ignored. PoseRBPF's RGB-D value is 0.1;
+    # chosen on the hard-scene benchmark with depth (rbpose bench accuracy --depth, scenes 0-2, pooled ADD AUC):
+    # 53.9 at 0.025, 61.2 at 0.05, 57.9 at 0.1 (benchmarks/RESULTS.md, Session 10)
+    depth_sigma: float | None = 0.05
+    # a measured frame whose weighted depth score is below this is a bad frame, never `ok` (docs/algorithm.md
+    # §18.2); None: the depth score plays no part in the status
+    depth_ok_min: float | None = None
 
     # --- translation motion (§7), per reference frame interval
     # constant_velocity since session 9, chosen on the hard-scene benchmark in lockstep with scene-time stamps
@@ -197,6 +205,12 @@ class FilterParams:
         om = self.ok_margin
         if om is not None and (not _is_real(om) or not (0.0 <= om <= 1.0)):
             raise ParamsError(f"ok_margin must be None or a number in [0, 1], got {om!r}")
+        dm = self.depth_ok_min
+        if dm is not None and (not _is_real(dm) or not (0.0 <= dm <= 1.0)):
+            raise ParamsError(f"depth_ok_min must be None or a number in [0, 1], got {dm!r}")
+        ds = self.depth_sigma
+        if ds is not None and (not _is_real(ds) or ds <= 0):
+            raise ParamsError(f"depth_sigma must be None or a positive number, got {ds!r}")
         rg = self.refine_gate_d
         if rg is not None and (not _is_real(rg) or rg <= 0):
             raise ParamsError(f"refine_gate_d must be None or a positive number, got {rg!r}")

@@ -50,7 +50,7 @@ from rbpose.common.geometry import (
 )
 from rbpose.common.roi import box_depth, crop_side_px, search_grid
 from rbpose.filter_worker.lifecycle import Lifecycle, Outcome, Phase
-from rbpose.filter_worker.likelihood import log_similarity_likelihood, similarity_likelihood
+from rbpose.filter_worker.likelihood import depth_log_likelihood, log_similarity_likelihood, similarity_likelihood
 from rbpose.filter_worker.lookalikes import LookalikeMemory
 from rbpose.filter_worker.motion import (
     diffused_rotations,
@@ -422,7 +422,7 @@ class RBPFTracker:
         for q in newer:
             q.replay = prior_particles
         self.counters["updates"] += 1
-        self._after_measurement(scores.s_max)
+        self._after_measurement(scores.s_max, _depth_agreement(scores, particles.weights) if informative else None)
         self._update_velocity()
         if self.life.lost and newer:  # nothing to measure any more: bring the state to the newest frame
             self._replay()
@@ -480,9 +480,9 @@ class RBPFTracker:
         self.counters["predictions"] += 1
         return idx
 
-    def _after_measurement(self, confidence: float) -> None:
+    def _after_measurement(self, confidence: float, depth_agreement: float | None = None) -> None:
         """What a measured frame means for the track is the lifecycle's call; the filter acts on it."""
-        for outcome in self.life.measured(confidence):
+        for outcome in self.life.measured(confidence, depth_agreement):
             if outcome is Outcome.CONFIRMED:
                 self.counters["confirmed_finds"] += 1
             elif outcome is Outcome.REJECTED:  # never looked like the object it was: not it
@@ -590,7 +590,7 @@ def measurement_update(
     if not informative:
         joint, marginal = prior.prob.copy(), np.ones(prior.n_particles)
     else:
-        particles = particles.reweighted(log_marginal)
+        particles = particles.reweighted(log_marginal + _depth_term(scores, p))
     rotations = correct_rotations(prior.support, joint, marginal, particles.weights, scores.top_idx, p.topk_floor,
                                   p.support_max_size, p.support_min_mass, n_rotations)
     return particles, rotations, informative
@@ -622,7 +622,7 @@ def particles_from_scores(
         dead = np.flatnonzero(r == 0)
         if dead.size:
             log_marg[lo + dead] = _log_domain_rows(sims[lo + dead], None, s_max, p.likelihood_sigma)[0]
-    idx = systematic_resample(normalise_log_weights(log_marg), rng, p.n_particles)
+    idx = systematic_resample(normalise_log_weights(log_marg + _depth_term(scores, p)), rng, p.n_particles)
     drawn, inverse = np.unique(idx, return_inverse=True)
     if topk_only:
         support_idx, inverse_k = np.unique(scores.top_idx[drawn], return_inverse=True)
@@ -639,6 +639,25 @@ def particles_from_scores(
     new_uvz = uvz[idx] + spread
     np.clip(new_uvz[:, 2], p.min_depth_m, p.max_depth_m, out=new_uvz[:, 2])
     return TranslationParticles.uniform(new_uvz), rotations
+
+
+def _depth_agreement(scores: Scores, weights: np.ndarray) -> float | None:
+    """The weighted mean depth score (docs/algorithm.md §18.2) of the particles that have one, under their
+    updated ``weights`` (N,); None without depth scores or when no particle has one."""
+    if scores.depth is None:
+        return None
+    have = scores.depth >= 0
+    mass = float(weights[have].sum())
+    if not have.any() or mass <= 0:
+        return None
+    return float(weights[have] @ scores.depth[have]) / mass
+
+
+def _depth_term(scores: Scores, p: FilterParams) -> np.ndarray | float:
+    """Each particle's depth log-likelihood (docs/algorithm.md §18); 0 without depth scores or with depth off."""
+    if scores.depth is None or p.depth_sigma is None:
+        return 0.0
+    return depth_log_likelihood(scores.depth, p.depth_sigma)
 
 
 def estimate_pose(

@@ -39,6 +39,7 @@ class Scores:
     top_sims: np.ndarray
     best: np.ndarray
     s_max: float = field(default=0.0)
+    depth: np.ndarray | None = None  # (N,) depth scores in [0, 1], -1: no reading (docs/algorithm.md §18)
 
 
 def checked_scores(result: object, plan: _Plan, n_rotations: int) -> Scores:
@@ -79,7 +80,14 @@ def checked_scores(result: object, plan: _Plan, n_rotations: int) -> Scores:
     s_max = float(best.max())
     if top_sims.size:
         s_max = max(s_max, float(top_sims.max()))
-    return Scores(sims, top_idx.astype(np.int64, copy=False), top_sims, best, s_max)
+    depth = getattr(result, "depth_scores", None)
+    if depth is not None:
+        depth = np.asarray(depth, dtype=np.float64)
+        if depth.shape != (n,):
+            raise ScoreError(f"depth_scores has shape {depth.shape}, expected ({n},)")
+        if not np.isfinite(depth).all() or (depth > 1.0).any() or ((depth < 0) & (depth != -1.0)).any():
+            raise ScoreError("depth_scores must lie in [0, 1] (or be -1: no reading)")
+    return Scores(sims, top_idx.astype(np.int64, copy=False), top_sims, best, s_max, depth)
 
 
 class FrameOrder:

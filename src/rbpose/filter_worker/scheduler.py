@@ -577,6 +577,7 @@ class FilterScheduler:
             refined=refined is not None and tr.refined.agreed_on(info.frame_id),
             n_particles=tr.tracker.particles.n if tr.tracker.particles is not None else 0,
             budget_ms=tr.budget_choice.target_ms if tr.budget_choice is not None else 0.0,
+            depth_agreement=-1.0 if tr.tracker.life.depth_agreement is None else float(tr.tracker.life.depth_agreement),
         )
         tr.status = status
         tr.published += 1

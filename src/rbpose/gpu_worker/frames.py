@@ -23,6 +23,7 @@ class StoredFrame:
     K: np.ndarray
     image: Any
     arrival_s: float
+    depth: np.ndarray | None = None  # (H, W) float32 m, 0 = no reading; None: the camera sends no depth
 
 
 class FrameStore:

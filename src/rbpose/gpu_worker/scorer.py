@@ -162,6 +162,7 @@ class ObjectScorer:
         chunk_rois: int | None = None,
     ) -> None:
         self.name = str(codebook.object_name)
+        self.spacing_deg = float(getattr(codebook, "spacing_deg", 10.0))  # the grid the depth views follow
         self.encoder = encoder
         self.geometry = CropGeometry.of(codebook)
         if int(encoder.input_size) != self.geometry.input_size:

@@ -25,6 +25,7 @@ from rbpose.common.bus import BadInputLog, DeferredQueryable, FifoSubscriber, St
 from rbpose.proto import Frame, ProtocolError, ScoreReply, ScoreRequest, WorkerStatus, compact_support, keys
 
 from .batcher import Batcher, BatchPolicy, Pending
+from .depth import DepthScoring
 from .frames import FrameStore, StoredFrame
 from .refine import RefinementService
 from .scorer import ScoreJob, Scorer
@@ -59,6 +60,9 @@ class GpuWorker:
         self.batcher = Batcher(self.frames, self.options.policy)
         self.bad = BadInputLog(log)
         self.refinement = RefinementService(getattr(scorer, "folders", {}))
+        self.depth = DepthScoring({name: (folder, scorer[name].spacing_deg)
+                                   for name, folder in getattr(scorer, "folders", {}).items()})
+        self.depth.load_cached()  # those missing are rendered on the first frame with depth
         self.counters: dict[str, float] = {"requests": 0, "replies_ok": 0, "replies_error": 0, "frames": 0}
         self._batch_sizes: deque[tuple[float, int, int]] = deque(maxlen=4096)  # (time, rois, requests)
         self._started = time.monotonic()
@@ -79,7 +83,7 @@ class GpuWorker:
         while (item := frames.get(timeout=0)) is not None:
             items.append(item)
         for key, payload in items:
-            f = self.bad.decode(Frame, payload, key, lambda m: keys.frame(m.camera))
+            f = self._decode_frame(key, payload)
             if f is None:
                 continue
             try:
@@ -91,10 +95,31 @@ class GpuWorker:
                 import torch
 
                 image = torch.from_numpy(np.ascontiguousarray(image)).to(self._upload_to, non_blocking=True)
-            if self.frames.put(StoredFrame(f.camera, f.frame_id, f.stamp_ns, f.K, image, time.monotonic())):
+            if self.frames.put(StoredFrame(f.camera, f.frame_id, f.stamp_ns, f.K, image, time.monotonic(), f.depth)):
                 self.counters["frames"] += 1
         if items:
             self.batcher.on_frame()
+
+    def _decode_frame(self, key: str, payload: bytes) -> Frame | None:
+        """The frame of ``payload``, or None (refused and counted). A frame whose only fault is its depth image
+        (NaN, negative, wrong shape or dtype) is refused as ``frame_depth`` and kept without it: the colour
+        tracks go on (RGB only) while the camera's depth is broken."""
+        try:
+            f = Frame.decode(payload)
+        except ProtocolError as exc:
+            if getattr(exc, "field", "") != "depth":
+                self.bad.refuse(Frame.KIND, str(exc))
+                return None
+            self.bad.refuse("frame_depth", str(exc))
+            import msgpack
+
+            m = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+            m.pop("depth", None)
+            return self.bad.decode(Frame, msgpack.packb(m, use_bin_type=True), key, lambda m: keys.frame(m.camera))
+        if keys.frame(f.camera) != key:
+            self.bad.refuse(Frame.KIND, f"message for {keys.frame(f.camera)} published on {key}")
+            return None
+        return f
 
     def _make_reply_fn(self, query: zenoh.Query):
         def reply(payload: bytes) -> None:
@@ -195,6 +220,13 @@ class GpuWorker:
         sparse = None
         if r.keep_within > 0 and sims.shape[1] > 0 and s_max > 0 and not r.all_rotations:
             sparse = compact_support(sims, s_max, r.keep_within)
+        depth = None
+        if p.frame.depth is not None and res.top_idx.shape[1] > 0:
+            t_depth = time.monotonic()
+            obj = self.scorer[r.object]
+            depth = self.depth.score(r.object, p.frame.depth, p.frame.K, r.translations, res.top_idx[:, 0],
+                                     obj.geometry, obj.num_codes)
+            timings["depth"] = (time.monotonic() - t_depth) * 1e3
         refined, available = None, False
         if r.refine_from is not None:
             t_ref = time.monotonic()
@@ -216,6 +248,7 @@ class GpuWorker:
             refined=None if refined is None else refined.pose,
             refined_contour=0.0 if refined is None else float(np.clip(refined.contour_fraction, 0.0, 1.0)),
             refine_available=available,
+            depth_scores=depth,
         )
         try:
             payload = reply.encode()

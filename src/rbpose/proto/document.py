@@ -185,7 +185,7 @@ def _keys_table() -> str:
 
 _RULES = {
     "frame": "`rgb8` data is exactly height·width·3 bytes; `jpeg` data starts with the JPEG SOI marker and decodes "
-             "to width × height; depth has shape (height, width) and no negative value; `K` as in "
+             "to width × height; depth has shape (height, width), float32, finite and no negative value; `K` as in "
              "`rbpose.proto.camera.Intrinsics` (fx, fy > 0, zero skew, last row 0 0 1).",
     "frame_info": "`K` as for `frame`.",
     "ground_truth": "quaternions unit (norm within 1e-3); visib_fract in [0, 1]; one entry per name.",
@@ -194,7 +194,8 @@ _RULES = {
                    "[-1, 1]; with `ok` false `error` is required and the arrays are absent. The support "
                    "similarities come either dense (`support_sims`) or sparse (all four of `support_size`, "
                    "`kept_counts`, `kept_cols`, `kept_sims`: row i keeps `kept_counts[i]` entries, their columns "
-                   "and values listed row after row; left-out entries read as -1; N · S ≤ 2^25), never both.",
+                   "and values listed row after row; left-out entries read as -1; N · S ≤ 2^25), never both. "
+                   "`depth_scores`, when present, has N entries, each in [0, 1] or -1.",
     "track_command": "`start` needs object and camera; a pose needs both quaternion_wxyz (unit) and translation_m "
                      "(z > 0); bbox w, h > 0 and inside image_size when given; `reset` keeps the track's object "
                      "and camera when omitted.",

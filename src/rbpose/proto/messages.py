@@ -466,6 +466,10 @@ class ScoreReply(Message):
                                   "contour within 2 px (0..1)", lo=0.0, hi=1.0, default=0.0, since=2)
     refine_available: bool = wire("bool", "refine_from was asked and the worker has the object's viewpoint model "
                                   "(refined absent then: the refinement did not converge)", default=False, since=2)
+    depth_scores: np.ndarray | None = wire("array", "per-particle agreement (0..1) of the frame's depth with the "
+                                           "particle's best codebook view (docs/algorithm.md §18); -1: no depth "
+                                           "reading in its RoI; absent: the frame has no depth", dtype="<f4",
+                                           shape=("N",), when="ok", optional=True, since=4)
 
     def __post_init__(self) -> None:
         if self.timings_ms is None:
@@ -495,6 +499,12 @@ class ScoreReply(Message):
             a = v[name]
             if a.size and (np.abs(a.astype(np.float32)) > 1.001).any():
                 raise r.err(name, "cosine similarity outside [-1, 1]")
+        d = v["depth_scores"]
+        if d is not None:
+            if d.shape[0] != n:
+                raise r.err("depth_scores", f"dimension 0 is {d.shape[0]}, expected {n}")
+            if ((d > 1.0) | ((d < 0.0) & (d != -1.0))).any():
+                raise r.err("depth_scores", "outside [0, 1] (and not -1, no reading)")
         return v
 
     @staticmethod
@@ -610,6 +620,9 @@ class PoseEstimate(Message):
                             "§16); 0: not said", lo=0, hi=1 << 20, default=0, since=3)
     budget_ms: float = wire("float", "the scoring round trip the budget aimed at (fraction × camera period); 0: no "
                             "budget", unit="ms", lo=0.0, hi=1e6, default=0.0, since=3)
+    depth_agreement: float = wire("float", "the depth agreement of the track's last measured frame: its particles' "
+                                  "weighted depth score (docs/algorithm.md §18.2); -1: no depth", lo=-1.0, hi=1.0,
+                                  default=-1.0, since=4)
 
     def __post_init__(self) -> None:
         if self.latency_ms is None:

@@ -168,6 +168,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--jpeg", type=int, metavar="QUALITY", help="send JPEG instead of raw RGB")
     parser.add_argument("--depth", action="store_true",
                         help="send depth when the source has it (realsense: stream depth aligned to colour)")
+    parser.add_argument("--depth-noise", choices=("none", "stereo"), default="none",
+                        help="with --depth: add a stereo depth camera's errors to the source's depth (z² noise, "
+                             "1 mm steps, holes at edges and on dark surfaces; rbpose.scene.depth_sensor), seeded "
+                             "per frame by --seed (default none: the depth as the source has it)")
     parser.add_argument("--serial", help="realsense: the camera's serial number (default: the first camera found)")
     parser.add_argument("--loop", action="store_true", help="start again at the end")
     parser.add_argument("--max-frames", type=int, help="stop after this many frames")
@@ -317,6 +321,11 @@ def run(args: argparse.Namespace) -> int:
         last_stamp = -1
         pacer = _pacer(args)
         pacer.delay(first)
+        sensor = None
+        if args.depth_noise == "stereo":
+            from rbpose.scene.depth_sensor import StereoDepthModel
+
+            sensor = StereoDepthModel()
         while not stop.is_set():
             if args.source == "mcap" and frame.stamp_ns is not None:
                 if shift is None or frame.stamp_ns + shift <= last_stamp:  # first frame, or the file looped
@@ -331,7 +340,10 @@ def run(args: argparse.Namespace) -> int:
                 stamp = time.time_ns()
             last_stamp = stamp
             fid_in = frame.frame_id if frame.frame_id is not None and frame.frame_id >= cam.next_frame_id else None
-            fid = cam.publish(frame.rgb, frame.K, stamp_ns=stamp, depth=frame.depth, frame_id=fid_in)
+            depth = frame.depth
+            if sensor is not None and depth is not None:
+                depth = sensor.apply(depth, frame.rgb, np.random.default_rng((int(args.seed), n)))
+            fid = cam.publish(frame.rgb, frame.K, stamp_ns=stamp, depth=depth, frame_id=fid_in)
             if frame.gt:
                 cam.publish_ground_truth(
                     fid,

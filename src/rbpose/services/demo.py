@@ -72,6 +72,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="publish each frame only once its pose is out (accuracy independent of speed)",
     )
+    parser.add_argument("--depth", action="store_true",
+                        help="the camera sends the scene's depth too: RGB-D tracking (docs/algorithm.md §18)")
+    parser.add_argument("--depth-noise", choices=("none", "stereo"), default="none",
+                        help="with --depth: add a stereo depth camera's errors (rbpose camera --depth-noise)")
 
 
 def _scene_args(args: argparse.Namespace) -> list[str]:
@@ -180,7 +184,8 @@ def _start_processes(group: ProcessGroup, args: argparse.Namespace, folder: Path
     )
     group.start("consumer", ["watch", "--record", str(out / "recording")])
     group.start("camera", ["camera", "--source", "synthetic", "--camera", "cam0", *_scene_args(args),
-                           "--wait-roles", "gpu,filter,consumer", *(["--lockstep", "5"] if args.lockstep else [])])
+                           "--wait-roles", "gpu,filter,consumer", *(["--lockstep", "5"] if args.lockstep else []),
+                           *(["--depth", "--depth-noise", args.depth_noise] if args.depth else [])])
 
 
 def _track(hub, group: ProcessGroup, args: argparse.Namespace, scene, T0, stop: StopFlag, out: Path) -> bool:
@@ -255,6 +260,7 @@ def write_report(out: Path, args: argparse.Namespace, scene, folder: Path) -> di
         "reacquired_after_s": reacquisition_s(scored, occ, 0.1 * info.diameter_m) if occ else None,
         "particles": args.particles,
         "budget": args.budget or ("off" if args.lockstep else "default"),
+        "depth": args.depth_noise if args.depth else False,
         # what the compute budget chose per frame (docs/algorithm.md §16): counts and the round trip aimed at
         "particles_scored": tm["particles"],
         "device": worker.get("device", "unknown"),

@@ -69,6 +69,29 @@ def test_shipped_models_keep_their_accuracy_on_hard_scenes(tmp_path: Path) -> No
         assert measured[name] >= bar, f"{name}: ADD-S AUC {measured[name]} below the bar {bar} (all: {measured})"
 
 
+@pytest.mark.slow
+def test_rgbd_tracking_keeps_its_accuracy_with_a_noisy_stereo_sensor(tmp_path: Path) -> None:
+    """The same reduced benchmark with depth through the whole chain (camera `--depth --depth-noise stereo` →
+    GPU worker depth scores → filter), with the RGB bars: the poses say how well they agree with the depth
+    (PoseEstimate.depth_agreement), and a right track agrees well."""
+    env = dict(os.environ, PYOPENGL_PLATFORM="egl", OMP_WAIT_POLICY="PASSIVE")
+    r = subprocess.run(
+        [sys.executable, "-m", "rbpose.services.cli", "bench", "accuracy", "--kinds", ",".join(BARS_ADDS_AUC),
+         "--seeds", "1", "--frames", str(FRAMES), "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "runs"),
+         "--depth", "--depth-noise", "stereo", "--quiet"],
+        capture_output=True, text=True, timeout=600, env=env)
+    assert r.returncode == 0, r.stderr[-3000:]
+    report = json.loads(r.stdout)
+    assert report["depth"] == "stereo"
+    measured = {name: kind["summary"]["adds_auc"] for name, kind in report["kinds"].items()}
+    for name, bar in BARS_ADDS_AUC.items():
+        assert measured[name] >= bar, f"{name}: ADD-S AUC {measured[name]} below the bar {bar} (all: {measured})"
+    agreement = [json.loads(line).get("depth_agreement", -1.0)
+                 for f in (tmp_path / "runs").glob("*/recording/poses.jsonl") for line in f.open()]
+    assert len(agreement) >= FRAMES * len(BARS_ADDS_AUC) - 2
+    assert sum(a > 0.5 for a in agreement) >= 0.8 * len(agreement), sorted(agreement)[:10]
+
+
 def _row(kind: str, errors: list[float], status: list[str], visib: list[float], seed: int = 1) -> dict:
     """A scene row as score_family makes it (diameter 0.2 m: wrong above 2 cm)."""
     from rbpose.evaluation import metrics

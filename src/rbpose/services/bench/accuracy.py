@@ -42,6 +42,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     parser.add_argument("--kinds", help="comma-separated kinds (default all: " + ",".join(k.name for k in KINDS) + ")")
     parser.add_argument("--seeds", type=int, default=3, help="seeds (scenes) per kind (default 3)")
+    parser.add_argument("--first-seed", type=int, default=0, dest="first_seed",
+                        help="the first scene (seed) of each kind: 0 (default) the development scenes 0-2; 3 the "
+                             "held-out scenes 3-5, for checking a choice made on the others")
     parser.add_argument("--frames", type=int, default=240, help="frames per scene (default 240)")
     parser.add_argument("--fps", type=float, default=0.0, help="0: lockstep (default); 30: real time")
     parser.add_argument("--particles", type=int, default=100, help="particles per track (default 100)")
@@ -51,6 +54,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="tracking requests in flight per track (as rbpose eval --in-flight; real time only)")
     parser.add_argument("--budget", metavar="FRACTION|off",
                         help="the filter's compute budget (as rbpose eval --budget; default off in lockstep)")
+    parser.add_argument("--depth", action="store_true",
+                        help="frames carry the scenes' depth (as rbpose eval --depth): RGB-D tracking")
+    parser.add_argument("--depth-noise", choices=("none", "stereo"), default="none",
+                        help="with --depth: add a stereo sensor's errors to the scenes' depth (rbpose camera "
+                             "--depth-noise; default none: the scenes' depth, Gaussian σ 1–3 mm)")
     parser.add_argument("--lost-within", type=int, default=30, help="frames after a slide-off (default 30)")
     parser.add_argument("--models", help="folder of model folders to use instead of the shipped ones")
     parser.add_argument("--cache", help="scene cache (default <assets>/bench_accuracy)")
@@ -264,7 +272,8 @@ def _run_eval(dataset: Path, out: Path, scene_ids: list[int], obj_ids: list[int]
            "--scenes", ",".join(map(str, scene_ids)), "--objects", ",".join(map(str, obj_ids)),
            "--init", "first-pose", "--fps", f"{args.fps:g}", "--particles", str(args.particles), "--out", str(out),
            "--no-plots", "--no-bop-metrics", "--json", "--in-flight", str(args.in_flight),
-           *(f"--param={p}" for p in args.param), *(["--budget", args.budget] if args.budget else [])]
+           *(f"--param={p}" for p in args.param), *(["--budget", args.budget] if args.budget else []),
+           *(["--depth", "--depth-noise", args.depth_noise] if args.depth else [])]
     env = dict(os.environ)
     env.setdefault("PYOPENGL_PLATFORM", "egl")
     env.setdefault("OMP_WAIT_POLICY", "PASSIVE")
@@ -284,8 +293,10 @@ def run(args: argparse.Namespace) -> int:
     from rbpose.scene.objects import get_object
     from rbpose.services.filter_worker import checked_params
 
-    if args.seeds < 1 or args.frames < 2 or args.fps < 0 or args.particles < 1 or args.lost_within < 0:
-        raise ValueError("--seeds >= 1, --frames >= 2, --fps >= 0, --particles >= 1 and --lost-within >= 0")
+    if (args.seeds < 1 or args.first_seed < 0 or args.frames < 2 or args.fps < 0 or args.particles < 1
+            or args.lost_within < 0):
+        raise ValueError("--seeds >= 1, --first-seed >= 0, --frames >= 2, --fps >= 0, --particles >= 1 and "
+                         "--lost-within >= 0")
     try:  # refused here, not after the scenes are generated
         checked_params(args.param)
     except (ValueError, TypeError) as exc:
@@ -299,10 +310,11 @@ def run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     families = list(dict.fromkeys(k.family for k in kinds))
     cache = Path(args.cache) if args.cache else None
-    datasets = {f: ensure_dataset(FAMILIES[f], args.frames, args.seeds, cache=cache, progress=not args.quiet)
+    datasets = {f: ensure_dataset(FAMILIES[f], args.frames, args.first_seed + args.seeds, cache=cache,
+                                  progress=not args.quiet)
                 for f in families}
     generation_s = time.monotonic() - t0
-    scene_ids = list(range(args.seeds))
+    scene_ids = list(range(args.first_seed, args.first_seed + args.seeds))
     rows: list[dict] = []
     fam_report = {}
     for f in families:
@@ -325,8 +337,10 @@ def run(args: argparse.Namespace) -> int:
                                 "scenes": [{kk: v for kk, v in r.items() if not kk.startswith("_")} for r in krows]}
     report = {
         "bench": "accuracy", "command": _command(args), "date": date, "fps": args.fps, "frames": args.frames,
-        "seeds": args.seeds, "particles": args.particles, "filter_params": list(args.param),
-        "in_flight": args.in_flight, "budget": args.budget or ("off" if args.fps == 0 else "default"),
+        "seeds": args.seeds, "first_seed": args.first_seed, "particles": args.particles,
+        "filter_params": list(args.param),
+        "in_flight": args.in_flight, "depth": (args.depth_noise if args.depth else False),
+        "budget": args.budget or ("off" if args.fps == 0 else "default"),
         "lost_within": args.lost_within,
         "models": str(args.models) if args.models else None, "machine": machine, "git": git_info(),
         "wall_s": round(time.monotonic() - t0, 1), "generation_s": round(generation_s, 1),

@@ -1,5 +1,6 @@
 """``rbpose codebook``: rebuild the rotation codebook of a model folder (e.g. with another grid spacing), and
-build its region-based viewpoint model (``rbpose.region.viewpoints``, cached in ``assets/viewpoints``) if missing.
+build its region-based viewpoint model (``rbpose.region.viewpoints``, cached in ``assets/viewpoints``) and its
+codebook's depth views (``rbpose.aae.depth_views``, cached in ``assets/depth_views``, ~2 s) if missing.
 
 Example::
 
@@ -37,6 +38,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from rbpose.aae.codebook_build import build_codebook
+    from rbpose.aae.depth_views import ensure_depth_views
     from rbpose.region.viewpoints import ensure_viewpoint_model
 
     serving_threads = torch.get_num_threads()  # torch's default: what a GPU worker runs with
@@ -47,9 +49,11 @@ def run(args: argparse.Namespace) -> int:
     cb = build_codebook(args.model, spacing_deg=args.spacing, k_neighbours=args.neighbours, device=args.device,
                         progress=not args.no_progress)
     vm = ensure_viewpoint_model(args.model, progress=not args.no_progress)
+    dv = ensure_depth_views(args.model, cb.spacing_deg)
     print(json.dumps({"model": args.model, "object": cb.object_name, "size": cb.size, "spacing_deg": cb.spacing_deg,
                       "neighbours_k": int(cb.neighbours.shape[1]), "encoder_sha256": cb.encoder_sha256,
                       "viewpoints": vm.n_views, "viewpoint_mb": round(vm.nbytes() / 1e6, 1),
+                      "depth_views_mb": round(dv.offsets.nbytes / 1e6, 2),
                       "seconds": round(time.perf_counter() - t0, 1)}))
     return 0
 
@@ -61,6 +65,7 @@ def _ensure_shipped(args: argparse.Namespace, serving_threads: int) -> int:
     import torch
 
     from rbpose.aae.codebook_build import ensure_codebook
+    from rbpose.aae.depth_views import ensure_depth_views
     from rbpose.aae.model import load_encoder
     from rbpose.common.paths import shipped_model_folders
     from rbpose.region.viewpoints import ensure_viewpoint_model
@@ -70,6 +75,7 @@ def _ensure_shipped(args: argparse.Namespace, serving_threads: int) -> int:
         try:
             cb = ensure_codebook(folder, device=args.device, progress=not args.no_progress)
             ensure_viewpoint_model(folder, progress=not args.no_progress)
+            ensure_depth_views(folder, cb.spacing_deg)
             torch.set_num_threads(serving_threads)
             precision = load_encoder(folder, device=args.device).precision  # probed once, cached
             torch.set_num_threads(max(1, args.threads))

@@ -72,6 +72,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--budget", metavar="FRACTION|off",
                         help="the filter's adaptive compute budget (as rbpose filter-worker --budget; default: off "
                              "in lockstep, where machine speed must not matter, the filter's default in real time)")
+    parser.add_argument("--depth", action="store_true",
+                        help="send the dataset's depth images with the frames (the RGB-D likelihood, "
+                             "docs/algorithm.md §18)")
+    parser.add_argument("--depth-noise", choices=("none", "stereo"), default="none",
+                        help="with --depth: the camera adds a stereo sensor's errors (rbpose camera --depth-noise)")
     parser.add_argument("--no-bop-metrics", dest="bop_metrics", action="store_false", help="skip MSSD / MSPD")
     parser.add_argument("--no-plots", dest="plots", action="store_false", help="skip the plots")
     parser.add_argument("--json", action="store_true", help="print metrics.json to stdout")
@@ -443,6 +448,7 @@ def play(plan: EvalPlan, args: argparse.Namespace, out: Path) -> list[str]:
                 group.start(name, ["camera", "--source", "bop", "--path", str(plan.camera_path), "--scene",
                                    str(sp.scene_id), "--camera", sp.camera, "--fps", str(args.fps),
                                    "--wait-roles", "gpu,filter,consumer",
+                                   *(["--depth", "--depth-noise", args.depth_noise] if args.depth else []),
                                    # as fast as possible = each frame once its poses are out (lockstep)
                                    *(["--lockstep", "10"] if args.fps == 0 else [])])
                 n = len(sp.image_ids)

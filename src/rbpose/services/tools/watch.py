@@ -44,6 +44,7 @@ def pose_to_json(p: PoseEstimate) -> dict:
         "latency_ms": {k: round(v, 3) for k, v in p.latency_ms.items()},
         "filter": p.filter_id,
         "refined": bool(p.refined),
+        "depth_agreement": float(p.depth_agreement),
         "n_particles": int(p.n_particles),
         "budget_ms": round(float(p.budget_ms), 2),
     }

@@ -1,0 +1,232 @@
+"""The depth measurement: how well each particle's RoI depth agrees with its rendered view
+(docs/algorithm.md §18).
+
+For particle i at translation ``t_i`` (the codebook reference point, camera frame, m) and codebook rotation
+``r_i`` (its best colour match, the reply's ``top_idx[:, 0]``), the expected surface in crop pixel (a, b) of
+its virtual crop camera is at distance ``|t_i| + δ_r(a, b)`` along that camera's axis (the depth views,
+:mod:`rbpose.aae.depth_views`). The observed depth ``z`` of the frame pixel the crop pixel samples (nearest)
+is turned into the same distance: ``z · (K⁻¹ (x, y, 1)) · t_i / |t_i|``. Over the pixels where the object
+should be, each contributes an error ``e``:
+
+- observed within ``tau`` of the expected surface (visible): ``e = min(|Δ| / scale, 1)``;
+- observed nearer by more than ``tau`` (an occluder in front): ``e = occluded_error`` (0.5: it neither
+  confirms nor refutes the particle, and a particle hidden wholly behind something scores below a visible
+  match);
+- observed farther by more than ``tau``, or no reading (the sensor sees past where the object should be, or
+  nothing): ``e = 1``.
+
+The particle's depth score is ``1 − mean e`` in [0, 1]; :data:`NO_DEPTH` (−1) when the RoI holds no depth
+reading at all. The filter turns scores into a likelihood relative to the frame's best
+(``rbpose.filter_worker.likelihood.depth_log_likelihood``). PoseRBPF's RGB-D score uses ``tau`` 3 cm and
+``scale`` 2 cm, counting occluded pixels as misses; the constants here are the worker's (:class:`DepthParams`).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from rbpose.common.roi import CropGeometry, HasCropGeometry, camera, check_translations, crop_homographies
+
+log = logging.getLogger("rbpose.gpu_worker.depth")
+
+__all__ = ["NO_DEPTH", "DepthParams", "observed_ranges", "depth_agreement", "depth_scores", "DepthScoring"]
+
+NO_DEPTH = -1.0
+"""A particle's depth score when its RoI holds no depth reading: no information (the filter ignores it)."""
+
+
+@dataclass(frozen=True)
+class DepthParams:
+    """tau_m: the visibility band around the expected surface (m); scale_m: the error that counts as a full
+    miss (m); occluded_error: what a pixel with an occluder in front costs (0..1); ring_px: the width (depth-view
+    pixels) of the ring outside the silhouette where the surface must end (0: no ring)."""
+
+    tau_m: float = 0.03
+    scale_m: float = 0.02
+    occluded_error: float = 0.5
+    ring_px: int = 2
+
+
+def _sample_grid(size: int, input_size: int) -> np.ndarray:
+    """Homogeneous crop coordinates (3, size²) (in the ``input_size`` crop's pixels) of a ``size`` grid's
+    pixel centres, row-major (row = y)."""
+    q = (np.arange(size) + 0.5) * (input_size / size) - 0.5
+    yy, xx = np.meshgrid(q, q, indexing="ij")
+    return np.stack([xx.ravel(), yy.ravel(), np.ones(size * size)])
+
+
+def observed_ranges(depth: np.ndarray, K: np.ndarray, translations: np.ndarray, geometry: HasCropGeometry,
+                    size: int) -> np.ndarray:
+    """Observed distances (N, size, size) float32 m along each particle's crop axis, 0 where the frame has
+    no reading or the crop pixel falls outside the image.
+
+    depth: (H, W) float32 m, 0 = no reading; K (3, 3); translations (N, 3) m, z > 0."""
+    cam, t = camera(K), check_translations(translations)
+    g = CropGeometry.of(geometry)
+    n = t.shape[0]
+    if n == 0:
+        return np.zeros((0, size, size), np.float32)
+    h, w = depth.shape
+    maps = crop_homographies(cam, t, g)  # (N, 3, 3) crop pixel -> source pixel
+    p = maps @ _sample_grid(size, g.input_size)  # (N, 3, P)
+    x, y = p[:, 0] / p[:, 2], p[:, 1] / p[:, 2]
+    xi, yi = np.rint(x).astype(np.int64), np.rint(y).astype(np.int64)
+    inside = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
+    z = np.zeros(x.shape, np.float64)
+    z[inside] = depth[yi[inside], xi[inside]]
+    Kinv = np.linalg.inv(cam.K)
+    a = t / np.linalg.norm(t, axis=1, keepdims=True)  # (N, 3) crop axes
+    # K⁻¹ (x, y, 1) · a, for every sample: the ray's component along the axis (its z-component is 1)
+    rx = Kinv[0, 0] * x + Kinv[0, 1] * y + Kinv[0, 2]
+    ry = Kinv[1, 1] * y + Kinv[1, 2]
+    along = rx * a[:, :1] + ry * a[:, 1:2] + a[:, 2:3]
+    return (z * along).astype(np.float32).reshape(n, size, size)
+
+
+def _max_filter(a: np.ndarray, k: int) -> np.ndarray:
+    """The k × k maximum (N, s, s) of each image of ``a`` (N, s, s) float32 (-inf padding)."""
+    import torch
+
+    with torch.no_grad():
+        t = torch.from_numpy(np.ascontiguousarray(a))[:, None]
+        return torch.nn.functional.max_pool2d(t, k, stride=1, padding=k // 2)[:, 0].numpy()
+
+
+def depth_agreement(observed: np.ndarray, expected: np.ndarray, params: DepthParams = DepthParams()) -> np.ndarray:
+    """Depth scores (N,) float32 in [0, 1] (module docstring), :data:`NO_DEPTH` where a RoI has no reading.
+
+    observed: (N, s, s) distances m, 0 = no reading (:func:`observed_ranges`); expected: (N, s, s) the expected
+    surface's distances m, NaN off the object."""
+    on_object = np.isfinite(expected)
+    have = observed > 0
+    diff = observed - np.where(on_object, expected, 0.0)
+    visible = on_object & have & (np.abs(diff) <= params.tau_m)
+    occluded = on_object & have & (diff < -params.tau_m)
+    err = np.ones(observed.shape, np.float32)
+    err[visible] = np.minimum(np.abs(diff[visible]) / params.scale_m, 1.0)
+    err[occluded] = params.occluded_error
+    counted = on_object.copy()
+    if params.ring_px > 0:
+        # The ring just outside the silhouette: the object's own surface must end there. Compared with the
+        # farthest object pixel next to it: farther, or no reading (a stereo shadow beside a depth step), is the
+        # background behind (0); the same surface continuing is a miss (1); nearer is an occluder
+        # (occluded_error).
+        k = 2 * params.ring_px + 1
+        adjacent = _max_filter(np.where(on_object, expected, -np.inf).astype(np.float32), k)
+        ring = ~on_object & np.isfinite(adjacent)
+        d_ring = observed - np.where(ring, adjacent, 0.0)
+        err[ring] = 0.0
+        err[ring & have & (d_ring < -params.tau_m)] = params.occluded_error
+        err[ring & have & (np.abs(d_ring) <= params.tau_m)] = 1.0
+        counted |= ring
+    n_obj = on_object.sum(axis=(1, 2))
+    total = np.where(counted, err, 0.0).sum(axis=(1, 2))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        score = 1.0 - total / counted.sum(axis=(1, 2))
+    none = (n_obj == 0) | ~have.any(axis=(1, 2))
+    return np.where(none, NO_DEPTH, np.clip(score, 0.0, 1.0)).astype(np.float32)
+
+
+def depth_scores(views, depth: np.ndarray, K: np.ndarray, translations: np.ndarray, rotations: np.ndarray,
+                 geometry: HasCropGeometry, params: DepthParams = DepthParams()) -> np.ndarray:
+    """Depth scores (N,) float32 of particles ``translations`` (N, 3) m with codebook rotations ``rotations``
+    (N,) int on the frame ``depth`` (H, W) m through ``K`` — ``views`` an object's
+    :class:`rbpose.aae.depth_views.DepthViews`."""
+    t = check_translations(translations)
+    observed = observed_ranges(depth, K, t, geometry, views.side)
+    expected = views.templates(rotations) + np.linalg.norm(t, axis=1)[:, None, None].astype(np.float32)
+    return depth_agreement(observed, expected, params)
+
+
+class DepthScoring:
+    """Depth views of the objects of ``folders`` ({object name: (model folder, grid spacing °)}), loaded or
+    built on demand: one never built is rendered once in a background thread (a few seconds), and replies go
+    without depth scores meanwhile."""
+
+    def __init__(self, folders: dict[str, tuple[str | os.PathLike, float]], params: DepthParams = DepthParams(),
+                 build: bool = True) -> None:
+        self.folders = {k: (Path(f), float(s)) for k, (f, s) in folders.items()}
+        self.params = params
+        self.build = build
+        self._views: dict[str, object | None] = {}
+        self._building: set[str] = set()
+        self._lock = threading.Lock()
+        self.counters = {"scored": 0, "unavailable": 0}
+
+    def load_cached(self) -> list[str]:
+        """Load the depth views already in the cache (no build); the objects that have them."""
+        from rbpose.aae.depth_views import DepthViews, depth_views_location
+
+        for name, (folder, spacing) in self.folders.items():
+            with self._lock:
+                if name in self._views:
+                    continue
+                try:
+                    self._views[name] = DepthViews.load(depth_views_location(folder, spacing))
+                except Exception:  # noqa: BLE001 - missing or damaged: built on first use
+                    pass
+        return sorted(k for k, v in self._views.items() if v is not None)
+
+    def views(self, name: str):
+        """The object's depth views, or None while they are missing (a build is then started)."""
+        from rbpose.aae.depth_views import DepthViews, depth_views_location, ensure_depth_views
+
+        with self._lock:
+            if name in self._views:
+                return self._views[name]
+            if name not in self.folders or name in self._building:
+                return None
+            folder, spacing = self.folders[name]
+            try:
+                self._views[name] = DepthViews.load(depth_views_location(folder, spacing))
+                return self._views[name]
+            except (FileNotFoundError, ValueError):
+                pass
+            except Exception as exc:  # noqa: BLE001 - an unreadable model.json: no depth for it
+                log.warning("%s: no depth term (%s)", name, exc)
+                self._views[name] = None
+                return None
+            if not self.build:
+                return None
+            self._building.add(name)
+
+        def build() -> None:
+            try:
+                made = ensure_depth_views(folder, spacing)
+            except Exception as exc:  # noqa: BLE001 - no mesh here, no renderer, ...
+                log.warning("%s: could not render its depth views, no depth term (%s)", name, exc)
+                made = None
+            with self._lock:
+                self._views[name] = made
+                self._building.discard(name)
+
+        threading.Thread(target=build, name=f"depth-views-{name}", daemon=True).start()
+        return None
+
+    def score(self, name: str, depth: np.ndarray, K: np.ndarray, translations: np.ndarray, rotations: np.ndarray,
+              geometry: HasCropGeometry, n_rotations: int) -> np.ndarray | None:
+        """Depth scores (N,) float32 of one request, or None when the object's depth views are not there yet
+        (or do not match its codebook of ``n_rotations``, or fail: logged; the reply then goes without)."""
+        views = self.views(name)
+        if views is None or views.size != n_rotations:
+            if views is not None:
+                log.warning("%s: depth views of %d rotations for a codebook of %d: no depth term", name,
+                            views.size, n_rotations)
+                with self._lock:
+                    self._views[name] = None
+            self.counters["unavailable"] += 1
+            return None
+        try:
+            scores = depth_scores(views, depth, K, translations, rotations, geometry, self.params)
+        except ValueError as exc:
+            log.warning("%s: depth scoring failed (%s)", name, exc)
+            self.counters["unavailable"] += 1
+            return None
+        self.counters["scored"] += 1
+        return scores
