@@ -53,8 +53,10 @@ class FilterParams:
     # 53.9 at 0.025, 61.2 at 0.05, 57.9 at 0.1 (benchmarks/RESULTS.md, Session 10)
     depth_sigma: float | None = 0.05
     # a measured frame whose weighted depth score is below this is a bad frame, never `ok` (docs/algorithm.md
-    # §18.2); None: the depth score plays no part in the status
-    depth_ok_min: float | None = None
+    # §18.2); None: the depth score plays no part in the status. From the benchmark with depth (scenes 0-2): right
+    # frames (< 0.1 d) scored below 0.55 in 0.1 % of frames, grossly wrong ones (> 0.3 d) in 76 %; with it pooled ADD
+    # AUC 61.2 -> 62.1 (the occluded kind 37 -> 59: slid-off tracks are lost and found again)
+    depth_ok_min: float | None = 0.55
 
     # --- translation motion (§7), per reference frame interval
     # constant_velocity since session 9, chosen on the hard-scene benchmark in lockstep with scene-time stamps
