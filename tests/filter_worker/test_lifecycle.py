@@ -181,6 +181,7 @@ def test_a_frame_whose_depth_disagrees_is_bad_whatever_its_similarity():
     """depth_ok_min (docs/algorithm.md §18.2): a frame with a good similarity but a depth agreement below the
     floor is `stale`, leaves the level alone and counts towards loss; without depth (None) nothing changes."""
     p = P.override(depth_ok_min=0.5)
+    assert FilterParams().depth_ok_min is not None  # on by default
     life = Lifecycle(p)
     life.start(from_outside=True)
     life.measured(GOOD, 0.9)
@@ -193,7 +194,7 @@ def test_a_frame_whose_depth_disagrees_is_bad_whatever_its_similarity():
         assert life.status in ("stale", "lost")
     assert outcomes == (Outcome.LOST,) and life.status == "lost"
     assert life.reference == pytest.approx(GOOD)
-    off = Lifecycle(P)
+    off = Lifecycle(P.override(depth_ok_min=None))
     off.start(from_outside=True)
     off.measured(GOOD, 0.0)
     assert off.status == "ok"  # depth_ok_min None: the depth agreement plays no part
