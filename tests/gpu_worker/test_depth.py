@@ -141,3 +141,21 @@ def test_render_depth_views_grid(model, renderer):
     v = render_depth_views(ViewRenderer(mesh, g, renderer=renderer), 45.0, size=16)
     assert v.offsets.shape[1:] == (16, 16) and v.size == v.offsets.shape[0] * v.inplane_deg.shape[0]
     assert np.isfinite(v.offsets.astype(np.float32)).any(axis=(1, 2)).all()
+
+
+def test_the_template_cache_gives_what_a_fresh_warp_gives(model, renderer):
+    """Templates warped once and kept (the worker's cache) score exactly as templates warped afresh, on the first
+    (filling) call and on later ones."""
+    from rbpose.gpu_worker.depth import TemplateCache
+
+    cb, views, _ = model
+    t = np.array([0.03, -0.02, 0.85])
+    depth = _scene(model, renderer, 777, t)
+    rng = np.random.default_rng(2)
+    cands = t + rng.normal(0, 0.01, (20, 3))
+    rot = rng.integers(0, cb.size, 20)
+    rot[:5] = 777
+    cache = TemplateCache(views, DepthParams().ring_px)
+    fresh = depth_scores(views, depth, K, cands, rot, cb)
+    assert np.array_equal(depth_scores(cache, depth, K, cands, rot, cb), fresh)
+    assert np.array_equal(depth_scores(cache, depth, K, cands, rot, cb), fresh)

@@ -35,7 +35,8 @@ from rbpose.common.roi import CropGeometry, HasCropGeometry, camera, check_trans
 
 log = logging.getLogger("rbpose.gpu_worker.depth")
 
-__all__ = ["NO_DEPTH", "DepthParams", "observed_ranges", "depth_agreement", "depth_scores", "DepthScoring"]
+__all__ = ["NO_DEPTH", "DepthParams", "observed_ranges", "depth_agreement", "depth_scores", "TemplateCache",
+           "DepthScoring"]
 
 NO_DEPTH = -1.0
 """A particle's depth score when its RoI holds no depth reading: no information (the filter ignores it)."""
@@ -98,11 +99,13 @@ def _max_filter(a: np.ndarray, k: int) -> np.ndarray:
         return torch.nn.functional.max_pool2d(t, k, stride=1, padding=k // 2)[:, 0].numpy()
 
 
-def depth_agreement(observed: np.ndarray, expected: np.ndarray, params: DepthParams = DepthParams()) -> np.ndarray:
+def depth_agreement(observed: np.ndarray, expected: np.ndarray, params: DepthParams = DepthParams(),
+                    adjacent: np.ndarray | None = None) -> np.ndarray:
     """Depth scores (N,) float32 in [0, 1] (module docstring), :data:`NO_DEPTH` where a RoI has no reading.
 
     observed: (N, s, s) distances m, 0 = no reading (:func:`observed_ranges`); expected: (N, s, s) the expected
-    surface's distances m, NaN off the object."""
+    surface's distances m, NaN off the object; adjacent: (N, s, s) the farthest expected distance within
+    ``ring_px`` of each pixel (-inf where no object pixel is that near), computed from ``expected`` if None."""
     on_object = np.isfinite(expected)
     have = observed > 0
     diff = observed - np.where(on_object, expected, 0.0)
@@ -117,8 +120,8 @@ def depth_agreement(observed: np.ndarray, expected: np.ndarray, params: DepthPar
         # farthest object pixel next to it: farther, or no reading (a stereo shadow beside a depth step), is the
         # background behind (0); the same surface continuing is a miss (1); nearer is an occluder
         # (occluded_error).
-        k = 2 * params.ring_px + 1
-        adjacent = _max_filter(np.where(on_object, expected, -np.inf).astype(np.float32), k)
+        if adjacent is None:
+            adjacent = _max_filter(np.where(on_object, expected, -np.inf).astype(np.float32), 2 * params.ring_px + 1)
         ring = ~on_object & np.isfinite(adjacent)
         d_ring = observed - np.where(ring, adjacent, 0.0)
         err[ring] = 0.0
@@ -133,15 +136,43 @@ def depth_agreement(observed: np.ndarray, expected: np.ndarray, params: DepthPar
     return np.where(none, NO_DEPTH, np.clip(score, 0.0, 1.0)).astype(np.float32)
 
 
+class TemplateCache:
+    """An object's depth templates per codebook rotation, warped once and kept: (s, s) offsets δ (NaN off the
+    object) and their ``ring_px`` maximum filter (the ring's adjacent surface), float16, filled as rotations are
+    first asked for (a tracked object visits few of its 14,868; at most 2 × 30 MB per object)."""
+
+    def __init__(self, views, ring_px: int) -> None:
+        self.views, self.ring_px = views, int(ring_px)
+        m, s = views.size, views.side
+        self._offsets = np.empty((m, s, s), np.float16)  # pages are only touched when filled
+        self._adjacent = np.empty((m, s, s), np.float16)
+        self._filled = np.zeros(m, bool)
+
+    def __call__(self, rotations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(offsets, adjacent) (N, s, s) float32 of codebook rotations ``rotations`` (N,) int."""
+        idx = np.asarray(rotations, dtype=np.int64).reshape(-1)
+        missing = np.unique(idx[~self._filled[idx]]) if idx.size else idx
+        if missing.size:
+            off = self.views.templates(missing)
+            self._offsets[missing] = off
+            if self.ring_px > 0:
+                k = 2 * self.ring_px + 1
+                self._adjacent[missing] = _max_filter(np.where(np.isfinite(off), off, -np.inf).astype(np.float32), k)
+            self._filled[missing] = True
+        return self._offsets[idx].astype(np.float32), self._adjacent[idx].astype(np.float32)
+
+
 def depth_scores(views, depth: np.ndarray, K: np.ndarray, translations: np.ndarray, rotations: np.ndarray,
                  geometry: HasCropGeometry, params: DepthParams = DepthParams()) -> np.ndarray:
     """Depth scores (N,) float32 of particles ``translations`` (N, 3) m with codebook rotations ``rotations``
-    (N,) int on the frame ``depth`` (H, W) m through ``K`` — ``views`` an object's
-    :class:`rbpose.aae.depth_views.DepthViews`."""
+    (N,) int on the frame ``depth`` (H, W) m through ``K`` — ``views`` an object's :class:`TemplateCache` (or its
+    :class:`rbpose.aae.depth_views.DepthViews`, warped afresh)."""
     t = check_translations(translations)
-    observed = observed_ranges(depth, K, t, geometry, views.side)
-    expected = views.templates(rotations) + np.linalg.norm(t, axis=1)[:, None, None].astype(np.float32)
-    return depth_agreement(observed, expected, params)
+    cache = views if isinstance(views, TemplateCache) else TemplateCache(views, params.ring_px)
+    observed = observed_ranges(depth, K, t, geometry, cache.views.side)
+    offsets, adjacent = cache(rotations)
+    dist = np.linalg.norm(t, axis=1)[:, None, None].astype(np.float32)
+    return depth_agreement(observed, offsets + dist, params, adjacent + dist if params.ring_px > 0 else None)
 
 
 class DepthScoring:
@@ -159,6 +190,9 @@ class DepthScoring:
         self._lock = threading.Lock()
         self.counters = {"scored": 0, "unavailable": 0}
 
+    def _cached(self, views) -> TemplateCache:
+        return TemplateCache(views, self.params.ring_px)
+
     def load_cached(self) -> list[str]:
         """Load the depth views already in the cache (no build); the objects that have them."""
         from rbpose.aae.depth_views import DepthViews, depth_views_location
@@ -168,13 +202,14 @@ class DepthScoring:
                 if name in self._views:
                     continue
                 try:
-                    self._views[name] = DepthViews.load(depth_views_location(folder, spacing))
+                    self._views[name] = self._cached(DepthViews.load(depth_views_location(folder, spacing)))
                 except Exception:  # noqa: BLE001 - missing or damaged: built on first use
                     pass
         return sorted(k for k, v in self._views.items() if v is not None)
 
-    def views(self, name: str):
-        """The object's depth views, or None while they are missing (a build is then started)."""
+    def views(self, name: str) -> TemplateCache | None:
+        """The object's depth views (in their template cache), or None while they are missing (a build is then
+        started)."""
         from rbpose.aae.depth_views import DepthViews, depth_views_location, ensure_depth_views
 
         with self._lock:
@@ -184,7 +219,7 @@ class DepthScoring:
                 return None
             folder, spacing = self.folders[name]
             try:
-                self._views[name] = DepthViews.load(depth_views_location(folder, spacing))
+                self._views[name] = self._cached(DepthViews.load(depth_views_location(folder, spacing)))
                 return self._views[name]
             except (FileNotFoundError, ValueError):
                 pass
@@ -198,7 +233,7 @@ class DepthScoring:
 
         def build() -> None:
             try:
-                made = ensure_depth_views(folder, spacing)
+                made = self._cached(ensure_depth_views(folder, spacing))
             except Exception as exc:  # noqa: BLE001 - no mesh here, no renderer, ...
                 log.warning("%s: could not render its depth views, no depth term (%s)", name, exc)
                 made = None
@@ -214,10 +249,10 @@ class DepthScoring:
         """Depth scores (N,) float32 of one request, or None when the object's depth views are not there yet
         (or do not match its codebook of ``n_rotations``, or fail: logged; the reply then goes without)."""
         views = self.views(name)
-        if views is None or views.size != n_rotations:
+        if views is None or views.views.size != n_rotations:
             if views is not None:
                 log.warning("%s: depth views of %d rotations for a codebook of %d: no depth term", name,
-                            views.size, n_rotations)
+                            views.views.size, n_rotations)
                 with self._lock:
                     self._views[name] = None
             self.counters["unavailable"] += 1
