@@ -28,6 +28,8 @@ def test_bench_gpu_without_rendering_reports_the_synthetic_frame(mustard_model):
     assert set(out["latency_vs_particles"]) == {"1", "10"}
     assert all(v["median_ms"] > 0 for v in out["latency_vs_particles"].values())
     assert out["batching"]["tracks"] == 2 and out["batching"]["gain"] > 0
+    assert set(out["depth"]) == {"1", "100", "400"} and out["depth"]["100"]["worker_depth_ms"] > 0
+    assert out["depth"]["400"]["rgbd"]["median_ms"] > 0 and out["depth"]["400"]["rgb"]["median_ms"] > 0
 
 
 def test_a_failed_render_falls_back_to_the_synthetic_frame(tmp_path, monkeypatch):

@@ -1,9 +1,10 @@
 """GPU worker benchmark through Zenoh: scoring latency and throughput end to end (client ``get`` to reply).
 
 Starts a real GPU worker process (the shipped model of ``--object`` by default), publishes one rendered frame,
-then measures: latency of single requests vs particle count; throughput; and the cross-track batching gain
+then measures: latency of single requests vs particle count; throughput; the cross-track batching gain
 (``--tracks`` concurrent requests of ``--particles`` each, batched by the worker, vs the same requests sent one
-at a time), as a ratio measured in one run. Prints one JSON object.
+at a time), as a ratio measured in one run; and what depth adds (``depth``: the same requests on the frame with
+and without a depth image, alternated). Prints one JSON object.
 
 The frame is rendered in a child process (with a time limit, so that a broken GL driver can neither crash nor hang
 the benchmark). Scoring latency does not depend on the image: when rendering fails, or with ``--no-render``, a
@@ -154,8 +155,29 @@ def _latency_vs_particles(s, request, sizes: list[int], repeats: int) -> dict:
             parts.append(rep.timings_ms)
         latency[str(n)] = {**_stats(times), "rois_per_s": round(n / float(np.median(times)), 1),
                            "worker_ms": {k: round(float(np.median([p.get(k, 0) for p in parts])), 2)
-                                         for k in ("queue", "crop", "encode", "compare")}}
+                                         for k in ("queue", "crop", "encode", "compare", "depth")}}
     return latency
+
+
+def _depth_cost(s, request, fid_rgb: int, fid_depth: int, sizes: list[int], repeats: int) -> dict:
+    """The same requests on the frame without depth and on a copy with depth, alternated: the round trip and the
+    worker's depth time per request size (docs/algorithm.md §18.1). Waits for the object's depth views first."""
+    deadline = time.monotonic() + 120
+    while _get(s, request(1, 1, fid=fid_depth))[1].depth_scores is None:  # views loaded or rendered once
+        if time.monotonic() > deadline:
+            return {"error": "no depth scores within 120 s (no depth views for the object?)"}
+        time.sleep(0.2)
+    out = {}
+    for n in sizes:
+        rgb_t, rgbd_t, depth_ms = [], [], []
+        for r in range(repeats):
+            rgb_t.append(_get(s, request(2 * r, n, fid=fid_rgb))[0])
+            dt, rep = _get(s, request(2 * r + 1, n, fid=fid_depth))
+            rgbd_t.append(dt)
+            depth_ms.append(rep.timings_ms.get("depth", 0.0))
+        out[str(n)] = {"rgb": _stats(rgb_t), "rgbd": _stats(rgbd_t),
+                       "worker_depth_ms": round(float(np.median(depth_ms)), 2)}
+    return out
 
 
 def _batching(s, request, tracks: int, particles: int, rounds: int) -> dict:
@@ -218,10 +240,12 @@ def run(args: argparse.Namespace) -> int:
         with CameraClient("bench", session=s) as cam:
             cam.wait_for_subscribers(10)
             fid = cam.publish(rgb, K)
+            # the same image with depth: a plane 0.7 m away (the cost does not depend on the values)
+            fid_depth = cam.publish(rgb, K, depth=np.full(rgb.shape[:2], t[2], np.float32))
             time.sleep(0.3)
             support = np.arange(args.support, dtype=np.int32)
 
-            def request(rid: int, n: int, track: str = "bench") -> ScoreRequest:
+            def request(rid: int, n: int, track: str = "bench", fid: int = fid) -> ScoreRequest:
                 tr = (t + rng.normal(0, 0.01, (n, 3))).astype(np.float32)
                 return ScoreRequest(rid, track, args.object, "bench", fid, tr, support=support, top_k=8)
 
@@ -230,6 +254,7 @@ def run(args: argparse.Namespace) -> int:
             out["latency_vs_particles"] = _latency_vs_particles(s, request, [int(v) for v in args.sizes.split(",")],
                                                                 args.repeats)
             out["batching"] = _batching(s, request, args.tracks, args.particles, args.rounds)
+            out["depth"] = _depth_cost(s, request, fid, fid_depth, [1, 100, 400], args.repeats)
             time.sleep(1.2)
         if status:
             st = status[-1]
