@@ -14,3 +14,5 @@ filter:
   params: {n_particles: 100}
 cameras:
   - {id: cam0, source: synthetic, objects: 006_mustard_bottle, frames: 300, fps: 30, loop: true}
+  # a RealSense with depth aligned to colour (the tracker then uses it, docs/algorithm.md §18):
+  # - {id: cam1, source: realsense, serial: "123456789012", depth: true}

@@ -42,3 +42,15 @@ def test_up_serves_a_track_and_stops_cleanly(tmp_path, mustard_model):
         with client.poses(track="t0") as poses:
             got = first_pose(poses, up.proc, 90)
         assert got is not None and got.object == "006_mustard_bottle"
+
+
+def test_a_camera_entry_with_depth_sends_it():
+    """``depth: true`` passes ``--depth``; ``depth: stereo`` also adds the stereo sensor's errors; no entry, no depth."""
+    cfg = {"cameras": [{"id": "a", "source": "realsense", "depth": True, "serial": "123"},
+                       {"id": "b", "source": "synthetic", "depth": "stereo"}, {"id": "c", "source": "synthetic"}]}
+    args = {n: a for n, a in plan(cfg, "x.yaml")}
+    assert "--depth" in args["camera-a"] and "--depth-noise" not in args["camera-a"]
+    assert args["camera-a"][args["camera-a"].index("--serial") + 1] == "123"
+    b = args["camera-b"]
+    assert "--depth" in b and b[b.index("--depth-noise") + 1] == "stereo"
+    assert "--depth" not in args["camera-c"]

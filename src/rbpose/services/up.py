@@ -8,7 +8,7 @@ Sections of the file (all optional except what you use; see ``examples/deploy.ya
     # (one router per host; see examples/two_hosts/)
     gpu_worker: {id: gpu0, models: [006_mustard_bottle], device: cuda, max_batch_rois: 800}
     filter: {workers: 2, params: {n_particles: 100}, objects: {005_tomato_soup_can: {...}}}
-    cameras: [{id: cam0, source: video, path: clip.mp4, fps: 30, loop: true}]
+    cameras: [{id: cam0, source: video, path: clip.mp4, fps: 30, loop: true}]   # depth: true sends depth
     tracks: [{track: t1, object: 006_mustard_bottle, camera: cam0, bbox: [200, 120, 90, 160]}]
     security: {ca: ..., identities: {router: {cert, key}, gpu: ..., filter: ..., camera: ..., client: ...},
                access_control: {...}}                  # optional: mutual TLS, one certificate per role
@@ -62,11 +62,15 @@ def plan(config: dict, config_path: str) -> list[tuple[str, list[str]]]:
         if not isinstance(cam, dict) or "source" not in cam:
             raise ValueError(f"cameras[{i}] needs at least a 'source'")
         args = ["camera", *base, "--camera", str(cam.get("id", f"cam{i}")), "--source", cam["source"]]
-        for key in ("path", "fps", "objects", "frames", "seed", "jpeg", "K"):
+        for key in ("path", "fps", "objects", "frames", "seed", "jpeg", "K", "serial"):
             if key in cam:
                 args += [f"--{key}", str(cam[key])]
         if cam.get("loop"):
             args.append("--loop")
+        if cam.get("depth"):  # depth: true, or the name of a sensor model ("stereo") to add to the source's
+            args.append("--depth")
+            if isinstance(cam["depth"], str):
+                args += ["--depth-noise", cam["depth"]]
         procs.append((f"camera-{cam.get('id', i)}", args))
     return procs
 
