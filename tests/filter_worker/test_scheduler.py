@@ -33,14 +33,15 @@ class Rig:
     requests with the synthetic measurement model for a known true pose."""
 
     def __init__(self, filter_id: str = "f0", gpus=("gpuA",), reply_timeout_ms: float = 250.0, seed: int = 0,
-                 max_in_flight: int = 1, params: FilterParams | None = None, budget_fraction: float | None = 0.8):
+                 max_in_flight: int = 1, params: FilterParams | None = None, budget_fraction: float | None = 0.8,
+                 lockstep: bool = False):
         self.t = 100.0
         self.refused: list[tuple[str, str]] = []
         catalog = ModelCatalog()
         catalog.add(OBJ, grid_codebook())
         self.sched = FilterScheduler(
             FilterOptions(filter_id, params=params or FilterParams(), reply_timeout_ms=reply_timeout_ms, seed=seed,
-                          max_in_flight=max_in_flight, budget_fraction=budget_fraction),
+                          max_in_flight=max_in_flight, budget_fraction=budget_fraction, lockstep=lockstep),
             catalog,
             clock=lambda: self.t,
             wall_ns=lambda: int(self.t * 1e9),
@@ -351,6 +352,43 @@ def test_lost_track_is_searched_and_found_again():
     assert after[-1][0] in ("initialising", "ok"), after
     est = rig.sched.tracks["t1"].tracker.estimate()
     assert np.linalg.norm(est.translation - rig.obj.pose(fid - 1)[:3, 3]) < 0.05
+
+
+@pytest.mark.parametrize("lockstep", [False, True])
+def test_in_lockstep_a_search_frames_pose_goes_out_with_the_searchs_result(lockstep):
+    """A lost track publishes its predicted pose of a frame it searches at once — unless the cameras are in
+    lockstep: then that frame's pose goes out when the search's reply is in (the camera holds the next frame
+    until then), so the frame a find lands on does not depend on how long the search took. Every frame gets
+    exactly one pose either way."""
+    params = FilterParams()
+    rig = Rig(lockstep=lockstep)
+    rig.start()
+    fid = 0
+    for _ in range(3):
+        (send,) = sends(rig.frame(fid))
+        rig.reply(send)
+        fid += 1
+    held = []  # (frame, poses published on the frame's arrival, poses after its search's reply)
+    published: list[int] = []
+    for _ in range(params.lost_after_frames + 2 * params.search_interval_frames + 2):  # the object is gone
+        actions = rig.frame(fid)
+        on_arrival = [p.frame_id for p in poses(actions)]
+        after = []
+        for snd in sends(actions):
+            replied = rig.reply(snd, present=False)
+            if snd.request.support is None:  # a global search
+                after = [p.frame_id for p in poses(replied)]
+                held.append((fid, on_arrival, after))
+            actions += replied
+        published += [p.frame_id for p in poses(actions)]
+        fid += 1
+    assert len(held) >= 2, held
+    for frame, on_arrival, after in held[1:]:  # searches while lost (the first may come before a loss)
+        if lockstep:
+            assert on_arrival == [] and after == [frame], held
+        else:
+            assert on_arrival == [frame] and after == [], held
+    assert sorted(published) == sorted(set(published)) and set(published) >= {h[0] for h in held}
 
 
 def test_refinement_the_agreed_refined_pose_is_published_a_disagreeing_one_is_not():

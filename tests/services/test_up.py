@@ -45,7 +45,7 @@ def test_up_serves_a_track_and_stops_cleanly(tmp_path, mustard_model):
 
 
 def test_a_camera_entry_with_depth_sends_it():
-    """``depth: true`` passes ``--depth``; ``depth: stereo`` also adds the stereo sensor's errors; no entry, no depth."""
+    """``depth: true`` passes ``--depth``; ``depth: stereo`` adds the stereo sensor's errors too; none, no depth."""
     cfg = {"cameras": [{"id": "a", "source": "realsense", "depth": True, "serial": "123"},
                        {"id": "b", "source": "synthetic", "depth": "stereo"}, {"id": "c", "source": "synthetic"}]}
     args = {n: a for n, a in plan(cfg, "x.yaml")}

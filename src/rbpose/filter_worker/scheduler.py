@@ -90,6 +90,10 @@ class FilterOptions:
     # frame scores n_particles — lockstep evaluation turns it off, machine speed must not matter there)
     budget_fraction: float | None = 0.8
     seed: int | None = None
+    # the cameras publish a frame only once every track's pose of the last one is out (lockstep evaluation): a
+    # lost track's pose of a frame it searches then goes out with the search's result instead of at once, so
+    # the frame a find lands on does not depend on how long the search took
+    lockstep: bool = False
 
     def __post_init__(self) -> None:
         keys.check_id(self.filter_id, "filter id")
@@ -325,7 +329,8 @@ class FilterScheduler:
         if tracker.global_search_due:
             if tracker.particles is not None:  # lost: predicted and published while searching
                 tracker.predict_only(dt, info.frame_id)
-                actions.append(self._pose(track, tr, info, status="lost"))
+                if not self.options.lockstep:  # in lockstep the search's reply publishes this frame
+                    actions.append(self._pose(track, tr, info, status="lost"))
             plan = tracker.global_search_plan(info.width, info.height, info.frame_id)
             if plan is not None:
                 actions.append(self._send(track, tr, worker, plan, info, lost_search=True))

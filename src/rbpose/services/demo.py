@@ -28,7 +28,7 @@ from rbpose.common.bus import StopFlag, session
 from rbpose.common.config import BusConfig
 from rbpose.common.paths import model_folder, runs_dir
 
-from .filter_worker import budget_arguments
+from .filter_worker import budget_arguments, lockstep_arguments
 from .launcher import ProcessGroup, bus_env, free_port
 
 log = logging.getLogger("rbpose.demo")
@@ -180,7 +180,8 @@ def _start_processes(group: ProcessGroup, args: argparse.Namespace, folder: Path
     group.start(
         "filter",
         ["filter-worker", "--id", "filter0", "--particles", str(args.particles), "--seed", str(args.seed), *params,
-         *budget_arguments(args.budget, 0.0 if args.lockstep else args.fps)],
+         *budget_arguments(args.budget, 0.0 if args.lockstep else args.fps),
+         *lockstep_arguments(0.0 if args.lockstep else args.fps)],
     )
     group.start("consumer", ["watch", "--record", str(out / "recording")])
     group.start("camera", ["camera", "--source", "synthetic", "--camera", "cam0", *_scene_args(args),

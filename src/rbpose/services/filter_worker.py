@@ -62,6 +62,12 @@ def budget_arguments(budget: str | None, fps: float) -> list[str]:
     return ["--budget", "off"] if fps == 0 else []
 
 
+def lockstep_arguments(fps: float) -> list[str]:
+    """The filter worker's ``--lockstep`` for an evaluation at ``fps`` (0: lockstep, each frame waits for its
+    poses), else nothing."""
+    return ["--lockstep"] if fps == 0 else []
+
+
 def _budget_fraction(given: float | str | None, section: dict) -> float | None:
     """The budget fraction from ``--budget`` (wins), else the config file's ``budget_fraction`` (``off``/null:
     off), else the default 0.8."""
@@ -85,6 +91,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "camera's period, with min_particles to n_particles particles (default 0.8; off: "
                              "always n_particles, as lockstep evaluation runs; docs/algorithm.md §16)")
     parser.add_argument("--seed", type=int, help="random seed (reproducible runs)")
+    parser.add_argument("--lockstep", action="store_true",
+                        help="the cameras publish each frame only once its poses are out (rbpose camera --lockstep): "
+                             "a lost track's pose of a frame it searches goes out with the search's result, so a run "
+                             "does not depend on how long the search took")
     parser.add_argument(
         "--param",
         action="append",
@@ -112,6 +122,7 @@ def run(args: argparse.Namespace) -> int:
         max_in_flight=args.max_in_flight or section.get("max_in_flight", 1),
         budget_fraction=_budget_fraction(args.budget, section),
         seed=args.seed if args.seed is not None else section.get("seed"),
+        lockstep=bool(args.lockstep or section.get("lockstep", False)),
     )
     stop = StopFlag()
     with session(bus_config_from_args(args, role="filter")) as s:

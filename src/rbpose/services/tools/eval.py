@@ -397,6 +397,7 @@ def running_services(plan: EvalPlan, args: argparse.Namespace, out: Path, record
             group.start("filter", ["filter-worker", "--id", "filter0", "--particles", str(args.particles),
                                    "--seed", str(args.seed), "--in-flight", str(getattr(args, "in_flight", 1)),
                                    *filter_worker.budget_arguments(getattr(args, "budget", None), args.fps),
+                                   *filter_worker.lockstep_arguments(args.fps),
                                    *(f"--param={p}" for p in getattr(args, "param", []))])
             if recorder:
                 group.start("consumer", ["watch", "--record", str(out / "recording"), "--quiet"])
