@@ -296,13 +296,13 @@ def test_a_frame_with_depth_gets_depth_scores_and_one_without_none(worker, rende
                what=f"the depth views of {info.name} (loaded from the cache, or rendered once)")
     t = T[:3, :3] @ info.center_m + T[:3, 3]
     tr = np.array([t, t + [0, 0, 0.02], t - [0, 0, 0.02]], np.float32)
-    with CameraClient("camD", session=c) as cam:
+    with CameraClient("camDepth", session=c) as cam:
         wait_for_matching(cam, what="the GPU worker")
         fid = cam.publish(rgb, K, depth=depth)
-        wait_until(lambda: w.frames.get("camD", fid) is not None, 20, what="the depth frame at the worker")
+        wait_until(lambda: w.frames.get("camDepth", fid) is not None, 20, what="the depth frame at the worker")
         fid_plain = _publish(cam, rgb, w)
-        rep = score(c, ScoreRequest(50, "td", info.name, "camD", fid, tr, top_k=2))
-        plain = score(c, ScoreRequest(51, "td", info.name, "camD", fid_plain, tr, top_k=2))
+        rep = score(c, ScoreRequest(50, "td", info.name, "camDepth", fid, tr, top_k=2))
+        plain = score(c, ScoreRequest(51, "td", info.name, "camDepth", fid_plain, tr, top_k=2))
     assert rep.ok and rep.depth_scores is not None and rep.depth_scores.shape == (3,) and "depth" in rep.timings_ms
     assert rep.depth_scores[0] > rep.depth_scores[1] + 0.2 and rep.depth_scores[0] > rep.depth_scores[2] + 0.2
     assert plain.ok and plain.depth_scores is None and "depth" not in plain.timings_ms

@@ -157,34 +157,25 @@ def ensure_depth_views(model_folder: str | os.PathLike, spacing_deg: float, size
                        progress: bool = False) -> DepthViews:
     """The depth views of a model folder's codebook grid, rendered from its mesh into
     :func:`depth_views_location` on first use (file-locked; a damaged file is rebuilt)."""
-    import fcntl
     import logging
 
     from rbpose.aae.model import read_model_json
     from rbpose.aae.model_folder import geometry_from_meta
     from rbpose.aae.target_object import object_from_meta
     from rbpose.aae.views import ViewRenderer
+    from rbpose.common.cache import load_or_build
 
     where = depth_views_location(model_folder, spacing_deg, size)
-    try:
-        return DepthViews.load(where)
-    except FileNotFoundError:
-        pass
-    except ValueError as exc:
-        logging.getLogger("rbpose.aae").warning("rebuilding %s", exc)
-    where.parent.mkdir(parents=True, exist_ok=True)
-    with open(where.with_name(f".{where.name}.lock"), "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        try:
-            return DepthViews.load(where)
-        except (FileNotFoundError, ValueError):
-            pass
+
+    def build() -> DepthViews:
         meta = read_model_json(model_folder)
-        target = object_from_meta(meta["object"])
-        vr = ViewRenderer(target.render_mesh, geometry_from_meta(meta))
+        vr = ViewRenderer(object_from_meta(meta["object"]).render_mesh, geometry_from_meta(meta))
         try:
             views = render_depth_views(vr, spacing_deg, size, progress)
         finally:
             vr.close()
         views.save(where)
         return views
+
+    return load_or_build(lambda: DepthViews.load(where), build, where.with_name(f".{where.name}.lock"),
+                         logging.getLogger("rbpose.aae"))

@@ -25,13 +25,14 @@ from __future__ import annotations
 
 import logging
 import os
-import threading
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from rbpose.common.roi import CropGeometry, HasCropGeometry, camera, check_translations, crop_homographies
+
+from .on_demand import BuiltOnDemand
 
 log = logging.getLogger("rbpose.gpu_worker.depth")
 
@@ -182,67 +183,25 @@ class DepthScoring:
 
     def __init__(self, folders: dict[str, tuple[str | os.PathLike, float]], params: DepthParams = DepthParams(),
                  build: bool = True) -> None:
+        from rbpose.aae.depth_views import DepthViews, depth_views_location, ensure_depth_views
+
         self.folders = {k: (Path(f), float(s)) for k, (f, s) in folders.items()}
         self.params = params
-        self.build = build
-        self._views: dict[str, object | None] = {}
-        self._building: set[str] = set()
-        self._lock = threading.Lock()
+        self._views: BuiltOnDemand[TemplateCache] = BuiltOnDemand(
+            self.folders,
+            lambda name: TemplateCache(DepthViews.load(depth_views_location(*self.folders[name])), params.ring_px),
+            lambda name: TemplateCache(ensure_depth_views(*self.folders[name]), params.ring_px),
+            "depth views (depth term)", log, build_missing=build)
         self.counters = {"scored": 0, "unavailable": 0}
-
-    def _cached(self, views) -> TemplateCache:
-        return TemplateCache(views, self.params.ring_px)
 
     def load_cached(self) -> list[str]:
         """Load the depth views already in the cache (no build); the objects that have them."""
-        from rbpose.aae.depth_views import DepthViews, depth_views_location
-
-        for name, (folder, spacing) in self.folders.items():
-            with self._lock:
-                if name in self._views:
-                    continue
-                try:
-                    self._views[name] = self._cached(DepthViews.load(depth_views_location(folder, spacing)))
-                except Exception:  # noqa: BLE001 - missing or damaged: built on first use
-                    pass
-        return sorted(k for k, v in self._views.items() if v is not None)
+        return self._views.preload()
 
     def views(self, name: str) -> TemplateCache | None:
         """The object's depth views (in their template cache), or None while they are missing (a build is then
         started)."""
-        from rbpose.aae.depth_views import DepthViews, depth_views_location, ensure_depth_views
-
-        with self._lock:
-            if name in self._views:
-                return self._views[name]
-            if name not in self.folders or name in self._building:
-                return None
-            folder, spacing = self.folders[name]
-            try:
-                self._views[name] = self._cached(DepthViews.load(depth_views_location(folder, spacing)))
-                return self._views[name]
-            except (FileNotFoundError, ValueError):
-                pass
-            except Exception as exc:  # noqa: BLE001 - an unreadable model.json: no depth for it
-                log.warning("%s: no depth term (%s)", name, exc)
-                self._views[name] = None
-                return None
-            if not self.build:
-                return None
-            self._building.add(name)
-
-        def build() -> None:
-            try:
-                made = self._cached(ensure_depth_views(folder, spacing))
-            except Exception as exc:  # noqa: BLE001 - no mesh here, no renderer, ...
-                log.warning("%s: could not render its depth views, no depth term (%s)", name, exc)
-                made = None
-            with self._lock:
-                self._views[name] = made
-                self._building.discard(name)
-
-        threading.Thread(target=build, name=f"depth-views-{name}", daemon=True).start()
-        return None
+        return self._views.get(name)
 
     def score(self, name: str, depth: np.ndarray, K: np.ndarray, translations: np.ndarray, rotations: np.ndarray,
               geometry: HasCropGeometry, n_rotations: int) -> np.ndarray | None:
@@ -253,8 +212,7 @@ class DepthScoring:
             if views is not None:
                 log.warning("%s: depth views of %d rotations for a codebook of %d: no depth term", name,
                             views.views.size, n_rotations)
-                with self._lock:
-                    self._views[name] = None
+                self._views.drop(name)
             self.counters["unavailable"] += 1
             return None
         try:

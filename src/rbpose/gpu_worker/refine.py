@@ -15,13 +15,14 @@ from __future__ import annotations
 
 import logging
 import os
-import threading
 from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
 
 from rbpose.region.refiner import ColourHistograms, RefineResult, RegionRefiner
+
+from .on_demand import BuiltOnDemand
 
 log = logging.getLogger("rbpose.gpu_worker.refine")
 
@@ -32,52 +33,21 @@ class RefinementService:
     """Refiners of the objects of ``folders`` ({object name: model folder}), loaded or built on demand."""
 
     def __init__(self, folders: dict[str, str | os.PathLike], max_tracks: int = 512, build: bool = True) -> None:
+        from rbpose.region.viewpoints import ViewpointModel, ensure_viewpoint_model, viewpoint_location
+
         self.folders = {k: Path(v) for k, v in folders.items()}
         self.max_tracks = max_tracks
-        self.build = build
-        self._refiners: dict[str, RegionRefiner | None] = {}
-        self._building: set[str] = set()
-        self._lock = threading.Lock()
+        self._refiners: BuiltOnDemand[RegionRefiner] = BuiltOnDemand(
+            self.folders,
+            lambda name: RegionRefiner(ViewpointModel.load(viewpoint_location(self.folders[name]))),
+            lambda name: RegionRefiner(ensure_viewpoint_model(self.folders[name], progress=False)),
+            "viewpoint model (region-based refinement)", log, build_missing=build)
         self._histograms: OrderedDict[str, ColourHistograms] = OrderedDict()
         self.counters = {"refined": 0, "unavailable": 0, "failed": 0}
 
     def refiner(self, name: str) -> RegionRefiner | None:
         """The object's refiner, or None while its viewpoint model is missing (a build is then started)."""
-        from rbpose.region.viewpoints import ViewpointModel, ensure_viewpoint_model, viewpoint_location
-
-        with self._lock:
-            if name in self._refiners:
-                return self._refiners[name]
-            folder = self.folders.get(name)
-            if folder is None or name in self._building:
-                return None
-            try:
-                model = ViewpointModel.load(viewpoint_location(folder))
-            except (FileNotFoundError, ValueError):
-                model = None
-            except Exception as exc:  # noqa: BLE001 - an unreadable model.json: no refinement for it
-                log.warning("%s: no region-based refinement (%s)", name, exc)
-                self._refiners[name] = None
-                return None
-            if model is not None:
-                self._refiners[name] = RegionRefiner(model)
-                return self._refiners[name]
-            if not self.build:
-                return None
-            self._building.add(name)
-
-        def build() -> None:
-            try:
-                made = RegionRefiner(ensure_viewpoint_model(folder, progress=False))
-            except Exception as exc:  # noqa: BLE001 - no mesh on this machine, a renderer missing, ...
-                log.warning("%s: could not build its viewpoint model, no region-based refinement (%s)", name, exc)
-                made = None
-            with self._lock:
-                self._refiners[name] = made
-                self._building.discard(name)
-
-        threading.Thread(target=build, name=f"viewpoints-{name}", daemon=True).start()
-        return None
+        return self._refiners.get(name)
 
     def refine(self, track: str, name: str, image, K: np.ndarray, T0: np.ndarray) -> tuple[RefineResult | None, bool]:
         """Refine ``T0`` (4, 4) of ``track``'s object ``name`` on ``image`` (H, W, 3) uint8 (numpy or a

@@ -239,33 +239,23 @@ def viewpoint_location(model_folder: str | os.PathLike) -> Path:
 def ensure_viewpoint_model(model_folder: str | os.PathLike, progress: bool = True) -> ViewpointModel:
     """The viewpoint model of a model folder, built from its mesh into :func:`viewpoint_location` on first use
     (file-locked, so concurrent processes build it once; a damaged file is rebuilt)."""
-    import fcntl
     import logging
 
     from rbpose.aae.model import read_model_json
     from rbpose.aae.model_folder import geometry_from_meta
     from rbpose.aae.target_object import object_from_meta
+    from rbpose.common.cache import load_or_build
 
     where = viewpoint_location(model_folder)
-    try:
-        return ViewpointModel.load(where)
-    except FileNotFoundError:
-        pass
-    except ValueError as exc:
-        logging.getLogger("rbpose.region").warning("rebuilding %s", exc)
-    where.mkdir(parents=True, exist_ok=True)
-    with open(where / f".{VIEWPOINTS_NPZ}.lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        try:
-            return ViewpointModel.load(where)
-        except (FileNotFoundError, ValueError):
-            pass
+    logger = logging.getLogger("rbpose.region")
+
+    def build() -> ViewpointModel:
         meta = read_model_json(model_folder)
         target = object_from_meta(meta["object"])
         center = np.asarray(geometry_from_meta(meta).center_m, np.float64)
-        logging.getLogger("rbpose.region").warning("building the viewpoint model of %s into %s (once)",
-                                                   target.name, where)
-        model = build_viewpoint_model(target.render_mesh, target.name, center, target.diameter_m,
-                                      progress=progress)
+        logger.warning("building the viewpoint model of %s into %s (once)", target.name, where)
+        model = build_viewpoint_model(target.render_mesh, target.name, center, target.diameter_m, progress=progress)
         model.save(where)
         return model
+
+    return load_or_build(lambda: ViewpointModel.load(where), build, where / f".{VIEWPOINTS_NPZ}.lock", logger)
