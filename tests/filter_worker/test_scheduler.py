@@ -91,6 +91,14 @@ class Rig:
     def reply(self, send: SendScore, present: bool = True, encode_ms: float = 15.0) -> list:
         return self.sched.on_reply(send.track, send.request.request_id, self.answer(send, present, encode_ms))
 
+    def tracked(self, frames: int) -> int:
+        """Start the track and track it on frames 0 .. ``frames`` − 1, each answered; the next frame id."""
+        self.start()
+        for fid in range(frames):
+            (send,) = sends(self.frame(fid))
+            self.reply(send)
+        return frames
+
 
 def sends(actions) -> list[SendScore]:
     return [a for a in actions if isinstance(a, SendScore)]
@@ -247,10 +255,7 @@ def test_worker_failover_and_no_worker():
 
 def test_duplicate_and_older_frames_are_ignored_and_a_gap_uses_the_real_interval():
     rig = Rig()
-    rig.start()
-    for fid in (0, 1, 2):
-        (send,) = sends(rig.frame(fid))
-        rig.reply(send)
+    rig.tracked(3)
     assert rig.frame(2) == [] and rig.frame(1) == []
     c = rig.sched.tracks["t1"].counters
     assert c["duplicate_frames"] == 1 and c["old_frames"] == 1
@@ -321,12 +326,7 @@ def test_lost_track_is_searched_and_found_again():
     # A measurement whose peak is as wide as the coarse search grid's cells (the default synthetic one is
     # sharper than the grid: it would be missed by every search, which is the grid's business, not this test's).
     rig.model = SyntheticSimilarity(grid_codebook(), K, centre_sigma=0.4, scale_sigma=0.3)
-    rig.start()
-    fid = 0
-    for _ in range(3):
-        (send,) = sends(rig.frame(fid))
-        rig.reply(send)
-        fid += 1
+    fid = rig.tracked(3)
     statuses, searches = [], []
     for _ in range(params.lost_after_frames + 2 * params.search_interval_frames + 2):  # the object is gone
         actions = rig.frame(fid)
@@ -362,12 +362,7 @@ def test_in_lockstep_a_search_frames_pose_goes_out_with_the_searchs_result(locks
     exactly one pose either way."""
     params = FilterParams()
     rig = Rig(lockstep=lockstep)
-    rig.start()
-    fid = 0
-    for _ in range(3):
-        (send,) = sends(rig.frame(fid))
-        rig.reply(send)
-        fid += 1
+    fid = rig.tracked(3)
     held = []  # (frame, poses published on the frame's arrival, poses after its search's reply)
     published: list[int] = []
     for _ in range(params.lost_after_frames + 2 * params.search_interval_frames + 2):  # the object is gone

@@ -75,11 +75,7 @@ class DepthViews:
         gammas = torch.from_numpy(self.inplane_deg[idx % n_ip].astype(np.float32))
         with torch.no_grad():
             warped = inplane_warp(torch.from_numpy(stack), gammas).numpy()
-        cover = warped[:, 1]
-        out = np.full(cover.shape, np.nan, np.float32)
-        ok = cover >= _MIN_COVER
-        out[ok] = warped[:, 0][ok] / cover[ok]
-        return out
+        return _covered_mean(warped[:, 0], warped[:, 1])
 
     def save(self, path: str | os.PathLike) -> None:
         path = Path(path)
@@ -112,17 +108,22 @@ def _depth_offsets(view_renderer, R: np.ndarray, size: int) -> np.ndarray:
 
     g = view_renderer.geometry
     r = g.render_size
-    f, c = g.f_ref_px * r / g.crop_side_px, (r - 1) / 2.0
-    K = np.array([[f, 0.0, c], [0.0, f, c], [0.0, 0.0, 1.0]])
-    out = view_renderer.renderer.render([(view_renderer.mesh, g.pose(R))], K, width=r, height=r, depth_only=True)
+    out = view_renderer.renderer.render([(view_renderer.mesh, g.pose(R))], g.render_K(), width=r, height=r,
+                                        depth_only=True)
     m = (out.depth > 0).astype(np.float32)
     dm = np.where(m > 0, out.depth - g.d_render_m, 0.0).astype(np.float32)
-    cover = cv2.resize(m, (size, size), interpolation=cv2.INTER_AREA)
-    mean = cv2.resize(dm, (size, size), interpolation=cv2.INTER_AREA)
-    res = np.full((size, size), np.nan, np.float32)
+    area = (size, size)
+    return _covered_mean(cv2.resize(dm, area, interpolation=cv2.INTER_AREA),
+                         cv2.resize(m, area, interpolation=cv2.INTER_AREA)).astype(np.float16)
+
+
+def _covered_mean(masked_sum: np.ndarray, cover: np.ndarray) -> np.ndarray:
+    """Depth offsets (float32) from the resampled ``δ · m`` and object cover ``m`` (same shape): their ratio where
+    at least half a pixel is covered, NaN elsewhere (so depth never blends with the empty background)."""
+    out = np.full(cover.shape, np.nan, np.float32)
     ok = cover >= _MIN_COVER
-    res[ok] = mean[ok] / cover[ok]
-    return res.astype(np.float16)
+    out[ok] = masked_sum[ok] / cover[ok]
+    return out
 
 
 def render_depth_views(view_renderer, spacing_deg: float, size: int = DEPTH_VIEW_SIZE,

@@ -209,6 +209,7 @@ class Lifecycle:
         p = self.params
         self.confidence = float(confidence)
         self.measured_last = True
+        confident = confidence >= p.confidence_threshold and not depth_bad
         outcomes: tuple[Outcome, ...] = ()
         if self.probation_left > 0:
             if confidence >= self.reference - p.confirm_margin:
@@ -220,10 +221,10 @@ class Lifecycle:
                     self._go(Event.REJECTED)
                     self.frames_since_search = p.search_interval_frames  # search again at once
                     return (Outcome.REJECTED,)
-        elif self.phase is Phase.TRACKING and confidence >= p.confidence_threshold and not depth_bad:
+        elif self.phase is Phase.TRACKING and confident:
             ref = self.reference
             self.reference = float(confidence) if ref is None else 0.9 * ref + 0.1 * float(confidence)
-        if confidence >= p.confidence_threshold and not depth_bad:
+        if confident:
             self.bad_frames = 0
             self._go(Event.CONFIDENT)
             return outcomes

@@ -648,7 +648,7 @@ def _depth_agreement(scores: Scores, weights: np.ndarray) -> float | None:
         return None
     have = scores.depth >= 0
     mass = float(weights[have].sum())
-    if not have.any() or mass <= 0:
+    if mass <= 0:  # no particle with a score (or none with weight)
         return None
     return float(weights[have] @ scores.depth[have]) / mass
 

@@ -91,10 +91,13 @@ def observed_ranges(depth: np.ndarray, K: np.ndarray, translations: np.ndarray, 
     return (z * along).astype(np.float32).reshape(n, size, size)
 
 
-def _max_filter(a: np.ndarray, k: int) -> np.ndarray:
-    """The k × k maximum (N, s, s) of each image of ``a`` (N, s, s) float32 (-inf padding)."""
+def _ring_adjacent(surface: np.ndarray, ring_px: int) -> np.ndarray:
+    """For every pixel of ``surface`` (N, s, s) (distances or offsets, NaN off the object), the farthest object
+    value within ``ring_px`` pixels (a (2 ring_px + 1)² maximum filter), -inf where no object pixel is that near."""
     import torch
 
+    k = 2 * ring_px + 1
+    a = np.where(np.isfinite(surface), surface, -np.inf).astype(np.float32)
     with torch.no_grad():
         t = torch.from_numpy(np.ascontiguousarray(a))[:, None]
         return torch.nn.functional.max_pool2d(t, k, stride=1, padding=k // 2)[:, 0].numpy()
@@ -122,7 +125,7 @@ def depth_agreement(observed: np.ndarray, expected: np.ndarray, params: DepthPar
         # background behind (0); the same surface continuing is a miss (1); nearer is an occluder
         # (occluded_error).
         if adjacent is None:
-            adjacent = _max_filter(np.where(on_object, expected, -np.inf).astype(np.float32), 2 * params.ring_px + 1)
+            adjacent = _ring_adjacent(expected, params.ring_px)
         ring = ~on_object & np.isfinite(adjacent)
         d_ring = observed - np.where(ring, adjacent, 0.0)
         err[ring] = 0.0
@@ -157,8 +160,7 @@ class TemplateCache:
             off = self.views.templates(missing)
             self._offsets[missing] = off
             if self.ring_px > 0:
-                k = 2 * self.ring_px + 1
-                self._adjacent[missing] = _max_filter(np.where(np.isfinite(off), off, -np.inf).astype(np.float32), k)
+                self._adjacent[missing] = _ring_adjacent(off, self.ring_px)
             self._filled[missing] = True
         return self._offsets[idx].astype(np.float32), self._adjacent[idx].astype(np.float32)
 

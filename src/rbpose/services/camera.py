@@ -34,6 +34,7 @@ from rbpose.common.bus import StopFlag, session
 from rbpose.common.config import add_bus_arguments, bus_config_from_args
 from rbpose.common.geometry import matrix_to_quaternion
 from rbpose.proto import ObjectPose
+from rbpose.scene.depth_sensor import DEPTH_NOISE_MODELS
 
 log = logging.getLogger("rbpose.camera")
 
@@ -156,6 +157,12 @@ def realsense_frames(args: argparse.Namespace) -> Iterator[CameraFrame]:
 SOURCES = ("synthetic", "video", "images", "bop", "device", "realsense", "mcap")
 
 
+def depth_arguments(args: argparse.Namespace) -> list[str]:
+    """The camera flags that pass a command's ``--depth`` / ``--depth-noise`` on (``eval``, ``bench accuracy``,
+    ``demo`` take the same two), or nothing without ``--depth``."""
+    return ["--depth", "--depth-noise", args.depth_noise] if args.depth else []
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_bus_arguments(parser)
     parser.add_argument("--source", choices=SOURCES, default="synthetic")
@@ -168,7 +175,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--jpeg", type=int, metavar="QUALITY", help="send JPEG instead of raw RGB")
     parser.add_argument("--depth", action="store_true",
                         help="send depth when the source has it (realsense: stream depth aligned to colour)")
-    parser.add_argument("--depth-noise", choices=("none", "stereo"), default="none",
+    parser.add_argument("--depth-noise", choices=DEPTH_NOISE_MODELS, default="none",
                         help="with --depth: add a stereo depth camera's errors to the source's depth (z² noise, "
                              "1 mm steps, holes at edges and on dark surfaces; rbpose.scene.depth_sensor), seeded "
                              "per frame by --seed (default none: the depth as the source has it)")

@@ -27,7 +27,9 @@ import numpy as np
 from rbpose.common.bus import StopFlag, session
 from rbpose.common.config import BusConfig
 from rbpose.common.paths import model_folder, runs_dir
+from rbpose.scene.depth_sensor import DEPTH_NOISE_MODELS
 
+from .camera import depth_arguments
 from .filter_worker import budget_arguments, lockstep_arguments
 from .launcher import ProcessGroup, bus_env, free_port
 
@@ -74,7 +76,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--depth", action="store_true",
                         help="the camera sends the scene's depth too: RGB-D tracking (docs/algorithm.md §18)")
-    parser.add_argument("--depth-noise", choices=("none", "stereo"), default="none",
+    parser.add_argument("--depth-noise", choices=DEPTH_NOISE_MODELS, default="none",
                         help="with --depth: add a stereo depth camera's errors (rbpose camera --depth-noise)")
 
 
@@ -186,7 +188,7 @@ def _start_processes(group: ProcessGroup, args: argparse.Namespace, folder: Path
     group.start("consumer", ["watch", "--record", str(out / "recording")])
     group.start("camera", ["camera", "--source", "synthetic", "--camera", "cam0", *_scene_args(args),
                            "--wait-roles", "gpu,filter,consumer", *(["--lockstep", "5"] if args.lockstep else []),
-                           *(["--depth", "--depth-noise", args.depth_noise] if args.depth else [])])
+                           *depth_arguments(args)])
 
 
 def _track(hub, group: ProcessGroup, args: argparse.Namespace, scene, T0, stop: StopFlag, out: Path) -> bool:

@@ -33,6 +33,8 @@ from pathlib import Path
 import numpy as np
 
 from rbpose.common.machine import machine_info
+from rbpose.scene.depth_sensor import DEPTH_NOISE_MODELS
+from rbpose.services.camera import depth_arguments
 
 __all__ = ["add_arguments", "run", "score_family", "summarise_rows", "markdown_section"]
 
@@ -56,7 +58,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the filter's compute budget (as rbpose eval --budget; default off in lockstep)")
     parser.add_argument("--depth", action="store_true",
                         help="frames carry the scenes' depth (as rbpose eval --depth): RGB-D tracking")
-    parser.add_argument("--depth-noise", choices=("none", "stereo"), default="none",
+    parser.add_argument("--depth-noise", choices=DEPTH_NOISE_MODELS, default="none",
                         help="with --depth: add a stereo sensor's errors to the scenes' depth (rbpose camera "
                              "--depth-noise; default none: the scenes' depth, Gaussian σ 1–3 mm)")
     parser.add_argument("--lost-within", type=int, default=30, help="frames after a slide-off (default 30)")
@@ -273,7 +275,7 @@ def _run_eval(dataset: Path, out: Path, scene_ids: list[int], obj_ids: list[int]
            "--init", "first-pose", "--fps", f"{args.fps:g}", "--particles", str(args.particles), "--out", str(out),
            "--no-plots", "--no-bop-metrics", "--json", "--in-flight", str(args.in_flight),
            *(f"--param={p}" for p in args.param), *(["--budget", args.budget] if args.budget else []),
-           *(["--depth", "--depth-noise", args.depth_noise] if args.depth else [])]
+           *depth_arguments(args)]
     env = dict(os.environ)
     env.setdefault("PYOPENGL_PLATFORM", "egl")
     env.setdefault("OMP_WAIT_POLICY", "PASSIVE")

@@ -40,7 +40,9 @@ from rbpose.common.bus import StopFlag, session
 from rbpose.common.config import BusConfig
 from rbpose.common.paths import model_folder, runs_dir
 from rbpose.evaluation.bop_eval import ObjectSpec, camera_id, track_id
+from rbpose.scene.depth_sensor import DEPTH_NOISE_MODELS
 from rbpose.services import filter_worker
+from rbpose.services.camera import depth_arguments
 from rbpose.services.launcher import ProcessGroup, bus_env, free_port
 
 log = logging.getLogger("rbpose.eval")
@@ -75,7 +77,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--depth", action="store_true",
                         help="send the dataset's depth images with the frames (the RGB-D likelihood, "
                              "docs/algorithm.md §18)")
-    parser.add_argument("--depth-noise", choices=("none", "stereo"), default="none",
+    parser.add_argument("--depth-noise", choices=DEPTH_NOISE_MODELS, default="none",
                         help="with --depth: the camera adds a stereo sensor's errors (rbpose camera --depth-noise)")
     parser.add_argument("--no-bop-metrics", dest="bop_metrics", action="store_false", help="skip MSSD / MSPD")
     parser.add_argument("--no-plots", dest="plots", action="store_false", help="skip the plots")
@@ -449,7 +451,7 @@ def play(plan: EvalPlan, args: argparse.Namespace, out: Path) -> list[str]:
                 group.start(name, ["camera", "--source", "bop", "--path", str(plan.camera_path), "--scene",
                                    str(sp.scene_id), "--camera", sp.camera, "--fps", str(args.fps),
                                    "--wait-roles", "gpu,filter,consumer",
-                                   *(["--depth", "--depth-noise", args.depth_noise] if args.depth else []),
+                                   *depth_arguments(args),
                                    # as fast as possible = each frame once its poses are out (lockstep)
                                    *(["--lockstep", "10"] if args.fps == 0 else [])])
                 n = len(sp.image_ids)
