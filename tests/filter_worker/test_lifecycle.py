@@ -198,3 +198,56 @@ def test_a_frame_whose_depth_disagrees_is_bad_whatever_its_similarity():
     off.start(from_outside=True)
     off.measured(GOOD, 0.0)
     assert off.status == "ok"  # depth_ok_min None: the depth agreement plays no part
+
+
+def test_a_frame_whose_depth_agrees_holds_the_track_but_is_ok_only_by_its_colour():
+    """depth_hold_min (docs/algorithm.md §18.2): frames whose colour is washed out (similarity below the
+    confidence threshold) but whose depth agrees keep the track alive — `stale`, never `ok`, the level left
+    alone; the same frames without depth lose it."""
+    p = P.override(depth_ok_min=0.55, depth_hold_min=0.7)
+    assert FilterParams().depth_hold_min is not None  # on by default
+    held, plain = Lifecycle(p), Lifecycle(p)
+    for life in (held, plain):
+        life.start(from_outside=True)
+        life.measured(GOOD, 0.9)
+        life.measured(GOOD, 0.9)
+    for _ in range(3 * p.lost_after_frames):
+        assert held.measured(BAD, 0.8) == ()
+        assert held.status == "stale" and held.phase is Phase.TRACKING
+        if not plain.lost:  # lost tracks are not measured
+            plain.measured(BAD, None)
+    assert plain.lost
+    assert held.reference == pytest.approx(GOOD)
+    held.measured(GOOD, 0.8)
+    assert held.status == "ok"
+    # Between the floors the depth neither holds nor condemns: the colour decides, as without depth.
+    middle = Lifecycle(p)
+    middle.start(from_outside=True)
+    middle.measured(GOOD, 0.65)
+    assert middle.status == "ok"
+    outcomes = [middle.measured(BAD, 0.65) for _ in range(p.lost_after_frames)]
+    assert outcomes[-1] == (Outcome.LOST,)
+
+
+def test_a_find_on_probation_is_confirmed_by_its_depth_and_refused_by_it():
+    """A find whose colour never reaches the old level (the light changed) is confirmed when its depth agrees
+    (≥ depth_hold_min); a find whose colour reaches the level but whose depth disagrees (< depth_ok_min) is not."""
+    p = P.override(depth_ok_min=0.55, depth_hold_min=0.7)
+
+    def on_probation() -> Lifecycle:
+        life = Lifecycle(p)
+        life.start(from_outside=True)
+        for _ in range(3):
+            life.measured(0.98, 0.9)
+        life.start(from_outside=False)
+        life.found()
+        assert life.probation_left == p.confirm_frames
+        return life
+
+    dim = on_probation()
+    assert dim.measured(0.86, 0.85) == (Outcome.CONFIRMED,)
+    assert dim.probation_left == 0
+    flat = on_probation()
+    outcomes = [flat.measured(0.98, 0.4) for _ in range(p.confirm_frames)]
+    assert Outcome.CONFIRMED not in [o for out in outcomes for o in out]
+    assert outcomes[-1] == (Outcome.REJECTED,) and flat.lost

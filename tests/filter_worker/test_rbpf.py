@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -451,15 +453,18 @@ def test_a_plan_for_fewer_or_more_particles_resamples_to_that_count_and_keeps_tr
     assert np.linalg.norm(est.translation - T[:3, 3]) < 0.02 and est.status == "ok"
 
 
-def _with_depth(result: SimilarityScores, depth: np.ndarray | None):
-    """The synthetic reply as a decoded ScoreReply carries it: with a ``depth_scores`` attribute."""
+def _with_depth(result: SimilarityScores, depth: np.ndarray | None, translations: np.ndarray | None = None):
+    """The synthetic reply as a decoded ScoreReply carries it: with a ``depth_scores`` attribute (and the
+    ``translations`` scored, when the scorer moved them onto the surface)."""
     import dataclasses
 
     @dataclasses.dataclass
     class WithDepth(SimilarityScores):
         depth_scores: np.ndarray | None = None
+        translations: np.ndarray | None = None
 
-    return WithDepth(result.support_sims, result.top_idx, result.top_sims, result.best, depth_scores=depth)
+    return WithDepth(result.support_sims, result.top_idx, result.top_sims, result.best, depth_scores=depth,
+                     translations=translations)
 
 
 def _run_with_depth(params: FilterParams, depth_of, frames: int = 30, seed: int = 4,
@@ -527,3 +532,50 @@ def test_bad_depth_scores_are_refused():
         with pytest.raises(ScoreError, match=what):
             tracker.update(_with_depth(res, bad), 1)
     assert tracker.update(_with_depth(res, np.full(n, 0.5)), 1)
+
+
+def test_a_search_find_whose_depth_disagrees_is_no_find():
+    """A global search whose colour finds the object where the frame's depth says no such surface is (every
+    candidate's depth agreement 0.3 < depth_ok_min) is a miss: nothing starts; the same find with agreeing depth
+    starts the track, its first frame measured with that depth (docs/algorithm.md §18.2)."""
+    rng = np.random.default_rng(5)
+    model = SyntheticSimilarity(grid_codebook(), K)
+    obj = MovingObject(seed=8, t0=(0.0, 0.0, 0.75))
+    tracker = _tracker(FilterParams(search_threshold=0.5, search_refine_frac=0.0))  # particles from the find
+    plan = tracker.global_search_plan(WIDTH, HEIGHT, 0)
+    n = plan.translations.shape[0]
+    res = score(model, plan, obj.pose(0), rng)
+    assert not tracker.accept_global_search(_with_depth(res, np.full(n, 0.3)), 0)
+    assert tracker.counters["depth_refused_finds"] == 1 and tracker.counters["search_misses"] == 1
+    assert tracker.global_search_due and tracker.status == "initialising"
+    assert not plan.on_surface  # before any reply said the frames have depth
+    plan = tracker.global_search_plan(WIDTH, HEIGHT, 1)
+    assert plan.on_surface and np.unique(plan.translations[:, 2]).size == 1  # one layer, moved by the scorer
+    T = obj.pose(1)
+    moved = plan.translations * (T[2, 3] / plan.translations[:, 2])[:, None]  # the scorer: onto the surface
+    res = score(model, dataclasses.replace(plan, translations=moved.astype(np.float32)), T, rng)
+    assert tracker.accept_global_search(_with_depth(res, np.full(moved.shape[0], 0.9), moved), 1)
+    assert tracker.life.depth_agreement == pytest.approx(0.9)
+    # the particles start where the scorer scored the candidates: at the object's depth ± surface_depth_spread_m
+    z = tracker.particles.uvz[:, 2]
+    assert np.abs(z - T[2, 3]).max() <= tracker.params.surface_depth_spread_m + 1e-9
+
+
+def test_a_box_start_takes_its_depth_from_the_surface_the_scorer_found():
+    """A box start's candidates span ± box_depth_spread in depth; the scorer moves them onto the observed surface
+    (docs/algorithm.md §18.5) and says where: the particles start there, ± surface_depth_spread_m, not over the
+    box's depth range."""
+    rng = np.random.default_rng(0)
+    obj = MovingObject(seed=3)
+    model = SyntheticSimilarity(grid_codebook(), K)
+    tracker = _tracker()
+    tracker.init_from_box(*_box_around(obj.pose(0)))
+    plan = tracker.plan(DT, 1)
+    assert plan.kind == "init" and plan.on_surface
+    T = obj.pose(1)
+    moved = (plan.translations * (T[2, 3] / plan.translations[:, 2])[:, None]).astype(np.float32)
+    res = score(model, dataclasses.replace(plan, translations=moved), T, rng)
+    assert tracker.update(_with_depth(res, np.full(moved.shape[0], 0.9), moved), 1)
+    z = tracker.particles.uvz[:, 2]
+    assert np.abs(z - T[2, 3]).max() <= tracker.params.surface_depth_spread_m + 1e-9
+    assert abs(tracker.estimate().translation[2] - T[2, 3]) < 0.01

@@ -117,3 +117,32 @@ def test_a_chain_the_filter_agreed_with_is_held_for_a_few_frames_when_the_filter
     # a chain whose contour is lost is not held
     assert chain.fuse(_pose(), 0.9, 5, _estimate(est), hold, D, None, CENTER)
     assert not chain.fuse(_pose(), 0.2, 6, away, hold, D, None, CENTER) and chain.pose is None
+
+
+def test_with_depth_the_refined_pose_keeps_its_direction_and_rotation_and_takes_the_filters_range():
+    """docs/algorithm.md §18.5: a refined pose 1.5 cm too deep along its ray, on a frame the filter weighed with
+    depth, is published at the filter's range (its reference point's distance) with the refiner's rotation and
+    line of sight; without depth, or with refine_range_from_depth off, exactly as refined. The gates judge the pose
+    as refined."""
+    est = _pose((0, 0, 0), (0.05, -0.02, 0.8))
+    c_est = est[:3, :3] @ CENTER + est[:3, 3]
+    R = axis_angle_to_matrix(np.radians([4.0, 0, 0]))
+    c_ref = c_est * (1.0 + 0.015 / np.linalg.norm(c_est))  # 1.5 cm deeper along the same ray
+    c_ref = c_ref + np.array([0.001, 0.0, 0.0])  # and 1 mm across it
+    refined = pose_matrix(R, c_ref - R @ CENTER)
+    chain = RefinedChain()
+    assert chain.fuse(refined, 0.9, 1, _estimate(est), P, D, None, CENTER, measured_depth=True)
+    out = chain.pose_for(1)
+    c_out = out[:3, :3] @ CENTER + out[:3, 3]
+    assert np.allclose(out[:3, :3], R)
+    assert np.linalg.norm(c_out) == pytest.approx(np.linalg.norm(c_est))
+    assert np.allclose(c_out / np.linalg.norm(c_out), c_ref / np.linalg.norm(c_ref))
+    for params, depth in ((P, False), (P.override(refine_range_from_depth=False), True)):
+        plain = RefinedChain()
+        assert plain.fuse(refined, 0.9, 1, _estimate(est), params, D, None, CENTER, measured_depth=depth)
+        assert np.array_equal(plain.pose_for(1), refined)
+    # gated as refined: a refiner 5 cm off in range (the gate here is 2 cm) contradicts the filter, depth or not
+    far = pose_matrix(R, c_est * (1.0 + 0.05 / np.linalg.norm(c_est)) - R @ CENTER)
+    assert not RefinedChain().fuse(far, 0.9, 1, _estimate(est), P, D, None, CENTER, measured_depth=True)
+    with pytest.raises(ParamsError, match="refine_range_from_depth"):
+        FilterParams(refine_range_from_depth="yes")

@@ -8,7 +8,7 @@ import pytest
 from rbpose.aae.codebook import RotationCodebook
 from rbpose.aae.depth_views import DepthViews, ensure_depth_views, render_depth_views
 from rbpose.common.geometry import pose_matrix, quaternion_to_matrix, ray_rotation
-from rbpose.gpu_worker.depth import NO_DEPTH, DepthParams, DepthScoring, depth_agreement, depth_scores
+from rbpose.gpu_worker.depth import NO_DEPTH, DepthParams, DepthScoring, depth_agreement, depth_scores, on_surface
 
 K = np.array([[600.0, 0, 319.5], [0, 600.0, 239.5], [0, 0, 1]])
 
@@ -82,6 +82,24 @@ def test_no_reading_is_no_information():
     expected[1, :2] = np.nan  # off the object: not counted
     observed[1, 2:] = 0.9  # farther than tau: a miss
     assert depth_agreement(observed, expected, DepthParams())[1] == pytest.approx(0.0)
+
+
+def test_on_surface_moves_candidates_along_their_rays_onto_the_readings(model):
+    """A wall at 1.5 m with a box face at 0.8 m: a candidate in front of the box (projected onto it) goes to
+    0.8 m + the reference point's depth behind the surface, one beside it to the wall; one over a hole in the
+    readings stays where it was (docs/algorithm.md §18.5)."""
+    depth = np.full((480, 640), 1.5, np.float32)
+    depth[200:280, 280:360] = 0.8  # the box face, around the principal point
+    depth[:120, :120] = 0.0  # no readings in the top-left corner
+    cb, views, _ = model
+    t = np.array([[0.0, 0.0, 1.2], [0.5, 0.0, 1.0], [-0.9, -0.7, 1.0]], np.float32)
+    behind = 0.04
+    out = on_surface(depth, K, t, cb, behind)
+    assert out[0, 2] == pytest.approx(0.84, abs=1e-6) and out[1, 2] == pytest.approx(1.54, abs=1e-6)
+    assert np.array_equal(out[2], t[2])
+    assert np.allclose(out[:2] / out[:2, 2:], t[:2] / t[:2, 2:], atol=1e-6)  # the same pixel: along the ray
+    # the mustard bottle's reference point lies 2-6 cm behind what the camera sees of it (its half-depth)
+    assert 0.02 < views.surface_depth_m < 0.06
 
 
 def test_in_plane_templates_match_direct_renders(model, renderer):

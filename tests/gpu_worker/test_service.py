@@ -303,7 +303,17 @@ def test_a_frame_with_depth_gets_depth_scores_and_one_without_none(worker, rende
         fid_plain = _publish(cam, rgb, w)
         rep = score(c, ScoreRequest(50, "td", info.name, "camDepth", fid, tr, top_k=2))
         plain = score(c, ScoreRequest(51, "td", info.name, "camDepth", fid_plain, tr, top_k=2))
+        # Search candidates 15-30 cm off in depth, moved onto the observed surface (docs/algorithm.md §18.5).
+        far = np.array([t * 1.3, t * 0.8], np.float32)
+        moved = score(c, ScoreRequest(52, "td", info.name, "camDepth", fid, far, top_k=2, on_surface=True))
+        unmoved = score(c, ScoreRequest(53, "td", info.name, "camDepth", fid_plain, far, top_k=2, on_surface=True))
+    assert moved.ok and moved.translations is not None
+    assert np.abs(moved.translations[:, 2] - t[2]).max() < 0.03, (moved.translations, t)
+    assert np.allclose(np.cross(moved.translations, far), 0, atol=1e-4)  # along each one's camera ray
+    assert (moved.depth_scores > 0.5).all()
+    assert unmoved.ok and unmoved.translations is None  # no depth: scored where asked
     assert rep.ok and rep.depth_scores is not None and rep.depth_scores.shape == (3,) and "depth" in rep.timings_ms
+    assert rep.translations is None
     assert rep.depth_scores[0] > rep.depth_scores[1] + 0.2 and rep.depth_scores[0] > rep.depth_scores[2] + 0.2
     assert plain.ok and plain.depth_scores is None and "depth" not in plain.timings_ms
     assert np.array_equal(plain.best, rep.best)  # colour scores do not depend on the depth

@@ -307,3 +307,22 @@ def test_depth_scores_are_checked_and_absent_without_depth():
         d = _wire(with_depth)
         d["depth_scores"] = array_to_wire(bad, "<f4")
         assert why in str(_refused(ScoreReply, d, "depth_scores"))
+
+
+def test_scored_translations_travel_only_when_moved_onto_the_surface_and_are_checked():
+    """A request asks for its translations on the observed surface (revision 5); the reply then says where it
+    scored them. Neither field is on the wire when unused; bad scored translations are refused naming the field."""
+    req = examples()["score_request"]
+    assert b"on_surface" not in req.encode() and not ScoreRequest.decode(req.encode()).on_surface
+    assert ScoreRequest.decode(dataclasses.replace(req, on_surface=True).encode()).on_surface
+    plain = examples()["score_reply"]
+    assert b"translations" not in plain.encode() and ScoreReply.decode(plain.encode()).translations is None
+    n = plain.best.shape[0]
+    t = np.tile(np.array([0.01, -0.02, 0.8], np.float32), (n, 1))
+    moved = dataclasses.replace(plain, translations=t)
+    assert np.array_equal(ScoreReply.decode(moved.encode()).translations, t)
+    for bad, why in ((t[:-1], "dimension"), (t * np.array([1, 1, -1], np.float32), "positive"),
+                     (np.full_like(t, np.nan), "NaN")):
+        d = _wire(moved)
+        d["translations"] = array_to_wire(bad, "<f4")
+        assert why in str(_refused(ScoreReply, d, "translations"))

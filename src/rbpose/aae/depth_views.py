@@ -59,6 +59,21 @@ class DepthViews:
     def side(self) -> int:
         return int(self.offsets.shape[1])
 
+    @property
+    def surface_depth_m(self) -> float:
+        """How far (m) the reference point lies behind the visible surface around its projection, typically: the
+        median over views of each view's median offset ``−δ`` in the central quarter of the crop (0 when no view
+        covers it). A search on the observed surface puts its candidates this much behind it (docs/algorithm.md
+        §18.5)."""
+        s = self.side
+        lo, hi = (3 * s) // 8, s - (3 * s) // 8
+        centre = self.offsets[:, lo:hi, lo:hi].astype(np.float32).reshape(self.offsets.shape[0], -1)
+        covered = np.isfinite(centre).any(axis=1)
+        if not covered.any():
+            return 0.0
+        per_view = np.nanmedian(centre[covered], axis=1)
+        return float(max(0.0, -np.median(per_view)))
+
     def templates(self, rotations: np.ndarray) -> np.ndarray:
         """Depth offsets (N, s, s) float32 (NaN off the object) of codebook rotations ``rotations`` (N,) int."""
         import torch

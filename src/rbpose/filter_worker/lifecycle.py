@@ -43,7 +43,7 @@ class Event(Enum):
     """What happened to a track."""
 
     START = "start"  # started (or restarted) from a pose, a box, or a search find
-    CONFIDENT = "confident"  # a measured frame at or above the confidence threshold
+    CONFIDENT = "confident"  # a measured frame at or above the confidence threshold, or held by its depth
     BAD = "bad"  # a measured frame below it, fewer than lost_after_frames in a row
     BAD_LIMIT = "bad_limit"  # the lost_after_frames-th bad frame in a row
     REJECTED = "rejected"  # the last frame of a probation that never reached the reference level
@@ -189,6 +189,12 @@ class Lifecycle:
         if self.phase is Phase.LOST:
             self.frames_since_search += 1
 
+    def refuted_by_depth(self, depth_agreement: float | None) -> bool:
+        """Whether a frame's depth agreement (None: no depth) says the object is not where the colour puts it:
+        below ``depth_ok_min`` (docs/algorithm.md §18.2)."""
+        floor = self.params.depth_ok_min
+        return depth_agreement is not None and floor is not None and depth_agreement < floor
+
     def measured(self, confidence: float, depth_agreement: float | None = None) -> tuple[Outcome, ...]:
         """A measured frame of best similarity ``confidence``: classify it, take the transition, and say what
         the filter must do about it (none, one, or CONFIRMED then LOST: a find confirmed on a bad frame that
@@ -197,22 +203,27 @@ class Lifecycle:
         ``depth_agreement``: the frame's weighted depth score (docs/algorithm.md §18.2), None without depth. Below
         ``depth_ok_min`` the frame is a bad one whatever its similarity: the object is not where the colour
         says (a lookalike, a slide onto the background or an occluder), so it is neither `ok` nor counted as
-        confident, and enough such frames lose the track."""
+        confident, and enough such frames lose the track. At or above ``depth_hold_min`` the depth *holds* the
+        track: the frame is not a bad one whatever its similarity (the colour may be washed out by the light), and
+        a find on probation is confirmed; it is still `ok` only when the colour says so."""
         p = self.params
         self.depth_agreement = depth_agreement
-        depth_bad = depth_agreement is not None and p.depth_ok_min is not None and depth_agreement < p.depth_ok_min
-        outcomes = self._transition(confidence, depth_bad)
+        depth_bad = self.refuted_by_depth(depth_agreement)
+        hold = p.depth_hold_min
+        depth_holds = depth_agreement is not None and hold is not None and depth_agreement >= hold
+        outcomes = self._transition(confidence, depth_bad, depth_holds)
         self.confirmed = not depth_bad and self._passes_thresholds() and self.level.judge(self.confidence)
         return outcomes
 
-    def _transition(self, confidence: float, depth_bad: bool = False) -> tuple[Outcome, ...]:
+    def _transition(self, confidence: float, depth_bad: bool = False, depth_holds: bool = False
+                    ) -> tuple[Outcome, ...]:
         p = self.params
         self.confidence = float(confidence)
         self.measured_last = True
         confident = confidence >= p.confidence_threshold and not depth_bad
         outcomes: tuple[Outcome, ...] = ()
         if self.probation_left > 0:
-            if confidence >= self.reference - p.confirm_margin:
+            if (confidence >= self.reference - p.confirm_margin and not depth_bad) or depth_holds:
                 self.probation_left = 0
                 outcomes = (Outcome.CONFIRMED,)
             else:
@@ -224,7 +235,7 @@ class Lifecycle:
         elif self.phase is Phase.TRACKING and confident:
             ref = self.reference
             self.reference = float(confidence) if ref is None else 0.9 * ref + 0.1 * float(confidence)
-        if confident:
+        if confident or depth_holds:
             self.bad_frames = 0
             self._go(Event.CONFIDENT)
             return outcomes

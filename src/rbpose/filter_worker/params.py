@@ -57,6 +57,12 @@ class FilterParams:
     # frames (< 0.1 d) scored below 0.55 in 0.1 % of frames, grossly wrong ones (> 0.3 d) in 76 %; with it pooled ADD
     # AUC 61.2 -> 62.1 (the occluded kind 37 -> 59: slid-off tracks are lost and found again)
     depth_ok_min: float | None = 0.55
+    # a measured frame whose weighted depth score is at or above this is never a bad one, whatever its similarity,
+    # and confirms a find on probation; it is `ok` only when its similarity says so (docs/algorithm.md §18.5).
+    # None: off. From the benchmark with depth (scenes 0-2, session 11): 90.8 % of right frames (< 0.1 d) score
+    # >= 0.7, 0.0 % of grossly wrong ones (> 0.5 d), 56.8 % of those 0.1-0.5 d off; right frames below the
+    # confidence threshold were 17 % of the photometric kind's (the light washes the colour out; the track was lost)
+    depth_hold_min: float | None = 0.7
 
     # --- translation motion (§7), per reference frame interval
     # constant_velocity since session 9, chosen on the hard-scene benchmark in lockstep with scene-time stamps
@@ -119,6 +125,9 @@ class FilterParams:
     refine_recentre: float = 0.0
     # frames in a row a refined chain the filter agreed with is held against a disagreeing filter (0: none)
     refine_hold_frames: int = 0
+    # with depth, a refined pose is moved along its ray to the filter's range (docs/algorithm.md §18.5): refined
+    # `ok` poses of the benchmark were off along the ray by 5-7 mm (median; p90 11-19 mm), across it by < 1 mm
+    refine_range_from_depth: bool = True
     lost_after_frames: int = 5  # consecutive bad frames before the track is "lost"
     lost_noise_factor: float = 3.0  # translation noise multiplier while lost
 
@@ -137,6 +146,10 @@ class FilterParams:
     # after a global search finds the object, n_init candidates around it within ± this fraction of the crop side
     # (and ± box_depth_spread in depth) are scored on the next frame (coarse to fine); 0 = no refinement
     search_refine_frac: float = 0.3
+    # with depth: search candidates (one layer of cells) and a box start's / a find's candidates are moved onto the
+    # observed surface by the scorer (docs/algorithm.md §18.5), their particles spread ± surface_depth_spread_m in z
+    search_on_surface: bool = True
+    surface_depth_spread_m: float = 0.03
     search_interval_frames: int = 5  # frames between global searches while lost (5 re-acquired sooner than 10)
     # best similarity a global search needs to (re)start the track; None = confidence_threshold. A coarse grid
     # peaks lower than a tracked crop (its centres and scales are off by up to half a step).
@@ -172,7 +185,7 @@ class FilterParams:
         ):
             raise ParamsError(f"global_top_k must be an integer in [0, 64], got {self.global_top_k!r}")
         floats_pos = ("likelihood_sigma", "frame_interval_s", "min_depth_m", "max_depth_m",
-                      "lost_noise_factor", "search_stride", "mode_separation_deg")
+                      "lost_noise_factor", "search_stride", "mode_separation_deg", "surface_depth_spread_m")
         for name in floats_pos:
             v = getattr(self, name)
             if not _is_real(v) or v <= 0:
@@ -192,6 +205,9 @@ class FilterParams:
             v = getattr(self, name)
             if not _is_real(v) or not (lo <= v <= hi):
                 raise ParamsError(f"{name} must be a number in [{lo}, {hi}], got {v!r}")
+        for name in ("search_on_surface", "refine_range_from_depth"):
+            if not isinstance(getattr(self, name), bool):
+                raise ParamsError(f"{name} must be true or false, got {getattr(self, name)!r}")
         if self.motion_model not in MOTION_MODELS:
             raise ParamsError(f"motion_model must be one of {MOTION_MODELS}, got {self.motion_model!r}")
         if self.min_depth_m >= self.max_depth_m:
@@ -207,9 +223,10 @@ class FilterParams:
         om = self.ok_margin
         if om is not None and (not _is_real(om) or not (0.0 <= om <= 1.0)):
             raise ParamsError(f"ok_margin must be None or a number in [0, 1], got {om!r}")
-        dm = self.depth_ok_min
-        if dm is not None and (not _is_real(dm) or not (0.0 <= dm <= 1.0)):
-            raise ParamsError(f"depth_ok_min must be None or a number in [0, 1], got {dm!r}")
+        for name in ("depth_ok_min", "depth_hold_min"):
+            dm = getattr(self, name)
+            if dm is not None and not (_is_real(dm) and 0.0 <= dm <= 1.0):
+                raise ParamsError(f"{name} must be None or a number in [0, 1], got {dm!r}")
         ds = self.depth_sigma
         if ds is not None and (not _is_real(ds) or ds <= 0):
             raise ParamsError(f"depth_sigma must be None or a positive number, got {ds!r}")
@@ -246,7 +263,9 @@ class FilterParams:
         coerced: dict[str, Any] = {}
         for name, v in changes.items():
             default = getattr(self, name)
-            if isinstance(default, bool) or default is None:
+            if isinstance(default, bool):
+                coerced[name] = bool(v) if isinstance(v, bool) or (_is_real(v) and v in (0, 1)) else v
+            elif default is None:
                 coerced[name] = float(v) if _is_real(v) else v
             elif isinstance(default, int) and isinstance(v, float) and v.is_integer():
                 coerced[name] = int(v)

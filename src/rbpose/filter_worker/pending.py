@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from rbpose.common.geometry import translation_to_uvz
 from rbpose.filter_worker.motion import diffused_rotations
 from rbpose.filter_worker.params import FilterParams
 from rbpose.filter_worker.particles import TranslationParticles
@@ -26,8 +27,9 @@ from rbpose.filter_worker.rotation import RotationGraph, RotationPosterior
 
 if TYPE_CHECKING:
     from rbpose.filter_worker.rbpf import ScoringPlan
+    from rbpose.filter_worker.replies import Scores
 
-__all__ = ["PendingPlan", "answered", "replayed_prediction"]
+__all__ = ["PendingPlan", "answered", "replayed_prediction", "scored_candidates"]
 
 
 @dataclass
@@ -47,6 +49,20 @@ class PendingPlan:
     base: tuple[TranslationParticles, RotationPosterior, float] | None = None
     ancestors: np.ndarray | None = None  # (N,) the older particle each particle was resampled from (None: itself)
     replay: TranslationParticles | None = None  # set when the older reply came: the prior that reply corrected
+
+
+def scored_candidates(pending: PendingPlan, scores: Scores, K: np.ndarray, depth_spread_m: float
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """The candidates (C, 3) (u px, v px, z m) an init / search reply scored and their half-widths (C, 3): the
+    plan's, or — when the worker moved them onto the frame's observed surface (``scores.translations``,
+    docs/algorithm.md §18.5) — where it scored them, ± ``depth_spread_m`` in depth (the surface fixes the depth
+    to within the object's own depth behind it)."""
+    if scores.translations is None:
+        return pending.uvz, pending.jitter
+    uvz = translation_to_uvz(scores.translations, K)
+    jitter = pending.jitter.copy()
+    jitter[:, 2] = depth_spread_m
+    return uvz, jitter
 
 
 def answered(pending: list[PendingPlan], frame_id: int | None, counters: dict[str, int]) -> int | None:

@@ -47,8 +47,9 @@ from rbpose.common.geometry import (
     pose_matrix,
     quaternion_to_matrix,
     translation_to_uvz,
+    uvz_to_translation,
 )
-from rbpose.common.roi import box_depth, crop_side_px, search_grid
+from rbpose.common.roi import box_depth, crop_side_px
 from rbpose.filter_worker.lifecycle import Lifecycle, Outcome, Phase
 from rbpose.filter_worker.likelihood import depth_log_likelihood, log_similarity_likelihood, similarity_likelihood
 from rbpose.filter_worker.lookalikes import LookalikeMemory
@@ -61,7 +62,7 @@ from rbpose.filter_worker.motion import (
 )
 from rbpose.filter_worker.params import FilterParams
 from rbpose.filter_worker.particles import TranslationParticles
-from rbpose.filter_worker.pending import PendingPlan, answered, replayed_prediction
+from rbpose.filter_worker.pending import PendingPlan, answered, replayed_prediction, scored_candidates
 from rbpose.filter_worker.replies import FrameOrder, ScoreError, Scores, checked_scores
 from rbpose.filter_worker.resampling import normalise_log_weights, systematic_resample
 from rbpose.filter_worker.rotation import (
@@ -72,6 +73,7 @@ from rbpose.filter_worker.rotation import (
     joint_and_marginal,
     rotation_statistics,
 )
+from rbpose.filter_worker.search import search_candidates
 from rbpose.proto.camera import Intrinsics
 
 __all__ = ["RBPFTracker", "ScoringPlan", "TrackEstimate", "ScoreError", "TrackStateError", "COUNTERS"]
@@ -100,6 +102,7 @@ COUNTERS = (
     "search_misses",
     "confirmed_finds",
     "rejected_finds",
+    "depth_refused_finds",
 )
 
 
@@ -114,7 +117,8 @@ class ScoringPlan:
 
     ``translations`` (N, 3) float32 metres (camera frame, z > 0), ``support`` (S,) int32 codebook indices or
     None for all M rotations, ``top_k`` global top-k entries wanted per particle, ``kind`` "track" | "init" |
-    "search", ``frame_id`` the frame it belongs to (None if the caller gave none).
+    "search", ``frame_id`` the frame it belongs to (None if the caller gave none), ``on_surface``: the scorer
+    may move the translations onto the frame's observed surface first (depth; docs/algorithm.md §18.5).
     """
 
     translations: np.ndarray
@@ -122,6 +126,7 @@ class ScoringPlan:
     top_k: int
     kind: str
     frame_id: int | None = None
+    on_surface: bool = False
 
 
 @dataclass
@@ -175,10 +180,8 @@ class RBPFTracker:
         self.K = self.camera.K
         self.params = FilterParams() if params is None else params
         self.rng = np.random.default_rng() if rng is None else rng
-        self.graph = graph or RotationGraph.from_codebook(codebook, self.params.rotation_diffusion_deg)
-        if self.graph.size != np.asarray(codebook.quaternions).shape[0]:
-            raise ValueError(f"rotation graph has {self.graph.size} rotations, the codebook "
-                             f"{len(codebook.quaternions)}")
+        self.graph = _checked_graph(graph or RotationGraph.from_codebook(codebook, self.params.rotation_diffusion_deg),
+                                    codebook)
         spacing = getattr(codebook, "spacing_deg", None)
         self._spacing_rad = math.radians(spacing) if _is_real(spacing) and spacing > 0 else self.graph.spacing_rad
         self.particles: TranslationParticles | None = None
@@ -194,6 +197,8 @@ class RBPFTracker:
         self._elapsed_s = 0.0
         self._order = FrameOrder(self.counters)  # frame ids of the "track" and "search" streams
         self._frame_id: int | None = None
+        self._frames_have_depth = False  # whether the last reply carried depth scores
+        self.find_agreement: float | None = None  # the last find's (search, box start) depth agreement
 
     # ------------------------------------------------------------------------------------------------ state
     @property
@@ -227,14 +232,8 @@ class RBPFTracker:
     def init_from_pose(self, T_cam_obj: np.ndarray) -> None:
         """Start from a known pose ``T_cam_obj`` (4, 4): every particle at its translation, every rotation
         distribution on the nearest codebook rotation (the first plan spreads them)."""
-        T = np.asarray(T_cam_obj, dtype=np.float64)
-        if T.shape != (4, 4) or not np.isfinite(T).all():
-            raise ValueError(f"T_cam_obj must be a finite (4, 4) matrix, got shape {T.shape}")
+        T = _checked_pose(T_cam_obj)
         R, t = T[:3, :3], T[:3, 3]
-        if np.abs(R @ R.T - np.eye(3)).max() > 1e-3 or np.linalg.det(R) < 0:
-            raise ValueError("T_cam_obj rotation block is not a rotation matrix")
-        if t[2] <= 0:
-            raise ValueError(f"T_cam_obj translation must be in front of the camera (z > 0), got z={t[2]}")
         t = t + R @ self._center  # particles track the codebook's reference point, not the mesh origin
         q_allo = matrix_to_quaternion(egocentric_to_allocentric(R, t))
         n = self.params.n_particles
@@ -279,23 +278,17 @@ class RBPFTracker:
         self._box_candidates = uvz
 
     def global_search_plan(self, width: int, height: int, frame_id: int | None = None) -> ScoringPlan | None:
-        """A detector-free search: a grid of image centres × ``search_depths_m`` scored against the full
-        codebook in one request; pass the reply to :meth:`accept_global_search`.
-
-        The grid step at depth z is ``search_stride`` × the crop side there, widened until the grid has at
-        most ``search_max_rois`` RoIs. A search still pending is replaced (counted as a missed reply).
-        Returns None (counted) for a frame id not newer than the last search.
-        """
-        integral = isinstance(width, numbers.Integral) and isinstance(height, numbers.Integral)
-        if not integral or min(width, height) < 1:
-            raise ValueError(f"image size must be positive integers, got {width!r} × {height!r}")
-        width, height = int(width), int(height)
+        """A detector-free search: a grid of image centres × ``search_depths_m`` (one layer moved onto the
+        observed surface once replies carry depth; :func:`rbpose.filter_worker.search.search_candidates`) scored
+        against the full codebook in one request; pass the reply to :meth:`accept_global_search`. A search still
+        pending is replaced (counted as a missed reply). Returns None (counted) for a frame id not newer than the
+        last search."""
+        p = self.params
+        on_surface = p.search_on_surface and self._frames_have_depth
+        cand, jit = search_candidates(width, height, p, self._crop_side_px, on_surface)  # (checks the size)
         if not self._order.newer(frame_id, "search"):
             return None
-        p = self.params
-        depths = np.sort(np.asarray(p.search_depths_m, dtype=np.float64))
-        cand, jit = search_grid(width, height, depths, self._crop_side_px(depths), p.search_stride, p.search_max_rois)
-        plan = ScoringPlan(self._translations(cand), None, p.global_top_k, "search", frame_id)
+        plan = ScoringPlan(_plan_translations(cand, self.K), None, p.global_top_k, "search", frame_id, on_surface)
         if self._pending_search is not None:
             self.counters["missed_replies"] += 1
         self._pending_search = PendingPlan(plan, cand, jit)
@@ -310,15 +303,18 @@ class RBPFTracker:
         pending = self._pending_search
         if answered([] if pending is None else [pending], frame_id, self.counters) is None:
             return False
-        scores = self.lookalikes.suppressed(pending.uvz, self._validated(result, pending.plan))
+        scores = self._validated(result, pending.plan)
+        uvz, jitter = scored_candidates(pending, scores, self.K, self.params.surface_depth_spread_m)
+        scores = self.lookalikes.suppressed(uvz, scores)
         threshold = self.params.search_threshold
+        self._pending_search, was_lost = None, self.life.lost
         if scores.s_max < (self.params.confidence_threshold if threshold is None else threshold):
-            self._pending_search = None
             self.counters["search_misses"] += 1
             return False
-        was_lost = self.life.lost
-        self._initialise_from_scores(pending.uvz, pending.jitter, scores, pending.plan.frame_id)
-        self._pending_search = None
+        if not self._initialise_from_scores(uvz, jitter, scores, pending.plan.frame_id):
+            self.counters["search_misses"] += 1  # the colour's find is not where the depth says an object is
+            self.counters["depth_refused_finds"] += 1
+            return False
         self.life.found()  # on probation when there is a level to meet
         if was_lost and self.life.phase is Phase.TRACKING:
             self.counters["recoveries"] += 1
@@ -351,7 +347,8 @@ class RBPFTracker:
         if self._box_candidates is not None:
             cand = self._box_candidates
             jitter = np.tile(motion_noise_std(self.params.frame_interval_s, self.params), (cand.shape[0], 1))
-            plan = ScoringPlan(self._translations(cand), None, self.params.global_top_k, "init", frame_id)
+            plan = ScoringPlan(_plan_translations(cand, self.K), None, self.params.global_top_k, "init", frame_id,
+                               self.params.search_on_surface)
             self._pending = [PendingPlan(plan, cand, jitter)]
             return plan
         if keep:
@@ -364,7 +361,7 @@ class RBPFTracker:
             # bottle scored 0.85–0.93 (a true crop 0.98), and tracking resumed 40–85 cm off.
             return None
         plan = ScoringPlan(
-            self._translations(self.particles.uvz),
+            _plan_translations(self.particles.uvz, self.K),
             self.rotations.support.copy(),
             self.params.global_top_k,
             "track",
@@ -399,7 +396,8 @@ class RBPFTracker:
                 self._pending = []
                 self.counters["degenerate_updates"] += 1
                 return True  # nothing resembles the object: keep the box candidates for the next frame
-            self._initialise_from_scores(pending.uvz, pending.jitter, scores, pending.plan.frame_id)
+            uvz, jitter = scored_candidates(pending, scores, self.K, self.params.surface_depth_spread_m)
+            self._initialise_from_scores(uvz, jitter, scores, pending.plan.frame_id, refuse=False)
             self._pending = []
             return True
         self.counters["missed_replies"] += at  # older plans answered never: this reply supersedes them
@@ -442,9 +440,6 @@ class RBPFTracker:
             raise TrackStateError(
                 f"{what}: track not initialised; call init_from_pose, init_from_box or accept_global_search"
             )
-
-    def _translations(self, uvz: np.ndarray) -> np.ndarray:
-        return TranslationParticles.uniform(uvz).translations(self.K).astype(np.float32)
 
     def _reset(self, particles: TranslationParticles, rotations: RotationPosterior | None) -> None:
         self.particles, self.rotations = particles, rotations
@@ -532,25 +527,34 @@ class RBPFTracker:
         """The reply's arrays checked against ``plan`` (:func:`rbpose.filter_worker.replies.checked_scores`);
         a refused reply is counted and leaves the track as it was."""
         with _refusals_counted(self.counters):
-            return checked_scores(result, plan, self.n_rotations)
+            scores = checked_scores(result, plan, self.n_rotations)
+        self._frames_have_depth = scores.depth is not None
+        return scores
 
     def _crop_side_px(self, z):
-        """Side (px) of the crop at depth ``z`` (m; scalar or array) in this camera (docs/algorithm.md §5;
-        :func:`rbpose.common.roi.crop_side_px`)."""
+        """Side (px) of the crop at depth ``z`` (m; scalar or array) here (:func:`rbpose.common.roi.crop_side_px`)."""
         return crop_side_px(z, self.camera, self.codebook)
 
     def _initialise_from_scores(
-        self, uvz: np.ndarray, jitter: np.ndarray, scores: Scores, frame_id: int | None
-    ) -> None:
+        self, uvz: np.ndarray, jitter: np.ndarray, scores: Scores, frame_id: int | None, refuse: bool = True
+    ) -> bool:
         """Initialise from candidates ``uvz`` (C, 3) scored against the full codebook
-        (:func:`particles_from_scores`); the find's best similarity is its first measurement."""
+        (:func:`particles_from_scores`); the find's best similarity and depth agreement are its first
+        measurement. With ``refuse``, a find the depth refutes (:meth:`Lifecycle.refuted_by_depth`) is no find:
+        the state stays as it was and False is returned; without, it is a bad first frame (a box start's
+        candidates: the track's life decides)."""
         with _refusals_counted(self.counters):
-            particles, rotations = particles_from_scores(uvz, jitter, scores, self.params, self.n_rotations, self.rng)
+            particles, rotations, weights = particles_from_scores(uvz, jitter, scores, self.params, self.n_rotations,
+                                                                  self.rng)
+        agreement = self.find_agreement = _depth_agreement(scores, weights)
+        if refuse and self.life.refuted_by_depth(agreement):
+            return False
         self._reset(particles, rotations)
         self._frame_id = frame_id if frame_id is not None else self._frame_id
         self.counters["updates"] += 1
-        self._after_measurement(scores.s_max)
+        self._after_measurement(scores.s_max, agreement)
         self._last_mean_uvz = particles.uvz.mean(axis=0)
+        return True
 
 
 @contextmanager
@@ -598,11 +602,12 @@ def measurement_update(
 
 def particles_from_scores(
     uvz: np.ndarray, jitter: np.ndarray, scores: Scores, p: FilterParams, n_rotations: int, rng: np.random.Generator
-) -> tuple[TranslationParticles, RotationPosterior]:
+) -> tuple[TranslationParticles, RotationPosterior, np.ndarray]:
     """Particles from candidates ``uvz`` (C, 3) (u, v px, z m) scored against the full codebook of
-    ``n_rotations``: marginal weights under a uniform rotation prior, ``n_particles`` drawn systematically,
-    spread by U(±``jitter``) (C, 3), rotation rows the drawn candidates' posteriors on the support that holds
-    their mass (docs/algorithm.md §11.2). Raises :class:`ScoreError` for NaN/inf similarities."""
+    ``n_rotations``: marginal weights under a uniform rotation prior (times the depth likelihood), ``n_particles``
+    drawn systematically, spread by U(±``jitter``) (C, 3), rotation rows the drawn candidates' posteriors on the
+    support that holds their mass (docs/algorithm.md §11.2). Returns (particles, rotations, the candidates'
+    normalised weights (C,)). Raises :class:`ScoreError` for NaN/inf similarities."""
     sims, s_max = scores.support_sims, scores.s_max
     c = sims.shape[0]
     topk_only = sims.shape[1] == 0
@@ -622,7 +627,8 @@ def particles_from_scores(
         dead = np.flatnonzero(r == 0)
         if dead.size:
             log_marg[lo + dead] = _log_domain_rows(sims[lo + dead], None, s_max, p.likelihood_sigma)[0]
-    idx = systematic_resample(normalise_log_weights(log_marg + _depth_term(scores, p)), rng, p.n_particles)
+    weights = normalise_log_weights(log_marg + _depth_term(scores, p))
+    idx = systematic_resample(weights, rng, p.n_particles)
     drawn, inverse = np.unique(idx, return_inverse=True)
     if topk_only:
         support_idx, inverse_k = np.unique(scores.top_idx[drawn], return_inverse=True)
@@ -638,7 +644,7 @@ def particles_from_scores(
     spread = rng.uniform(-1.0, 1.0, (idx.size, 3)) * jitter[idx]
     new_uvz = uvz[idx] + spread
     np.clip(new_uvz[:, 2], p.min_depth_m, p.max_depth_m, out=new_uvz[:, 2])
-    return TranslationParticles.uniform(new_uvz), rotations
+    return TranslationParticles.uniform(new_uvz), rotations, weights
 
 
 def _depth_agreement(scores: Scores, weights: np.ndarray) -> float | None:
@@ -708,6 +714,31 @@ def estimate_pose(
         confidence=confidence, status=status, modes=modes, mode_masses=stats.mode_masses, frame_id=frame_id,
         ess=ess, support_size=rotations.size,
     )
+
+
+def _checked_pose(T_cam_obj: np.ndarray) -> np.ndarray:
+    """``T_cam_obj`` as a (4, 4) float64 rigid pose in front of the camera; ValueError otherwise."""
+    T = np.asarray(T_cam_obj, dtype=np.float64)
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        raise ValueError(f"T_cam_obj must be a finite (4, 4) matrix, got shape {T.shape}")
+    R, t = T[:3, :3], T[:3, 3]
+    if np.abs(R @ R.T - np.eye(3)).max() > 1e-3 or np.linalg.det(R) < 0:
+        raise ValueError("T_cam_obj rotation block is not a rotation matrix")
+    if t[2] <= 0:
+        raise ValueError(f"T_cam_obj translation must be in front of the camera (z > 0), got z={t[2]}")
+    return T
+
+
+def _plan_translations(uvz: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """A plan's translations (N, 3) float32 m of candidates or particles ``uvz`` (N, 3) (u px, v px, z m)."""
+    return uvz_to_translation(uvz, K).astype(np.float32)
+
+
+def _checked_graph(graph: RotationGraph, codebook: CodebookView) -> RotationGraph:
+    """``graph`` if it has one node per codebook rotation."""
+    if graph.size != np.asarray(codebook.quaternions).shape[0]:
+        raise ValueError(f"rotation graph has {graph.size} rotations, the codebook {len(codebook.quaternions)}")
+    return graph
 
 
 def _checked_codebook(codebook: CodebookView) -> CodebookView:

@@ -17,6 +17,12 @@ counted — unless ``refine_hold_frames`` > 0: a chain the filter agreed with is
 frames in a row while its contour is still found (the filter sliding off under an occluder, or switching to the
 flip of a near-symmetric view, while the refiner stays on the object): its pose is published, not `ok`.
 
+With depth the two measure different things well: across the line of sight the contour places the object to
+within a millimetre, along it the refiner (which sees only the silhouette's scale) is off by 5–7 mm (median;
+p90 11–19 mm) while the depth term holds the filter's range. With ``refine_range_from_depth`` (and a frame whose
+update weighed depth) the refined pose is moved along its ray to the filter's range before it is gated and kept:
+the contour's direction and rotation, the depth's range (docs/algorithm.md §18.5).
+
 The filter and the refiner disagreeing is the signal that one of them is wrong: a frame whose refined
 pose was rejected (or did not converge) is not published `ok` (:meth:`RefinedChain.contradicts`; measured on
 the hard-scene benchmark, docs/algorithm.md §15.4). A worker without the object's viewpoint model refines
@@ -67,11 +73,14 @@ class RefinedChain:
         self.pose, self.accepted_frame, self.held = None, None, 0
 
     def fuse(self, refined: np.ndarray | None, contour: float, frame_id: int, estimate, params: FilterParams,
-             diameter_m: float, symmetry: dict | None, center: np.ndarray, available: bool = True) -> bool:
+             diameter_m: float, symmetry: dict | None, center: np.ndarray, available: bool = True,
+             measured_depth: bool = False) -> bool:
         """Accept or reject the worker's ``refined`` pose (4, 4) of ``frame_id`` against the filter's
         ``estimate`` (a :class:`~rbpose.filter_worker.rbpf.TrackEstimate` after the update); ``center`` (3,) the
         codebook's reference point (object frame, m), where the translations are compared; ``available``: the
-        worker could refine (False: no refined pose, and no contradiction). True if accepted."""
+        worker could refine (False: no refined pose, and no contradiction); ``measured_depth``: the update
+        weighed the frame's depth — with ``refine_range_from_depth`` an accepted refined pose is moved along its
+        ray to the filter's range (module docstring). True if accepted."""
         if refined is None:
             self.counts["unrefined"] += 1
             self.reset()
@@ -81,7 +90,10 @@ class RefinedChain:
         gate_t = params.refine_gate_d * diameter_m
         c_ref = refined[:3, :3] @ center + refined[:3, 3]
         c_est = estimate.T_cam_obj[:3, :3] @ center + estimate.translation
-        near = np.linalg.norm(c_ref - c_est) <= gate_t
+        near = np.linalg.norm(c_ref - c_est) <= gate_t  # gated as refined: a disagreement in range counts too
+        if measured_depth and params.refine_range_from_depth:
+            refined = np.array(refined, dtype=np.float64)
+            refined[:3, 3] = c_ref * (np.linalg.norm(c_est) / np.linalg.norm(c_ref)) - refined[:3, :3] @ center
         # the dominant mode only: a minor mode is often the flip of a near-symmetric view, and a refined pose
         # accepted there was followed 180° off (measured: plain hard scene, mustard bottle seen from the side)
         turned = symmetric_angle_deg(refined[:3, :3], estimate.T_cam_obj[:3, :3], symmetry)

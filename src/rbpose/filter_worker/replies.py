@@ -40,6 +40,7 @@ class Scores:
     best: np.ndarray
     s_max: float = field(default=0.0)
     depth: np.ndarray | None = None  # (N,) depth scores in [0, 1], -1: no reading (docs/algorithm.md §18)
+    translations: np.ndarray | None = None  # (N, 3) m: where the worker scored the plan's, moved (§18.5)
 
 
 def checked_scores(result: object, plan: _Plan, n_rotations: int) -> Scores:
@@ -87,7 +88,14 @@ def checked_scores(result: object, plan: _Plan, n_rotations: int) -> Scores:
             raise ScoreError(f"depth_scores has shape {depth.shape}, expected ({n},)")
         if not np.isfinite(depth).all() or (depth > 1.0).any() or ((depth < 0) & (depth != -1.0)).any():
             raise ScoreError("depth_scores must lie in [0, 1] (or be -1: no reading)")
-    return Scores(sims, top_idx.astype(np.int64, copy=False), top_sims, best, s_max, depth)
+    moved = getattr(result, "translations", None)
+    if moved is not None:
+        moved = np.asarray(moved, dtype=np.float64)
+        if moved.shape != (n, 3):
+            raise ScoreError(f"translations has shape {moved.shape}, expected ({n}, 3)")
+        if not np.isfinite(moved).all() or (moved[:, 2] <= 0).any():
+            raise ScoreError("translations must be finite, with depth z > 0")
+    return Scores(sims, top_idx.astype(np.int64, copy=False), top_sims, best, s_max, depth, moved)
 
 
 class FrameOrder:

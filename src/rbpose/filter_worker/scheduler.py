@@ -432,6 +432,7 @@ class FilterScheduler:
             sent_ns=self.wall_ns(),
             keep_within=0.0 if full else likelihood_reach(params.likelihood_sigma, params.reply_likelihood_floor),
             refine_from=self._refine_from(tr, plan),
+            on_surface=plan.on_surface,
         )
         tr.in_flight.append(Outstanding(rid, worker, plan, info, self.clock(), lost_search or plan.kind == "search"))
         self.counters["requests"] += 1
@@ -459,7 +460,8 @@ class FilterScheduler:
         cb = tracker.codebook
         center = np.asarray(getattr(cb, "center_m", (0.0, 0.0, 0.0)), np.float64)
         if tr.refined.fuse(reply.refined, reply.refined_contour, frame_id, tracker.estimate(), p,
-                           float(cb.diameter_m), getattr(cb, "symmetry", None), center, reply.refine_available):
+                           float(cb.diameter_m), getattr(cb, "symmetry", None), center, reply.refine_available,
+                           measured_depth=reply.depth_scores is not None and p.depth_sigma is not None):
             T = tr.refined.pose
             tracker.particles = recentred(tracker.particles, T[:3, :3] @ center + T[:3, 3], tracker.K,
                                           p.refine_recentre, tracker.rng)
@@ -498,11 +500,7 @@ class FilterScheduler:
         else:
             try:
                 if out.plan.kind == "search":
-                    if tracker.accept_global_search(reply, info.frame_id):
-                        c = tracker.particles.weights @ tracker.particles.uvz
-                        log.info("track %s: global search on frame %d found the object at (u, v) = (%.0f, %.0f) px, "
-                                 "z = %.2f m, similarity %.3f", track, info.frame_id, c[0], c[1], c[2],
-                                 float(np.max(reply.best)))
+                    _accept_search(track, tracker, reply, info.frame_id)
                 elif tracker.update(reply, info.frame_id):
                     self._fuse_refined(tr, reply, info.frame_id)
             except ScoreError as exc:
@@ -599,3 +597,19 @@ class FilterScheduler:
                 for t, tr in sorted(self.tracks.items())
             ],
         )
+
+
+def _accept_search(track: str, tracker: RBPFTracker, reply: ScoreReply, frame_id: int) -> None:
+    """Give a search reply to its tracker and log a find, or a find the depth refused."""
+    refused = tracker.counters["depth_refused_finds"]
+    if tracker.accept_global_search(reply, frame_id):
+        agreement = "none" if tracker.find_agreement is None else f"{tracker.find_agreement:.3f}"
+        c = tracker.particles.weights @ tracker.particles.uvz
+        log.info("track %s: global search on frame %d found the object at (u, v) = (%.0f, %.0f) px, z = %.2f m, "
+                 "similarity %.3f, depth agreement %s", track, frame_id, c[0], c[1], c[2], float(np.max(reply.best)),
+                 agreement)
+    elif tracker.counters["depth_refused_finds"] > refused:
+        log.info("track %s: global search on frame %d: the colour's find (similarity %.3f) refused by the depth "
+                 "(agreement %.3f < %s)", track, frame_id, float(np.max(reply.best)), tracker.find_agreement,
+                 tracker.params.depth_ok_min)
+

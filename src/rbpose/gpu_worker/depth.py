@@ -30,14 +30,21 @@ from pathlib import Path
 
 import numpy as np
 
-from rbpose.common.roi import CropGeometry, HasCropGeometry, camera, check_translations, crop_homographies
+from rbpose.common.roi import (
+    CropGeometry,
+    HasCropGeometry,
+    camera,
+    check_translations,
+    crop_homographies,
+    roi_centres_and_sides,
+)
 
 from .on_demand import BuiltOnDemand
 
 log = logging.getLogger("rbpose.gpu_worker.depth")
 
 __all__ = ["NO_DEPTH", "DepthParams", "observed_ranges", "depth_agreement", "depth_scores", "TemplateCache",
-           "DepthScoring"]
+           "DepthScoring", "on_surface"]
 
 NO_DEPTH = -1.0
 """A particle's depth score when its RoI holds no depth reading: no information (the filter ignores it)."""
@@ -140,6 +147,34 @@ def depth_agreement(observed: np.ndarray, expected: np.ndarray, params: DepthPar
     return np.where(none, NO_DEPTH, np.clip(score, 0.0, 1.0)).astype(np.float32)
 
 
+def on_surface(depth: np.ndarray, K: np.ndarray, translations: np.ndarray, geometry: HasCropGeometry,
+               behind_m: float, window: float = 0.25) -> np.ndarray:
+    """Translations (N, 3) float32 m moved along their camera rays onto the observed surface: depth ``z`` = the
+    median reading in the central ``window`` (fraction of the side) of each one's RoI, plus ``behind_m`` (the
+    reference point's depth behind the surface it shows, :attr:`rbpose.aae.depth_views.DepthViews.surface_depth_m`)
+    (docs/algorithm.md §18.5). A translation whose window holds no reading is returned as it was.
+
+    depth: (H, W) float32 m, 0 = no reading; K (3, 3); translations (N, 3) m, z > 0."""
+    t = check_translations(translations).astype(np.float64)
+    out = t.astype(np.float32)
+    if t.shape[0] == 0:
+        return out
+    centres, sides = roi_centres_and_sides(K, t, geometry)
+    h, w = depth.shape
+    half = np.maximum(1.0, 0.5 * window * sides)
+    x0 = np.clip(np.floor(centres[:, 0] - half), 0, w).astype(int)
+    x1 = np.clip(np.ceil(centres[:, 0] + half) + 1, 0, w).astype(int)
+    y0 = np.clip(np.floor(centres[:, 1] - half), 0, h).astype(int)
+    y1 = np.clip(np.ceil(centres[:, 1] + half) + 1, 0, h).astype(int)
+    for i in range(t.shape[0]):
+        patch = depth[y0[i]:y1[i], x0[i]:x1[i]]
+        readings = patch[patch > 0]
+        if readings.size:
+            z = float(np.median(readings)) + behind_m
+            out[i] = t[i] * (z / t[i, 2])
+    return out
+
+
 class TemplateCache:
     """An object's depth templates per codebook rotation, warped once and kept: (s, s) offsets δ (NaN off the
     object) and their ``ring_px`` maximum filter (the ring's adjacent surface), float16, filled as rotations are
@@ -204,6 +239,15 @@ class DepthScoring:
         """The object's depth views (in their template cache), or None while they are missing (a build is then
         started)."""
         return self._views.get(name)
+
+    def on_surface(self, name: str, depth: np.ndarray, K: np.ndarray, translations: np.ndarray,
+                   geometry: HasCropGeometry) -> np.ndarray | None:
+        """``translations`` (N, 3) m moved onto the observed surface (:func:`on_surface`), or None while the
+        object's depth views (which say how far behind its surface its reference point lies) are not there."""
+        views = self.views(name)
+        if views is None:
+            return None
+        return on_surface(depth, K, translations, geometry, views.views.surface_depth_m)
 
     def score(self, name: str, depth: np.ndarray, K: np.ndarray, translations: np.ndarray, rotations: np.ndarray,
               geometry: HasCropGeometry, n_rotations: int) -> np.ndarray | None:

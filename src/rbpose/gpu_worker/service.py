@@ -191,7 +191,7 @@ class GpuWorker:
             else:
                 support = r.support
             top_k = 0 if r.reduction == "best" else r.top_k
-            jobs.append(ScoreJob(r.object, p.frame.image, p.frame.K, r.translations, support, top_k))
+            jobs.append(ScoreJob(r.object, p.frame.image, p.frame.K, self._scored_translations(p), support, top_k))
         try:
             results = self.scorer.score(jobs)
         except Exception as exc:  # a bad job must not take the others down: score them one by one
@@ -209,8 +209,24 @@ class GpuWorker:
         for p, res in zip(batch, results, strict=True):
             self._send(p, res, t0, rois)
 
+    def _scored_translations(self, p: Pending) -> np.ndarray:
+        """The request's translations, moved onto the frame's observed surface when it asks for that and the frame
+        has depth (kept in ``p.extra["translations"]`` for the reply)."""
+        r = p.request
+        if not r.on_surface or p.frame.depth is None:
+            return r.translations
+        t0 = time.monotonic()
+        moved = self.depth.on_surface(r.object, p.frame.depth, p.frame.K, r.translations,
+                                      self.scorer[r.object].geometry)
+        p.extra["on_surface_ms"] = (time.monotonic() - t0) * 1e3
+        if moved is None:
+            return r.translations
+        p.extra["translations"] = moved
+        return moved
+
     def _send(self, p: Pending, res, t0: float, batch_rois: int) -> None:
         r = p.request
+        scored = p.extra.get("translations", r.translations)
         timings = {k: float(v) for k, v in res.timings.items()}
         timings["queue"] = (t0 - p.arrival_s) * 1e3
         timings["worker_total"] = (time.monotonic() - p.arrival_s) * 1e3
@@ -224,9 +240,9 @@ class GpuWorker:
         if p.frame.depth is not None and res.top_idx.shape[1] > 0:
             t_depth = time.monotonic()
             obj = self.scorer[r.object]
-            depth = self.depth.score(r.object, p.frame.depth, p.frame.K, r.translations, res.top_idx[:, 0],
+            depth = self.depth.score(r.object, p.frame.depth, p.frame.K, scored, res.top_idx[:, 0],
                                      obj.geometry, obj.num_codes)
-            timings["depth"] = (time.monotonic() - t_depth) * 1e3
+            timings["depth"] = (time.monotonic() - t_depth) * 1e3 + p.extra.get("on_surface_ms", 0.0)
         refined, available = None, False
         if r.refine_from is not None:
             t_ref = time.monotonic()
@@ -249,6 +265,7 @@ class GpuWorker:
             refined_contour=0.0 if refined is None else float(np.clip(refined.contour_fraction, 0.0, 1.0)),
             refine_available=available,
             depth_scores=depth,
+            translations=p.extra.get("translations"),
         )
         try:
             payload = reply.encode()

@@ -352,6 +352,9 @@ class ScoreRequest(Message):
     refine_from: np.ndarray | None = wire("array", "a pose T_cam_obj (mesh origin) to refine on this frame with the "
                                           "region-based refiner (docs/algorithm.md §15); the reply carries the "
                                           "result", unit="m", dtype="<f8", shape=(4, 4), optional=True, since=2)
+    on_surface: bool = wire("bool", "when the frame has depth, first move each translation along its camera ray "
+                            "onto the observed surface, the object's reference point behind it (docs/algorithm.md "
+                            "§18.5); the reply's translations are the ones scored", default=False, since=5)
 
     @classmethod
     def check(cls, v: dict[str, Any], r: Reader) -> dict[str, Any]:
@@ -470,6 +473,9 @@ class ScoreReply(Message):
                                            "particle's best codebook view (docs/algorithm.md §18); -1: no depth "
                                            "reading in its RoI; absent: the frame has no depth", dtype="<f4",
                                            shape=("N",), when="ok", optional=True, since=4)
+    translations: np.ndarray | None = wire("array", "the translations scored, when the request asked for them on "
+                                           "the observed surface and the frame has depth (absent: the request's)",
+                                           unit="m", dtype="<f4", shape=("N", 3), when="ok", optional=True, since=5)
 
     def __post_init__(self) -> None:
         if self.timings_ms is None:
@@ -505,6 +511,12 @@ class ScoreReply(Message):
                 raise r.err("depth_scores", f"dimension 0 is {d.shape[0]}, expected {n}")
             if ((d > 1.0) | ((d < 0.0) & (d != -1.0))).any():
                 raise r.err("depth_scores", "outside [0, 1] (and not -1, no reading)")
+        t = v["translations"]
+        if t is not None:
+            if t.shape[0] != n:
+                raise r.err("translations", f"dimension 0 is {t.shape[0]}, expected {n}")
+            if (t[:, 2] <= 0).any():
+                raise r.err("translations", "depth z must be positive")
         return v
 
     @staticmethod
