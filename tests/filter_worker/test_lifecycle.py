@@ -251,3 +251,15 @@ def test_a_find_on_probation_is_confirmed_by_its_depth_and_refused_by_it():
     outcomes = [flat.measured(0.98, 0.4) for _ in range(p.confirm_frames)]
     assert Outcome.CONFIRMED not in [o for out in outcomes for o in out]
     assert outcomes[-1] == (Outcome.REJECTED,) and flat.lost
+
+
+def test_a_search_find_is_refuted_below_its_own_lower_floor():
+    """A coarse search find agrees less with the depth than a tracked frame even when right, so finds have their
+    own floor (find_depth_min, below depth_ok_min); without depth nothing is refuted."""
+    p = P.override(depth_ok_min=0.55, find_depth_min=0.48)
+    life = Lifecycle(p)
+    assert life.refuted_by_depth(0.5) and not life.refuted_by_depth(0.5, find=True)
+    assert life.refuted_by_depth(0.4, find=True)
+    assert not life.refuted_by_depth(None) and not life.refuted_by_depth(None, find=True)
+    assert not Lifecycle(p.override(find_depth_min=None)).refuted_by_depth(0.0, find=True)
+

@@ -432,6 +432,23 @@ def test_a_region_rejected_again_is_hidden_twice_as_long():
     assert tracker.lookalikes.regions[-1].searches_left == lookalikes.HIDE_SEARCHES
 
 
+def test_hiding_a_lookalike_keeps_the_replys_depth_scores_and_scored_translations():
+    """The suppressed scores of a search are the reply's but for the hidden candidates' similarities: the depth
+    scores and where the worker scored the candidates come through (lost before session 11, so a search after a
+    rejected find went without its depth term and its depth check)."""
+    from rbpose.filter_worker.replies import Scores
+
+    tracker = _tracker()
+    cand = np.array([[310.0, 195.0, 1.1], [600.0, 50.0, 0.8]])
+    tracker.lookalikes.reject(np.array([300.0, 200.0, 0.8]))
+    depth, moved = np.array([0.7, 0.3]), np.array([[0.0, 0.0, 1.0], [0.2, 0.1, 0.9]])
+    scores = Scores(np.zeros((2, 0)), np.zeros((2, 1), np.int64), np.full((2, 1), 0.9, np.float16),
+                    np.full(2, 0.9, np.float32), 0.9, depth, moved)
+    out = tracker.lookalikes.suppressed(cand, scores)
+    assert out.best[0] < 0 and out.best[1] > 0
+    assert out.depth is depth and out.translations is moved
+
+
 def test_a_plan_for_fewer_or_more_particles_resamples_to_that_count_and_keeps_tracking():
     """The compute budget's choice (docs/algorithm.md §16): the particles are resampled to the count asked for,
     weights uniform, the rotation posterior carried with them; tracking goes on at any count."""
@@ -536,7 +553,7 @@ def test_bad_depth_scores_are_refused():
 
 def test_a_search_find_whose_depth_disagrees_is_no_find():
     """A global search whose colour finds the object where the frame's depth says no such surface is (every
-    candidate's depth agreement 0.3 < depth_ok_min) is a miss: nothing starts; the same find with agreeing depth
+    candidate's depth agreement 0.3 < find_depth_min) is a miss: nothing starts; the same find with agreeing depth
     starts the track, its first frame measured with that depth (docs/algorithm.md §18.2)."""
     rng = np.random.default_rng(5)
     model = SyntheticSimilarity(grid_codebook(), K)

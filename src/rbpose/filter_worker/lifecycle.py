@@ -189,10 +189,11 @@ class Lifecycle:
         if self.phase is Phase.LOST:
             self.frames_since_search += 1
 
-    def refuted_by_depth(self, depth_agreement: float | None) -> bool:
+    def refuted_by_depth(self, depth_agreement: float | None, find: bool = False) -> bool:
         """Whether a frame's depth agreement (None: no depth) says the object is not where the colour puts it:
-        below ``depth_ok_min`` (docs/algorithm.md §18.2)."""
-        floor = self.params.depth_ok_min
+        below ``depth_ok_min`` — for a search ``find``, whose coarse grid agrees less even when right, below
+        ``find_depth_min`` (docs/algorithm.md §18.2, §18.5)."""
+        floor = self.params.find_depth_min if find else self.params.depth_ok_min
         return depth_agreement is not None and floor is not None and depth_agreement < floor
 
     def measured(self, confidence: float, depth_agreement: float | None = None) -> tuple[Outcome, ...]:

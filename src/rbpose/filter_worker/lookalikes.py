@@ -8,6 +8,7 @@ at most :data:`MEMORY` regions are remembered per track. Pure numpy, no I/O.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -78,7 +79,8 @@ class LookalikeMemory:
         top_sims[hide] = -1.0
         sims[hide] = -1.0
         s_max = max(float(best.max()), float(top_sims.max()) if top_sims.size else -1.0)
-        return Scores(sims, scores.top_idx, top_sims, best, s_max)
+        # everything else (depth scores, scored translations) as it came
+        return dataclasses.replace(scores, support_sims=sims, top_sims=top_sims, best=best, s_max=s_max)
 
     def clear(self) -> None:
         self.regions = []

@@ -63,6 +63,11 @@ class FilterParams:
     # >= 0.7, 0.0 % of grossly wrong ones (> 0.5 d), 56.8 % of those 0.1-0.5 d off; right frames below the
     # confidence threshold were 17 % of the photometric kind's (the light washes the colour out; the track was lost)
     depth_hold_min: float | None = 0.7
+    # a global search's find whose depth agreement is below this is no find (docs/algorithm.md §18.5); None: off.
+    # Lower than depth_ok_min: the coarse grid's centres and rotations are off even for a right find. From the finds
+    # of the benchmark with depth (scenes 0-2, session 11, runs/s11-log2): wrong finds (> 60 px or > 8 cm off)
+    # scored <= 0.475 (26), right ones 0.41-0.73 (47); at 0.48 41 right and no wrong finds are kept, at 0.55 14 right
+    find_depth_min: float | None = 0.48
 
     # --- translation motion (§7), per reference frame interval
     # constant_velocity since session 9, chosen on the hard-scene benchmark in lockstep with scene-time stamps
@@ -223,7 +228,7 @@ class FilterParams:
         om = self.ok_margin
         if om is not None and (not _is_real(om) or not (0.0 <= om <= 1.0)):
             raise ParamsError(f"ok_margin must be None or a number in [0, 1], got {om!r}")
-        for name in ("depth_ok_min", "depth_hold_min"):
+        for name in ("depth_ok_min", "depth_hold_min", "find_depth_min"):
             dm = getattr(self, name)
             if dm is not None and not (_is_real(dm) and 0.0 <= dm <= 1.0):
                 raise ParamsError(f"{name} must be None or a number in [0, 1], got {dm!r}")

@@ -198,7 +198,7 @@ class RBPFTracker:
         self._order = FrameOrder(self.counters)  # frame ids of the "track" and "search" streams
         self._frame_id: int | None = None
         self._frames_have_depth = False  # whether the last reply carried depth scores
-        self.find_agreement: float | None = None  # the last find's (search, box start) depth agreement
+        self.last_find: tuple[float | None, np.ndarray] | None = None  # (depth agreement, candidates' mean uvz)
 
     # ------------------------------------------------------------------------------------------------ state
     @property
@@ -540,14 +540,15 @@ class RBPFTracker:
     ) -> bool:
         """Initialise from candidates ``uvz`` (C, 3) scored against the full codebook
         (:func:`particles_from_scores`); the find's best similarity and depth agreement are its first
-        measurement. With ``refuse``, a find the depth refutes (:meth:`Lifecycle.refuted_by_depth`) is no find:
+        measurement. With ``refuse``, a search find the depth refutes (:meth:`Lifecycle.refuted_by_depth`) is no find:
         the state stays as it was and False is returned; without, it is a bad first frame (a box start's
         candidates: the track's life decides)."""
         with _refusals_counted(self.counters):
             particles, rotations, weights = particles_from_scores(uvz, jitter, scores, self.params, self.n_rotations,
                                                                   self.rng)
-        agreement = self.find_agreement = _depth_agreement(scores, weights)
-        if refuse and self.life.refuted_by_depth(agreement):
+        agreement = _depth_agreement(scores, weights)
+        self.last_find = (agreement, weights @ uvz)  # the last find (search, box start), refused or not
+        if refuse and self.life.refuted_by_depth(agreement, find=True):
             return False
         self._reset(particles, rotations)
         self._frame_id = frame_id if frame_id is not None else self._frame_id

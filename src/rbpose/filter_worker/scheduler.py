@@ -602,14 +602,10 @@ class FilterScheduler:
 def _accept_search(track: str, tracker: RBPFTracker, reply: ScoreReply, frame_id: int) -> None:
     """Give a search reply to its tracker and log a find, or a find the depth refused."""
     refused = tracker.counters["depth_refused_finds"]
-    if tracker.accept_global_search(reply, frame_id):
-        agreement = "none" if tracker.find_agreement is None else f"{tracker.find_agreement:.3f}"
-        c = tracker.particles.weights @ tracker.particles.uvz
-        log.info("track %s: global search on frame %d found the object at (u, v) = (%.0f, %.0f) px, z = %.2f m, "
-                 "similarity %.3f, depth agreement %s", track, frame_id, c[0], c[1], c[2], float(np.max(reply.best)),
-                 agreement)
-    elif tracker.counters["depth_refused_finds"] > refused:
-        log.info("track %s: global search on frame %d: the colour's find (similarity %.3f) refused by the depth "
-                 "(agreement %.3f < %s)", track, frame_id, float(np.max(reply.best)), tracker.find_agreement,
-                 tracker.params.depth_ok_min)
-
+    found = tracker.accept_global_search(reply, frame_id)
+    if not found and tracker.counters["depth_refused_finds"] == refused:
+        return
+    agreement, uvz = tracker.last_find
+    log.info("track %s: global search on frame %d %s at (u, v) = (%.0f, %.0f) px, z = %.2f m, similarity %.3f, "
+             "depth agreement %s", track, frame_id, "found the object" if found else "refused by the depth: a find",
+             uvz[0], uvz[1], uvz[2], float(np.max(reply.best)), "none" if agreement is None else f"{agreement:.3f}")
