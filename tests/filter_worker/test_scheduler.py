@@ -486,3 +486,17 @@ def test_a_tracks_random_numbers_depend_on_the_seed_and_its_id_not_on_which_trac
         first[name] = send.request.translations
     assert np.array_equal(first["alone"], first["after"])
     assert not np.array_equal(first["alone"], first["other"])
+
+
+def test_box_starts_ask_for_the_surface_and_tracking_requests_do_not():
+    """A box start's candidates may be moved onto the observed surface by the worker (docs/algorithm.md §18.5:
+    the request says so; a frame without depth is scored as asked); tracking requests keep their particles."""
+    rig = Rig()
+    rig.start()
+    (track,) = sends(rig.frame(0))
+    assert not track.request.on_surface
+    rig.reply(track)
+    rig.sched.on_command(TrackCommand("reset", "t1", bbox=(300.0, 200.0, 60.0, 80.0), stamp_ns=6))
+    rig.live()
+    (box,) = sends(rig.frame(1))
+    assert box.request.support is None and box.request.on_surface
