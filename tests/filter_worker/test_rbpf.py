@@ -484,6 +484,12 @@ def _with_depth(result: SimilarityScores, depth: np.ndarray | None, translations
                      translations=translations)
 
 
+def _onto_surface(plan, T: np.ndarray) -> np.ndarray:
+    """What the worker does for an ``on_surface`` plan, for the synthetic object (no other surface in its world):
+    each translation moved along its ray to the object's depth ``T[2, 3]``; (N, 3) float32."""
+    return (plan.translations * (T[2, 3] / plan.translations[:, 2])[:, None]).astype(np.float32)
+
+
 def _run_with_depth(params: FilterParams, depth_of, frames: int = 30, seed: int = 4,
                     scale_sigma: float = 0.1) -> list[np.ndarray]:
     """Estimated translations of a tracker over ``frames`` frames whose replies carry ``depth_of(plan, T)``
@@ -569,8 +575,8 @@ def test_a_search_find_whose_depth_disagrees_is_no_find():
     plan = tracker.global_search_plan(WIDTH, HEIGHT, 1)
     assert plan.on_surface and np.unique(plan.translations[:, 2]).size == 1  # one layer, moved by the scorer
     T = obj.pose(1)
-    moved = plan.translations * (T[2, 3] / plan.translations[:, 2])[:, None]  # the scorer: onto the surface
-    res = score(model, dataclasses.replace(plan, translations=moved.astype(np.float32)), T, rng)
+    moved = _onto_surface(plan, T)
+    res = score(model, dataclasses.replace(plan, translations=moved), T, rng)
     assert tracker.accept_global_search(_with_depth(res, np.full(moved.shape[0], 0.9), moved), 1)
     assert tracker.life.depth_agreement == pytest.approx(0.9)
     # the particles start where the scorer scored the candidates: at the object's depth ± surface_depth_spread_m
@@ -590,7 +596,7 @@ def test_a_box_start_takes_its_depth_from_the_surface_the_scorer_found():
     plan = tracker.plan(DT, 1)
     assert plan.kind == "init" and plan.on_surface
     T = obj.pose(1)
-    moved = (plan.translations * (T[2, 3] / plan.translations[:, 2])[:, None]).astype(np.float32)
+    moved = _onto_surface(plan, T)
     res = score(model, dataclasses.replace(plan, translations=moved), T, rng)
     assert tracker.update(_with_depth(res, np.full(moved.shape[0], 0.9), moved), 1)
     z = tracker.particles.uvz[:, 2]

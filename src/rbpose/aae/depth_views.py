@@ -24,6 +24,7 @@ import hashlib
 import json
 import os
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -59,12 +60,12 @@ class DepthViews:
     def side(self) -> int:
         return int(self.offsets.shape[1])
 
-    @property
+    @cached_property
     def surface_depth_m(self) -> float:
         """How far (m) the reference point lies behind the visible surface around its projection, typically: the
         median over views of each view's median offset ``−δ`` in the central quarter of the crop (0 when no view
         covers it). A search on the observed surface puts its candidates this much behind it (docs/algorithm.md
-        §18.5)."""
+        §18.5). Computed once per loaded views (~0.8 ms), not on every request that moves candidates."""
         s = self.side
         lo, hi = (3 * s) // 8, s - (3 * s) // 8
         centre = self.offsets[:, lo:hi, lo:hi].astype(np.float32).reshape(self.offsets.shape[0], -1)

@@ -20,8 +20,9 @@ flip of a near-symmetric view, while the refiner stays on the object): its pose 
 With depth the two measure different things well: across the line of sight the contour places the object to
 within a millimetre, along it the refiner (which sees only the silhouette's scale) is off by 5–7 mm (median;
 p90 11–19 mm) while the depth term holds the filter's range. With ``refine_range_from_depth`` (and a frame whose
-update weighed depth) the refined pose is moved along its ray to the filter's range before it is gated and kept:
-the contour's direction and rotation, the depth's range (docs/algorithm.md §18.5).
+update weighed depth) the refined pose the chain keeps (agreed or held) is moved along its ray to the filter's
+range: the contour's direction and rotation, the depth's range. The gates judge it as refined, so a disagreement
+in range still breaks the chain (docs/algorithm.md §18.5).
 
 The filter and the refiner disagreeing is the signal that one of them is wrong: a frame whose refined
 pose was rejected (or did not converge) is not published `ok` (:meth:`RefinedChain.contradicts`; measured on
@@ -79,8 +80,8 @@ class RefinedChain:
         ``estimate`` (a :class:`~rbpose.filter_worker.rbpf.TrackEstimate` after the update); ``center`` (3,) the
         codebook's reference point (object frame, m), where the translations are compared; ``available``: the
         worker could refine (False: no refined pose, and no contradiction); ``measured_depth``: the update
-        weighed the frame's depth — with ``refine_range_from_depth`` an accepted refined pose is moved along its
-        ray to the filter's range (module docstring). True if accepted."""
+        weighed the frame's depth — with ``refine_range_from_depth`` the pose kept (agreed or held) is moved along
+        its ray to the filter's range, after the gates (module docstring). True if accepted."""
         if refined is None:
             self.counts["unrefined"] += 1
             self.reset()
