@@ -602,3 +602,22 @@ def test_a_box_start_takes_its_depth_from_the_surface_the_scorer_found():
     z = tracker.particles.uvz[:, 2]
     assert np.abs(z - T[2, 3]).max() <= tracker.params.surface_depth_spread_m + 1e-9
     assert abs(tracker.estimate().translation[2] - T[2, 3]) < 0.01
+
+
+def test_bad_scored_translations_are_refused():
+    """A reply's scored translations (the worker moved the candidates onto the surface) of the wrong shape, not
+    finite or not in front of the camera are refused before anything changes."""
+    rng = np.random.default_rng(0)
+    obj = MovingObject(seed=3)
+    model = SyntheticSimilarity(grid_codebook(), K)
+    tracker = _tracker()
+    tracker.init_from_box(*_box_around(obj.pose(0)))
+    plan = tracker.plan(DT, 1)
+    res = score(model, plan, obj.pose(1), rng)
+    n = plan.translations.shape[0]
+    good = _onto_surface(plan, obj.pose(1))
+    for bad, what in ((good[:-1], "shape"), (np.full_like(good, np.nan), "finite"), (good * [1, 1, -1], "z > 0")):
+        with pytest.raises(ScoreError, match=what):
+            tracker.update(_with_depth(res, np.full(n, 0.9), bad), 1)
+    assert tracker.counters["rejected_replies"] == 3
+    assert tracker.update(_with_depth(res, np.full(n, 0.9), good), 1)
