@@ -52,6 +52,20 @@ def test_a_disagreeing_refined_pose_breaks_the_chain(refined, contour, why):
     assert chain.contradicts(2) and not chain.contradicts(1)
 
 
+def test_an_agreed_pose_whose_contour_is_weak_is_kept_but_not_ok():
+    chain = RefinedChain()
+    est = _pose()
+    refined = _pose((2, 0, 0))
+    assert P.refine_ok_contour == 0.8  # the shipped default
+    assert chain.fuse(refined, 0.79, 1, _estimate(est), P, D, None, CENTER)  # agreed: published, chain goes on
+    assert np.array_equal(chain.pose_for(1), refined) and chain.agreed_on(1) and chain.contradicts(1)
+    assert chain.fuse(refined, 0.8, 2, _estimate(est), P, D, None, CENTER) and not chain.contradicts(2)
+    off = FilterParams(refine_gate_d=0.1, refine_gate_deg=20.0, refine_min_contour=0.5, refine_ok_contour=None)
+    assert chain.fuse(refined, 0.55, 3, _estimate(est), off, D, None, CENTER) and not chain.contradicts(3)
+    with pytest.raises(ParamsError, match="refine_ok_contour"):
+        FilterParams(refine_ok_contour=1.5)
+
+
 def test_no_refined_pose_is_counted_and_resets():
     chain = RefinedChain()
     assert chain.fuse(_pose(), 0.9, 1, _estimate(_pose()), P, D, None, CENTER)

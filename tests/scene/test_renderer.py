@@ -72,6 +72,24 @@ def test_flat_colours_follow_the_texture(renderer, textured_box, K_320):
         assert np.abs(colour - FACE_COLOURS[face]).max() <= 3, (face, colour)
 
 
+def test_vertex_colours_render_like_the_same_colours_in_a_texture(renderer, textured_box, K_320):
+    """Vertex colours are sRGB like texture pixels: a box coloured per face by its vertices renders, lit, as the
+    textured box with the same face colours does (revision 1 of the colours lifted them: a dark face ~2× lighter)."""
+    import trimesh
+
+    coloured = trimesh.Trimesh(textured_box.vertices, textured_box.faces, process=False)
+    coloured.visual = trimesh.visual.ColorVisuals(
+        coloured, vertex_colors=np.c_[np.repeat(FACE_COLOURS, 4, axis=0), np.full(24, 255)].astype(np.uint8))
+    textured, vertex = RenderMesh.from_trimesh(textured_box, "box"), RenderMesh.from_trimesh(coloured, "vc")
+    T = POSES[0]
+    a, b = renderer.render([(textured, T)], K_320), renderer.render([(vertex, T)], K_320)
+    inner = cv2.erode((a.mask == 1).astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    assert inner.sum() > 500 and np.array_equal(a.mask, b.mask)
+    # Left: pyrender tints the specular term by the vertex colour but not by the texture (~5 levels here).
+    diff = np.abs(a.rgb[inner].astype(int) - b.rgb[inner].astype(int))
+    assert np.median(diff) <= 6 and diff.max() <= 12, (np.median(diff), diff.max())
+
+
 def test_lit_colours_respond_to_lights(renderer, textured_box, K_320):
     mesh = RenderMesh.from_trimesh(textured_box, "box")
     T = POSES[0]

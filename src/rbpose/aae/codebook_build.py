@@ -9,6 +9,7 @@ codes come from the same fp16 weights and precision). The codebook records the e
 
 from __future__ import annotations
 
+import logging
 import os
 from pathlib import Path
 
@@ -44,6 +45,20 @@ def encode_grid_views(view_renderer: ViewRenderer, encoder: Encoder, spacing_deg
     return grid.quaternions.astype(np.float32), codes
 
 
+def _warn_if_colours_changed(meta: dict, target: TargetObject, folder: Path) -> None:
+    """A vertex-coloured object whose encoder was trained on renders of another colour revision
+    (:data:`rbpose.scene.renderer.COLOUR_REVISION`) gets a codebook its encoder never saw: say so."""
+    from rbpose.scene.renderer import COLOUR_REVISION
+
+    trained = int(meta.get("train_stats", {}).get("render_colour_revision", 1))
+    visual = getattr(target.render_mesh.trimesh, "visual", None)
+    if trained != COLOUR_REVISION and getattr(visual, "kind", None) == "vertex":
+        logging.getLogger("rbpose.codebook").warning(
+            "%s was trained on renders of colour revision %d and its mesh is vertex-coloured: vertex colours now "
+            "render as revision %d (sRGB, darker); retrain it (rbpose train ... --out %s)", folder, trained,
+            COLOUR_REVISION, folder)
+
+
 def build_codebook(folder: str | os.PathLike, spacing_deg: float | None = None,
                    k_neighbours: int = DEFAULT_NEIGHBOURS,
                    device: str | torch.device | None = None, progress: bool = True,
@@ -63,6 +78,7 @@ def build_codebook(folder: str | os.PathLike, spacing_deg: float | None = None,
     geometry = geometry_from_meta(meta)
     target = object_from_meta(meta["object"]) if target is None else target
     encoder = load_encoder(folder, device=device)
+    _warn_if_colours_changed(meta, target, folder)
     vr = ViewRenderer(target.render_mesh, geometry, renderer=renderer)
     try:
         quats, codes = encode_grid_views(vr, encoder, spacing_deg, progress)

@@ -35,6 +35,7 @@ from rbpose.aae.model import AutoEncoder, get_profile, select_device
 from rbpose.aae.model_folder import git_revision, save_model_folder
 from rbpose.aae.target_object import TargetObject, resolve_object
 from rbpose.aae.views import ViewRenderer, choose_geometry, load_or_render_training_views
+from rbpose.scene.renderer import COLOUR_REVISION
 
 __all__ = ["TrainConfig", "TrainResult", "CheckpointExistsError", "train", "background_pool", "CHECKPOINT_FILE",
            "PREVIEW_FILE"]
@@ -251,6 +252,7 @@ class _Session:
                 "device": self.choice.reason,
                 "threads": cfg.threads,
                 "background_pool": self.pool.source,
+                "render_colour_revision": COLOUR_REVISION,
             },
             "git_revision": git_revision(),
         }

@@ -127,6 +127,12 @@ class FilterParams:
     refine_gate_d: float | None = 0.25
     refine_gate_deg: float = 30.0
     refine_min_contour: float = 0.5
+    # An agreed refined pose whose contour was found along fewer than refine_ok_contour of its lines is published
+    # `stale`, not `ok` (status only; None: off). Chosen on the RGB hard-scene benchmark (RESULTS.md session 12:
+    # the refiner's contour fraction, `ok` frames < 0.1 d off: p10 0.85, median 0.98; > 0.5 d off, all frames:
+    # median 0.48) as the largest value that keeps >= 95 % of the right `ok` frames: 0.8 kept 95.8 % and took
+    # `ok` while > 0.1 d off from 5.3 to 3.8 % of the frames (0.85: 90.5 %, 3.3 %).
+    refine_ok_contour: float | None = 0.8
     refine_recentre: float = 0.0
     # frames in a row a refined chain the filter agreed with is held against a disagreeing filter (0: none)
     refine_hold_frames: int = 0
@@ -228,7 +234,7 @@ class FilterParams:
         om = self.ok_margin
         if om is not None and (not _is_real(om) or not (0.0 <= om <= 1.0)):
             raise ParamsError(f"ok_margin must be None or a number in [0, 1], got {om!r}")
-        for name in ("depth_ok_min", "depth_hold_min", "find_depth_min"):
+        for name in ("depth_ok_min", "depth_hold_min", "find_depth_min", "refine_ok_contour"):
             dm = getattr(self, name)
             if dm is not None and not (_is_real(dm) and 0.0 <= dm <= 1.0):
                 raise ParamsError(f"{name} must be None or a number in [0, 1], got {dm!r}")

@@ -26,7 +26,9 @@ in range still breaks the chain (docs/algorithm.md §18.5).
 
 The filter and the refiner disagreeing is the signal that one of them is wrong: a frame whose refined
 pose was rejected (or did not converge) is not published `ok` (:meth:`RefinedChain.contradicts`; measured on
-the hard-scene benchmark, docs/algorithm.md §15.4). A worker without the object's viewpoint model refines
+the hard-scene benchmark, docs/algorithm.md §15.4); nor is one whose agreed refined pose found its contour
+along fewer than ``refine_ok_contour`` of its lines (the image does not confirm the outline: a lookalike, a
+slide, a wrong rotation of a plain object). A worker without the object's viewpoint model refines
 nothing and contradicts nothing. The refined pose never revives a lost track.
 """
 
@@ -63,6 +65,7 @@ class RefinedChain:
     accepted_frame: int | None = None  # the frame ``pose`` belongs to (agreed or held)
     agreed_frame: int | None = None  # the last frame whose refined pose the filter agreed with
     rejected_frame: int | None = None  # the last frame whose refined pose was rejected or did not converge
+    weak_frame: int | None = None  # the last frame agreed with a contour below refine_ok_contour
     held: int = 0  # frames in a row the chain has been held against the filter
     counts: dict[str, int] = field(default_factory=lambda: {"agreed": 0, "disagreed": 0, "held": 0, "unrefined": 0})
 
@@ -102,6 +105,8 @@ class RefinedChain:
             self.pose, self.accepted_frame = np.array(refined, dtype=np.float64), frame_id
             self.agreed_frame, self.held = frame_id, 0
             self.counts["agreed"] += 1
+            if params.refine_ok_contour is not None and contour < params.refine_ok_contour:
+                self.weak_frame = frame_id
             return True
         self.rejected_frame = frame_id
         if self.pose is not None and self.held < params.refine_hold_frames and contour >= params.refine_min_contour:
@@ -123,8 +128,9 @@ class RefinedChain:
         return self.agreed_frame == frame_id
 
     def contradicts(self, frame_id: int) -> bool:
-        """Whether the refinement of ``frame_id`` was rejected or did not converge (the frame is not `ok`)."""
-        return self.rejected_frame == frame_id
+        """Whether the refinement of ``frame_id`` was rejected, did not converge, or was agreed with a contour
+        found along fewer than ``refine_ok_contour`` of its lines (the frame is not `ok`)."""
+        return frame_id in (self.rejected_frame, self.weak_frame)
 
 
 def recentred(particles: TranslationParticles, t_center: np.ndarray, K: np.ndarray, share: float,

@@ -48,7 +48,14 @@ __all__ = [
     "RendererUnavailableError",
     "EGL_APT_PACKAGES",
     "opencv_to_opengl_camera_pose",
+    "COLOUR_REVISION",
+    "srgb_to_linear",
 ]
+
+COLOUR_REVISION = 2
+"""Bumped when the same mesh renders with other colours: the training-view cache is keyed by it and a trained
+model records it (``model.json`` ``train_stats.render_colour_revision``). 2: vertex colours are sRGB, as texture
+pixels are (revision 1 took them as linear light: lifted and washed out)."""
 
 EGL_APT_PACKAGES = "libegl1 libegl-mesa0 libgl1-mesa-dri libgl1 libopengl0 libgbm1"
 # pose of the OpenGL camera (x right, y up, looking down −z) in the OpenCV camera frame
@@ -185,6 +192,13 @@ def _look_along(direction: np.ndarray, position: np.ndarray | None = None) -> np
     if position is not None:
         T[:3, 3] = position
     return T
+
+
+def srgb_to_linear(c: np.ndarray) -> np.ndarray:
+    """sRGB-encoded colours in [0, 1] (any shape) -> linear light (the IEC 61966-2-1 curve, as pyrender's
+    shader applies to texture samples)."""
+    c = np.asarray(c, dtype=np.float64)
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -367,6 +381,14 @@ class Renderer:
                 p.material.doubleSided = True
                 # trimesh's SimpleMaterial carries a 0.4 diffuse factor: the texture alone gives the colour.
                 p.material.baseColorFactor = np.ones(4)
+                if p.color_0 is not None:
+                    # Vertex colours are stored sRGB-encoded, like texture pixels; pyrender decodes texture
+                    # samples to linear light before lighting but multiplies the lit colour by the raw vertex
+                    # colour, then encodes the result (pow 1/2.2): a dark scan rendered lifted and washed out
+                    # (LM-O's ape: vertex colour (150, 55, 56) -> (189, 118, 119)). Decode them here.
+                    rgba = np.array(p.color_0, dtype=np.float64)
+                    rgba[:, :3] = srgb_to_linear(rgba[:, :3])
+                    p.color_0 = rgba.astype(np.float32)
             self._meshes[mesh.uid] = pm
             self._nodes[mesh.uid] = []
         return pm
@@ -453,9 +475,9 @@ class Renderer:
         """Render ``items`` = [(RenderMesh, T_cam_obj (4, 4) metres)] through ``K`` (3, 3).
 
         ``width, height`` override the default size for this call. ``lights``: None = :class:`Lights` default.
-        ``flat``: unlit texture colours (faster). ``amodal``: also render each item alone, giving
-        :attr:`Rendered.amodal_depth`. ``depth_only``: skip colour (``rgb`` is all zeros; faster).
-        The mask costs one extra depth pass per item when there is more than one item.
+        ``flat``: unlit colours as stored, texture and vertex colours alike (faster). ``amodal``: also render
+        each item alone, giving :attr:`Rendered.amodal_depth`. ``depth_only``: skip colour (``rgb`` is all
+        zeros; faster). The mask costs one extra depth pass per item when there is more than one item.
         """
         if self._closed:
             raise RuntimeError("renderer is closed")
@@ -504,7 +526,20 @@ class Renderer:
             mask = np.where(depth > 0, nearest + 1, 0).astype(np.uint16)
             if not amodal:
                 amodal_depth = None
+        if flat and not depth_only:
+            self._encode_flat_vertex_colours(items, rgb, mask)
         return Rendered(rgb=rgb, depth=depth, mask=mask, K=K.copy(), amodal_depth=amodal_depth)
+
+    def _encode_flat_vertex_colours(self, items, rgb: np.ndarray, mask: np.ndarray) -> None:
+        """The flat shader writes its colour unencoded: texture pixels come out as stored, the decoded vertex
+        colours (:meth:`_pr_mesh`) in linear light. Encode those pixels back, in place (±2 levels of 8 bits)."""
+        for i, (mesh, _) in enumerate(items):
+            if not any(p.color_0 is not None for p in self._meshes[mesh.uid].primitives):
+                continue
+            px = mask == i + 1
+            lin = rgb[px].astype(np.float64) / 255.0
+            enc = np.where(lin <= 0.0031308, 12.92 * lin, 1.055 * lin ** (1 / 2.4) - 0.055)
+            rgb[px] = np.round(np.clip(enc, 0, 1) * 255).astype(np.uint8)
 
     def _amodal_depths(self, items, nodes, hw) -> np.ndarray:
         """Depth (N, H, W) of each item drawn alone."""

@@ -11,7 +11,7 @@ from rbpose.common.config import add_bus_arguments, bus_config_from_args, defaul
 def parse_params(items: list[str]) -> dict:
     """``["likelihood_sigma=0.02", "motion_model=constant_velocity", "ok_margin=none"]`` -> typed dict (numbers
     where they parse; ``none`` / ``null`` is None, which turns off the parameters that take it: ``ok_margin``,
-    ``ok_threshold``, ``search_threshold``, ``box_to_crop_ratio``)."""
+    ``ok_threshold``, ``search_threshold``, ``box_to_crop_ratio``, ``refine_ok_contour``)."""
     out: dict = {}
     for item in items:
         name, sep, value = item.partition("=")
