@@ -129,9 +129,9 @@ class FilterParams:
     refine_min_contour: float = 0.5
     # An agreed refined pose whose contour was found along fewer than refine_ok_contour of its lines is published
     # `stale`, not `ok` (status only; None: off). Chosen on the RGB hard-scene benchmark (RESULTS.md session 12:
-    # the refiner's contour fraction, `ok` frames < 0.1 d off: p10 0.85, median 0.98; > 0.5 d off, all frames:
-    # median 0.48) as the largest value that keeps >= 95 % of the right `ok` frames: 0.8 kept 95.8 % and took
-    # `ok` while > 0.1 d off from 5.3 to 3.8 % of the frames (0.85: 90.5 %, 3.3 %).
+    # the refiner's contour fraction, `ok` frames < 0.1 d off: p10 0.86, median 0.98; > 0.5 d off, all frames:
+    # median 0.48) as the largest value that keeps >= 95 % of the right `ok` frames: 0.8 kept 95.9 % and took
+    # `ok` while > 0.1 d off from 4.5 to 2.9 % of the frames (0.85: 90.6 %, 2.5 %).
     refine_ok_contour: float | None = 0.8
     refine_recentre: float = 0.0
     # frames in a row a refined chain the filter agreed with is held against a disagreeing filter (0: none)
