@@ -68,3 +68,27 @@ def test_a_damaged_cache_entry_is_rebuilt(encoder_only):
         RotationCodebook.load(folder)
     assert load_model(folder).codebook.size == size
     assert RotationCodebook.load(folder).size == size
+
+
+def test_a_vertex_coloured_model_trained_on_lifted_colours_is_warned_about(tmp_path, caplog):
+    """Revision 1 of the renderer lifted vertex colours: a model trained on those renders gets a codebook its
+    encoder never saw, and the build says so; a revision-2 model, or a textured mesh, builds silently."""
+    from types import SimpleNamespace
+
+    import trimesh
+
+    from rbpose.aae.codebook_build import _warn_if_colours_changed
+    from rbpose.scene.renderer import COLOUR_REVISION, RenderMesh
+    from tests.scene.scene_fixtures import make_textured_box
+
+    ball = trimesh.creation.icosphere(subdivisions=1, radius=0.05)
+    ball.visual = trimesh.visual.ColorVisuals(ball, vertex_colors=np.tile([150, 55, 56, 255], (len(ball.vertices), 1)))
+    coloured = SimpleNamespace(render_mesh=RenderMesh.from_trimesh(ball))
+    textured = SimpleNamespace(render_mesh=RenderMesh.from_trimesh(make_textured_box()))
+    old, new = {"train_stats": {}}, {"train_stats": {"render_colour_revision": COLOUR_REVISION}}
+    with caplog.at_level("WARNING", logger="rbpose.codebook"):
+        _warn_if_colours_changed(new, coloured, tmp_path)
+        _warn_if_colours_changed(old, textured, tmp_path)
+        assert not caplog.records
+        _warn_if_colours_changed(old, coloured, tmp_path)
+    assert len(caplog.records) == 1 and "colour revision 1" in caplog.text and "retrain" in caplog.text
