@@ -192,10 +192,10 @@ def load_or_render_training_views(out_dir: str | os.PathLike, view_renderer: Vie
     Viewing directions are uniform on the sphere (seeded); a cache with the same geometry, count, seed and
     renderer colour revision is reused, so a resumed run does not re-render.
     """
-    path = Path(out_dir) / VIEWS_CACHE
-    g = view_renderer.geometry
     from rbpose.scene.renderer import COLOUR_REVISION
 
+    path = Path(out_dir) / VIEWS_CACHE
+    g = view_renderer.geometry
     key = np.array([g.d_render_m, g.f_ref_px, g.crop_side_px, g.input_size, g.render_scale, *g.center_m,
                     n_views, seed, COLOUR_REVISION])
     if path.is_file():
