@@ -53,15 +53,22 @@ def _box_around(T: np.ndarray, offset_px=(12.0, -8.0), scale: float = 1.1):
     return u - side / 2, v - side / 2, side, side
 
 
+def _box_started(rng_seed: int = 0, obj_seed: int = 3, params: FilterParams | None = None):
+    """The common opening: a measurement rng, a moving object, its synthetic measurement and a tracker started
+    from an offset, mis-scaled box around the object's first pose. Returns (rng, obj, model, tracker)."""
+    rng = np.random.default_rng(rng_seed)
+    obj = MovingObject(seed=obj_seed)
+    model = SyntheticSimilarity(grid_codebook(), K)
+    tracker = _tracker(params)
+    tracker.init_from_box(*_box_around(obj.pose(0)))
+    return rng, obj, model, tracker
+
+
 @pytest.mark.parametrize("motion_model", ["random_walk", "constant_velocity"])
 def test_closed_loop_tracking_converges(motion_model):
     """From an offset, mis-scaled 2D box the translation error converges and the rotation error ends well
     below twice the codebook spacing, for a moving, rotating object."""
-    rng = np.random.default_rng(0)
-    obj = MovingObject(seed=3)
-    model = SyntheticSimilarity(grid_codebook(), K)
-    tracker = _tracker(FilterParams(motion_model=motion_model))
-    tracker.init_from_box(*_box_around(obj.pose(0)))
+    rng, obj, model, tracker = _box_started(params=FilterParams(motion_model=motion_model))
     first = tracker.estimate()
     assert first.status == "initialising"
     t_err, r_err = [np.linalg.norm(first.translation - obj.pose(0)[:3, 3])], []
@@ -165,11 +172,7 @@ def test_bad_scores_are_rejected_with_a_clear_error_and_the_track_survives():
 
 
 def test_nan_in_a_full_codebook_init_reply_is_rejected():
-    rng = np.random.default_rng(3)
-    obj = MovingObject(seed=6)
-    model = SyntheticSimilarity(grid_codebook(), K)
-    tracker = _tracker()
-    tracker.init_from_box(*_box_around(obj.pose(0)))
+    rng, obj, model, tracker = _box_started(rng_seed=3, obj_seed=6)
     plan = tracker.plan(DT, 0)
     assert plan.kind == "init" and plan.support is None and plan.translations.shape == (300, 3)
     good = score(model, plan, obj.pose(0), rng)
@@ -588,11 +591,7 @@ def test_a_box_start_takes_its_depth_from_the_surface_the_scorer_found():
     """A box start's candidates span ± box_depth_spread in depth; the scorer moves them onto the observed surface
     (docs/algorithm.md §18.5) and says where: the particles start there, ± surface_depth_spread_m, not over the
     box's depth range."""
-    rng = np.random.default_rng(0)
-    obj = MovingObject(seed=3)
-    model = SyntheticSimilarity(grid_codebook(), K)
-    tracker = _tracker()
-    tracker.init_from_box(*_box_around(obj.pose(0)))
+    rng, obj, model, tracker = _box_started()
     plan = tracker.plan(DT, 1)
     assert plan.kind == "init" and plan.on_surface
     T = obj.pose(1)
@@ -607,11 +606,7 @@ def test_a_box_start_takes_its_depth_from_the_surface_the_scorer_found():
 def test_bad_scored_translations_are_refused():
     """A reply's scored translations (the worker moved the candidates onto the surface) of the wrong shape, not
     finite or not in front of the camera are refused before anything changes."""
-    rng = np.random.default_rng(0)
-    obj = MovingObject(seed=3)
-    model = SyntheticSimilarity(grid_codebook(), K)
-    tracker = _tracker()
-    tracker.init_from_box(*_box_around(obj.pose(0)))
+    rng, obj, model, tracker = _box_started()
     plan = tracker.plan(DT, 1)
     res = score(model, plan, obj.pose(1), rng)
     n = plan.translations.shape[0]
