@@ -50,6 +50,7 @@ __all__ = [
     "opencv_to_opengl_camera_pose",
     "COLOUR_REVISION",
     "srgb_to_linear",
+    "linear_to_srgb",
 ]
 
 COLOUR_REVISION = 2
@@ -199,6 +200,12 @@ def srgb_to_linear(c: np.ndarray) -> np.ndarray:
     shader applies to texture samples)."""
     c = np.asarray(c, dtype=np.float64)
     return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+
+
+def linear_to_srgb(c: np.ndarray) -> np.ndarray:
+    """The inverse of :func:`srgb_to_linear`: linear light in [0, 1] (any shape) -> sRGB-encoded."""
+    c = np.asarray(c, dtype=np.float64)
+    return np.where(c <= 0.0031308, 12.92 * c, 1.055 * c ** (1 / 2.4) - 0.055)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -537,9 +544,7 @@ class Renderer:
             if not any(p.color_0 is not None for p in self._meshes[mesh.uid].primitives):
                 continue
             px = mask == i + 1
-            lin = rgb[px].astype(np.float64) / 255.0
-            enc = np.where(lin <= 0.0031308, 12.92 * lin, 1.055 * lin ** (1 / 2.4) - 0.055)
-            rgb[px] = np.round(np.clip(enc, 0, 1) * 255).astype(np.uint8)
+            rgb[px] = np.round(np.clip(linear_to_srgb(rgb[px] / 255.0), 0, 1) * 255).astype(np.uint8)
 
     def _amodal_depths(self, items, nodes, hw) -> np.ndarray:
         """Depth (N, H, W) of each item drawn alone."""
