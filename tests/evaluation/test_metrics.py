@@ -214,3 +214,20 @@ def test_bad_inputs_raise_clear_errors(cube_points: np.ndarray) -> None:
     with pytest.raises(m.MetricInputError, match="symmetries"):
         m.mssd_error(cube_points, I3, Z3, I3, Z3, np.eye(4))
     assert issubclass(m.MetricInputError, ValueError)
+
+
+def test_translation_nees_follows_chi2_when_the_covariance_is_the_errors() -> None:
+    rng = np.random.default_rng(0)
+    A = np.array([[0.004, 0.0, 0.0], [0.001, 0.002, 0.0], [0.0, 0.003, 0.02]])  # correlated, z widest (m)
+    cov = A @ A.T
+    t_gt = np.array([0.1, -0.05, 0.9])
+    nees = np.array([m.translation_nees(t_gt + A @ rng.standard_normal(3), t_gt, cov) for _ in range(4000)])
+    assert abs(np.median(nees) - m.CHI2_3_MEDIAN) < 0.15
+    assert abs(np.mean(nees <= m.CHI2_3_95) - 0.95) < 0.015
+    # a covariance 4x too wide in variance reads 4x smaller; one without information reads NaN
+    wide = m.translation_nees(t_gt + A @ np.ones(3), t_gt, 4.0 * cov)
+    assert np.isclose(wide, m.translation_nees(t_gt + A @ np.ones(3), t_gt, cov) / 4.0)
+    assert np.isnan(m.translation_nees(t_gt, t_gt, np.zeros((3, 3))))
+    assert np.isnan(m.translation_nees(t_gt, t_gt, np.full((3, 3), np.nan)))
+    with pytest.raises(m.MetricInputError):
+        m.translation_nees(np.array([np.nan, 0.0, 1.0]), t_gt, cov)

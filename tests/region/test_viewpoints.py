@@ -77,3 +77,31 @@ def test_wrong_shapes_and_nans_are_refused():
     bad[0, 0, 0] = np.nan
     with pytest.raises(ValueError, match="centres"):
         ViewpointModel("x", diameter_m=0.1, **{**ok, "centres": bad})
+
+
+@pytest.mark.parametrize("distance_d", [5.0, 8.0])
+def test_refined_depth_is_unbiased_at_working_distances(distance_d):
+    """Contour points at the edge pixel's depth (format 1) sat too near along their view's ray; seen from
+    another distance they fall inside the silhouette, and the refiner, started at the truth on the flat
+    silhouette, moved a soup can 0.44 % / 0.65 % nearer at 5 / 8 diameters (mean of 12 rotations); with the
+    depths extrapolated to the silhouette 0.13 % / 0.21 %."""
+    from rbpose.common.geometry import pose_matrix, random_rotations
+    from rbpose.common.paths import model_folder
+    from rbpose.region.viewpoints import ensure_viewpoint_model
+    from rbpose.scene.objects import get_object
+    from rbpose.scene.renderer import Renderer, RenderMesh
+
+    info = get_object("005_tomato_soup_can")
+    refiner = RegionRefiner(ensure_viewpoint_model(model_folder(info.name), progress=False))
+    errors = []
+    with Renderer(640, 480) as r:
+        mesh = RenderMesh.from_object(info, max_texture_px=64)
+        for R in random_rotations(12, np.random.default_rng(1)):
+            T = pose_matrix(R, np.array([0.02, -0.01, distance_d * info.diameter_m]) - R @ info.center_m)
+            mask = r.render([(mesh, T)], K, depth_only=True).depth > 0
+            image = np.repeat(np.where(mask, 200, 60).astype(np.uint8)[..., None], 3, axis=2)
+            res = refiner.refine(image, K, T)
+            assert res.converged
+            centre_z = (R @ info.center_m + T[:3, 3])[2]
+            errors.append((res.pose[:3, :3] @ info.center_m + res.pose[:3, 3])[2] / centre_z - 1.0)
+    assert abs(np.mean(errors)) < 0.003, np.round(np.array(errors) * 100, 2)

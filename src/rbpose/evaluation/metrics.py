@@ -14,6 +14,8 @@ challenge, thodan/bop_toolkit ``pose_error.py``):
 - :func:`mssd_error` MSSD: max surface distance, minimised over the object's symmetry transformations (m).
 - :func:`mspd_error` MSPD: max projected distance, minimised over the symmetry transformations (px).
 - :func:`rotation_error_deg` geodesic angle between rotations (deg); :func:`translation_error_m` (m).
+- :func:`translation_nees` the squared Mahalanobis distance of the translation error under the estimate's own
+  covariance: is the reported uncertainty the error's (3 degrees of freedom: median 2.37, 95 % below 7.81)?
 
 Aggregates over frames:
 
@@ -28,6 +30,7 @@ of frames and is never accurate. ``NaN`` is always refused.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 
@@ -170,6 +173,27 @@ def rotation_error_deg(R_est: np.ndarray, R_gt: np.ndarray) -> float:
 def translation_error_m(t_est: np.ndarray, t_gt: np.ndarray) -> float:
     """Euclidean translation error ``|t_est − t_gt|`` in metres (both (3,) metres)."""
     return float(np.linalg.norm(_translation(t_est, "t_est") - _translation(t_gt, "t_gt")))
+
+
+CHI2_3_MEDIAN = 2.366  # median of the χ² distribution with 3 degrees of freedom
+CHI2_3_95 = 7.815  # its 95th percentile
+
+
+def translation_nees(t_est: np.ndarray, t_gt: np.ndarray, covariance: np.ndarray) -> float:
+    """``eᵀ Σ⁻¹ e`` of the translation error e = t_est − t_gt (3,) m under the estimate's translation covariance
+    Σ (3, 3) m² (the top-left block of a published 6×6). NaN when Σ is not a finite positive-definite matrix (no
+    covariance to judge). A covariance that describes the error gives χ²₃ values (:data:`CHI2_3_MEDIAN`,
+    :data:`CHI2_3_95`); much smaller values mean it is too wide, larger too narrow."""
+    e = _translation(t_est, "t_est") - _translation(t_gt, "t_gt")
+    S = np.asarray(covariance, dtype=np.float64)
+    if S.shape != (3, 3) or not np.all(np.isfinite(S)):
+        return math.nan
+    try:
+        L = np.linalg.cholesky(0.5 * (S + S.T))
+    except np.linalg.LinAlgError:
+        return math.nan
+    y = np.linalg.solve(L, e)
+    return float(y @ y)
 
 
 def symmetry_transformations(

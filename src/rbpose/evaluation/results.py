@@ -66,6 +66,9 @@ class FrameRecord:
     mssd_m: float = math.nan
     mspd_px: float = math.nan
     refined: bool = False  # the published pose was the refined one (docs/algorithm.md §15.4)
+    # the translation error's squared Mahalanobis distance under the published covariance (metrics.translation_nees;
+    # NaN without one)
+    translation_nees: float = math.nan
 
     @classmethod
     def from_errors(
@@ -79,6 +82,7 @@ class FrameRecord:
         status: str = "",
         confidence: float = math.nan,
         refined: bool = False,
+        translation_nees: float = math.nan,
     ) -> FrameRecord:
         """A record from :class:`rbpose.evaluation.metrics.PoseErrors`."""
         return cls(
@@ -96,6 +100,7 @@ class FrameRecord:
             mssd_m=math.nan if errors.mssd_m is None else errors.mssd_m,
             mspd_px=math.nan if errors.mspd_px is None else errors.mspd_px,
             refined=bool(refined),
+            translation_nees=float(translation_nees),
         )
 
     @classmethod
@@ -108,7 +113,7 @@ class FrameRecord:
 
 
 _FRAME_FIELDS = [f.name for f in dataclasses.fields(FrameRecord)]
-_LATER_FIELDS = {"refined"}  # written since session 7; absent from older files
+_LATER_FIELDS = {"refined", "translation_nees"}  # written since sessions 7 and 13; absent from older files
 
 
 def write_frame_errors_csv(path: str | Path, records: Iterable[FrameRecord]) -> Path:
@@ -163,7 +168,8 @@ def read_frame_errors_csv(path: str | Path) -> list[FrameRecord]:
 class BopEstimate:
     """One BOP results row: ``R`` (3, 3) row-major, ``t_m`` (3,) metres (written as mm), ``time_s`` seconds
     (BOP wants the same time for every estimate of an image; -1 if unknown); ``refined``: the tracker published
-    the refined pose (not written to the BOP file)."""
+    the refined pose; ``cov_t``: the published translation covariance (3, 3) m², None if unknown (neither is
+    written to the BOP file)."""
 
     scene_id: int
     im_id: int
@@ -173,6 +179,7 @@ class BopEstimate:
     t_m: np.ndarray
     time_s: float = -1.0
     refined: bool = False
+    cov_t: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         R = np.asarray(self.R, dtype=np.float64)

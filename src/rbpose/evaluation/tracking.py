@@ -139,6 +139,9 @@ def score(
             R, t = _pose(est)
             status = status or est["status"]
             errs = metrics.pose_errors(model.points, R, t, R_gt, t_gt)
+            cov = est.get("cov")
+            nees = metrics.translation_nees(t, t_gt, np.asarray(cov, float).reshape(6, 6)[:3, :3]) \
+                if cov is not None and len(cov) == 36 else np.nan
             rec_ = FrameRecord.from_errors(
                 obj,
                 g["frame_id"],
@@ -149,6 +152,7 @@ def score(
                 status=status,
                 confidence=est["confidence"],
                 refined=bool(est.get("refined", False)),
+                translation_nees=nees,
             )
             out.append(ScoredFrame(track, obj, g["frame_id"], time_s, t_gt, R_gt, t, R, status, rec_))
     return out

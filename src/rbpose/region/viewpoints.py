@@ -29,7 +29,7 @@ __all__ = ["ViewpointModel", "fibonacci_directions", "build_viewpoint_model", "e
 VIEWPOINTS_NPZ = "viewpoints.npz"
 DEFAULT_VIEWS = 1000
 DEFAULT_POINTS = 200
-_FORMAT = 1
+_FORMAT = 2  # 2: contour depths extrapolated to the silhouette (_silhouette_depth); 1: the edge pixel's depth
 
 
 def fibonacci_directions(n: int) -> np.ndarray:
@@ -170,6 +170,28 @@ def _run_length(mask: np.ndarray, start: np.ndarray, step: np.ndarray, inside: b
     return out
 
 
+def _silhouette_depth(depth: np.ndarray, px: np.ndarray, n2: np.ndarray, diameter_m: float) -> np.ndarray:
+    """Depth (n,) m of the silhouette at contour pixels ``px`` (n, 2) with outward normals ``n2`` (n, 2).
+
+    A smooth surface recedes steeply towards its silhouette: at distance s inside it, its depth is about
+    z_sil − a·√s. The edge pixel's centre lies ~0.5 px inside, its inward neighbour ~1.5 px, so
+    z_sil ≈ z(0.5) + (z(0.5) − z(1.5)) · √0.5 / (√1.5 − √0.5). Taking the edge pixel's own depth (format 1) put
+    each contour point up to several mm too near along the view's ray, which matters wherever the tracked view
+    is seen from another distance or direction: the refiner then moved the object nearer, by 0.3–0.9 % of its
+    depth at 5–12 diameters (measured on flat silhouettes of the soup can, mustard bottle and LM-O ape: mean
+    over 8 rotations; −0.24 … +0.04 % with this). Where the surface does not recede there (the neighbour missing,
+    not nearer, or nearer by more than 5 % of the diameter: a depth step) the edge pixel's own depth is kept."""
+    h, w = depth.shape
+    z = depth[px[:, 1].astype(int), px[:, 0].astype(int)].astype(np.float64)
+    inner = np.rint(px - n2).astype(int)
+    inner[:, 0] = np.clip(inner[:, 0], 0, w - 1)
+    inner[:, 1] = np.clip(inner[:, 1], 0, h - 1)
+    z_in = depth[inner[:, 1], inner[:, 0]].astype(np.float64)
+    dz = z - z_in
+    smooth = (z_in > 0) & (dz > 0) & (dz < 0.05 * diameter_m)
+    return np.where(smooth, z + dz * math.sqrt(0.5) / (math.sqrt(1.5) - math.sqrt(0.5)), z)
+
+
 def build_viewpoint_model(render_mesh, object_name: str, center_m: np.ndarray, diameter_m: float,
                           n_views: int = DEFAULT_VIEWS, n_points: int = DEFAULT_POINTS, image_px: int = 400,
                           renderer=None, progress: bool = True) -> ViewpointModel:
@@ -205,7 +227,7 @@ def build_viewpoint_model(render_mesh, object_name: str, center_m: np.ndarray, d
             if found is None:
                 raise ValueError(f"{object_name}: empty silhouette from direction {dirs[v]}")
             px, n2 = found
-            z = depth[px[:, 1].astype(int), px[:, 0].astype(int)].astype(np.float64)
+            z = _silhouette_depth(depth, px, n2, diameter_m)
             edge = px + 0.5 * n2
             X_cam = (np.c_[edge, np.ones(n_points)] @ K_inv.T) * z[:, None]
             centres[v] = (X_cam - t) @ R  # R^T (X - t)

@@ -92,8 +92,9 @@ def test_rgbd_tracking_keeps_its_accuracy_with_a_noisy_stereo_sensor(tmp_path: P
     assert sum(a > 0.5 for a in agreement) >= 0.8 * len(agreement), sorted(agreement)[:10]
 
 
-def _row(kind: str, errors: list[float], status: list[str], visib: list[float], seed: int = 1) -> dict:
-    """A scene row as score_family makes it (diameter 0.2 m: wrong above 2 cm)."""
+def _row(kind: str, errors: list[float], status: list[str], visib: list[float], seed: int = 1,
+         nees: list[float] | None = None) -> dict:
+    """A scene row as score_family makes it (diameter 0.2 m: wrong above 2 cm); ``nees`` of its `ok` frames."""
     from rbpose.evaluation import metrics
     from rbpose.evaluation.failures import failure_summary
 
@@ -102,7 +103,7 @@ def _row(kind: str, errors: list[float], status: list[str], visib: list[float], 
             "frames": len(errors), "add_auc": metrics.auc_ycb(errors), "adds_auc": metrics.auc_ycb(errors),
             "add_or_adds_01d": metrics.accuracy_below(errors, 0.02), "min_visib_fract": min(visib),
             "statuses": {s: status.count(s) for s in set(status)}, "passes": [], "jump": None, **fail,
-            "_err": errors, "_add": errors, "_adds": errors}
+            "_err": errors, "_add": errors, "_adds": errors, "_nees_ok": nees or []}
 
 
 def test_pooled_figures_and_markdown_section() -> None:
@@ -110,7 +111,7 @@ def test_pooled_figures_and_markdown_section() -> None:
     from rbpose.evaluation import metrics
     from rbpose.services.bench.accuracy import markdown_section, summarise_rows
 
-    a = _row("plain", [0.01] * 20, ["ok"] * 20, [1.0] * 20)
+    a = _row("plain", [0.01] * 20, ["ok"] * 20, [1.0] * 20, nees=[0.5] * 9 + [3.0] * 9 + [9.0, float("nan")])
     # hidden for 5 frames, back ok and right 3 frames after it is visible again; ok but wrong for 10 frames later
     err_b = [0.01] * 5 + [0.05] * 8 + [0.01] * 7 + [0.05] * 10
     st_b = ["ok"] * 5 + ["lost"] * 8 + ["ok"] * 17
@@ -122,6 +123,8 @@ def test_pooled_figures_and_markdown_section() -> None:
     assert p["confidently_grossly_wrong_rate"] == 0.0  # 5 cm is not half the diameter
     assert p["occlusions"] == 1 and p["reacquisition_s"] == [0.1] and p["reacquired_within_1s"] == 1.0
     assert p["slide_offs"] == 1 and p["frames_to_lost"] == [None] and p["lost_within_rate"] == 0.0
+    # 19 finite values (the NaN: no covariance): median 3.0 (the 10th), 18 of 19 inside the 95 % ellipsoid
+    assert p["ok_nees_median"] == 3.0 and p["ok_within_95"] == round(18 / 19, 3)
     report = {"command": "rbpose bench accuracy", "date": "today", "fps": 0.0, "frames": 20, "seeds": 1,
               "particles": 100, "lost_within": 30, "models": None, "machine": machine_info(),
               "git": {"revision": "abc", "dirty": False}, "wall_s": 60.0, "generation_s": 10.0, "evaluation_s": 50.0,
@@ -131,6 +134,7 @@ def test_pooled_figures_and_markdown_section() -> None:
     md = markdown_section(report)
     assert "lockstep" in md and "git abc;" in md and "| **pooled** |" in md
     assert "| hidden_jump | o | hidden_jump scenes |" in md and "100 % (0.10 s)" in md and "0 % of 1 (1 never)" in md
+    assert "| 3.00, 95 % |" in md  # the pooled covariance cell
     assert isinstance(report["machine"]["amx"], bool) and report["machine"]["cores"] >= 1
 
 

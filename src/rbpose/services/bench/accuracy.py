@@ -139,6 +139,7 @@ def score_family(dataset: Path, eval_out: Path, kinds: list, scene_ids: list[int
                 "passes": info.get("passes"), "jump": info.get("jump"),
                 **fail,
                 "_err": err.tolist(), "_add": add.tolist(), "_adds": adds.tolist(),
+                "_nees_ok": [r.translation_nees for r in recs if r.status == "ok"],
             })
     return rows
 
@@ -174,7 +175,21 @@ def summarise_rows(rows: list[dict], lost_within: int) -> dict:
         "lost_within_rate": _round(np.mean([x is not None and x <= lost_within for x in lost]), 3) if lost else None,
         "never_lost": sum(x is None for x in lost),
         "frames_to_lost": lost,
+        **covariance_consistency(np.concatenate([r.get("_nees_ok", []) for r in rows])),
     }
+
+
+def covariance_consistency(nees: np.ndarray) -> dict:
+    """Whether the published translation covariance of the `ok` frames describes their error: the median of
+    ``translation_nees`` (χ²₃ 2.37 if it does; smaller: too wide, larger: too narrow) and the share of frames
+    inside the covariance's 95 % ellipsoid (0.95 if it does)."""
+    from rbpose.evaluation.metrics import CHI2_3_95
+
+    v = np.asarray(nees, dtype=np.float64)
+    v = v[np.isfinite(v)]
+    if not len(v):
+        return {"ok_nees_median": None, "ok_within_95": None}
+    return {"ok_nees_median": _round(float(np.median(v)), 3), "ok_within_95": _round(float(np.mean(v <= CHI2_3_95)), 3)}
 
 
 # ------------------------------------------------------------------------------------------------ report
@@ -197,6 +212,12 @@ def _reacq_cell(s: dict) -> str:
         return "–"
     times = ", ".join("never" if t is None else f"{t:.2f}" for t in s["reacquisition_s"])
     return f"{_pct(s['reacquired_within_1s'], nd=0)} % ({times} s)"
+
+
+def _cov_cell(s: dict) -> str:
+    if s.get("ok_nees_median") is None:
+        return "–"
+    return f"{s['ok_nees_median']:.2f}, {_pct(s['ok_within_95'], nd=0)} %"
 
 
 def _slide_cell(s: dict) -> str:
@@ -227,19 +248,23 @@ def markdown_section(report: dict) -> str:
         f"Confidently wrong: frames published `ok` while ADD(-S) > 0.1 d (% of all frames; in brackets: while "
         f"> 0.5 d). Re-acquired: occlusions "
         f"re-acquired within 1 s (times per occlusion). Lost after slide-off: episodes (wrong >= 10 frames while "
-        f">= 25 % visible) declared `lost` within {report['lost_within']} frames (frames to `lost` per episode).",
+        f">= 25 % visible) declared `lost` within {report['lost_within']} frames (frames to `lost` per episode). "
+        f"Covariance: of the `ok` frames, the median squared Mahalanobis distance of the translation error under the "
+        f"published covariance (2.37 if it describes the error) and the share inside its 95 % ellipsoid.",
         "",
         "| kind | object | what | ADD AUC | ADD-S AUC | ADD(-S) < 0.1 d % | confidently wrong % | re-acquired <= 1 s "
-        f"| lost <= {report['lost_within']} f after slide-off |",
-        "|---|---|---|---|---|---|---|---|---|",
+        f"| lost <= {report['lost_within']} f after slide-off | covariance |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, k in report["kinds"].items():
         s = k["summary"]
         lines.append(f"| {name} | {k['object']} | {k['description']} | {_num(s['add_auc'])} | {_num(s['adds_auc'])} "
-                     f"| {_num(s['add_or_adds_01d'])} | {_wrong_cell(s)} | {_reacq_cell(s)} | {_slide_cell(s)} |")
+                     f"| {_num(s['add_or_adds_01d'])} | {_wrong_cell(s)} | {_reacq_cell(s)} | {_slide_cell(s)} "
+                     f"| {_cov_cell(s)} |")
     p = report["pooled"]
     lines.append(f"| **pooled** | | all kinds, frames pooled | **{_num(p['add_auc'])}** | **{_num(p['adds_auc'])}** "
-                 f"| {_num(p['add_or_adds_01d'])} | {_wrong_cell(p)} | {_reacq_cell(p)} | {_slide_cell(p)} |")
+                 f"| {_num(p['add_or_adds_01d'])} | {_wrong_cell(p)} | {_reacq_cell(p)} | {_slide_cell(p)} "
+                 f"| {_cov_cell(p)} |")
     lines += ["", "Per scene:", "",
               "| kind | seed | ADD AUC | ADD-S AUC | confidently wrong % | min visible | statuses "
               "| re-acquisition s | frames to lost after slide-offs |",
