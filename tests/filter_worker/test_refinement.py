@@ -10,7 +10,7 @@ import pytest
 from rbpose.common.geometry import axis_angle_to_matrix, pose_matrix
 from rbpose.filter_worker.params import FilterParams, ParamsError
 from rbpose.filter_worker.particles import TranslationParticles
-from rbpose.filter_worker.refinement import RefinedChain, recentred, symmetric_angle_deg
+from rbpose.filter_worker.refinement import RefinedChain, recentred, refined_covariance, symmetric_angle_deg
 
 P = FilterParams(refine_gate_d=0.1, refine_gate_deg=20.0, refine_min_contour=0.5)
 D = 0.2  # object diameter (m): the translation gate is 2 cm
@@ -160,3 +160,31 @@ def test_with_depth_the_refined_pose_keeps_its_direction_and_rotation_and_takes_
     assert not RefinedChain().fuse(far, 0.9, 1, _estimate(est), P, D, None, CENTER, measured_depth=True)
     with pytest.raises(ParamsError, match="refine_range_from_depth"):
         FilterParams(refine_range_from_depth="yes")
+
+
+def test_a_refined_pose_is_published_with_the_contours_covariance():
+    """Across the ray refined_lateral_px at the range, along it refined_scale_px of the projected radius: at 1 m
+    with f = 600 px a 0.2 m object spans r = 60 px, so 0.7 px → 1.17 mm across and 0.9 px → 1.5 % = 15 mm along;
+    the rotation block stays the filter's, the cross terms go."""
+    K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
+    c = np.array([0.6, 0.0, 0.8])  # 1 m away, off the optical axis
+    filt = np.full((6, 6), 1e-3) + np.eye(6)
+    p = FilterParams(refined_lateral_px=0.7, refined_scale_px=0.9)
+    codebook = SimpleNamespace(center_m=CENTER, diameter_m=0.2)
+    T = pose_matrix(axis_angle_to_matrix(np.radians([20.0, 0.0, 0.0])), np.zeros(3))
+    T[:3, 3] = c - T[:3, :3] @ CENTER  # the mesh origin of a pose whose reference point is at c
+    cov = refined_covariance(filt, T, K, codebook, p)
+    ray = c / np.linalg.norm(c)
+    assert np.isclose(ray @ cov[:3, :3] @ ray, 0.015 ** 2)
+    across = np.cross(ray, [0.0, 1.0, 0.0])
+    across /= np.linalg.norm(across)
+    assert np.isclose(across @ cov[:3, :3] @ across, (0.7 / 600) ** 2)
+    assert np.isclose(np.array([0.0, 1.0, 0.0]) @ cov[:3, :3] @ np.array([0.0, 1.0, 0.0]), (0.7 / 600) ** 2)
+    assert np.array_equal(cov[3:, 3:], filt[3:, 3:]) and not cov[:3, 3:].any() and not cov[3:, :3].any()
+    # twice as far: the lateral σ doubles, the scale σ quadruples (the object half as big, at twice the range)
+    T[:3, 3] = 2 * c - T[:3, :3] @ CENTER
+    far = refined_covariance(filt, T, K, codebook, p)
+    assert np.isclose(ray @ far[:3, :3] @ ray, 16 * 0.015 ** 2)
+    assert refined_covariance(filt, T, K, codebook, FilterParams(refined_scale_px=None)) is filt
+    with pytest.raises(ParamsError, match="refined_lateral_px"):
+        FilterParams(refined_lateral_px=0.0)

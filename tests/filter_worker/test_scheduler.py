@@ -403,6 +403,14 @@ def test_refinement_the_agreed_refined_pose_is_published_a_disagreeing_one_is_no
     assert np.allclose(pose.translation_m, truth[:3, 3]) and np.allclose(
         quaternion_to_matrix(pose.quaternion_wxyz), truth[:3, :3], atol=1e-9)
     assert pose.refined
+    # with the contour's covariance (refinement.refined_covariance), not the particle cloud's
+    from rbpose.filter_worker.refinement import refined_covariance
+
+    tr = rig.sched.tracks["t1"]
+    expected = refined_covariance(tr.tracker.estimate().covariance, truth, tr.tracker.K, tr.tracker.codebook,
+                                  tr.tracker.params)
+    assert np.allclose(pose.covariance[:3, :3], expected[:3, :3], rtol=1e-5, atol=1e-12)
+    assert not np.allclose(pose.covariance[:3, :3], tr.tracker.estimate().covariance[:3, :3])
     (send,) = sends(rig.frame(1))
     assert np.allclose(send.request.refine_from, truth)  # the chain's pose, not the filter's
     reply = rig.answer(send)

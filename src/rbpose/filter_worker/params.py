@@ -139,6 +139,13 @@ class FilterParams:
     # with depth, a refined pose is moved along its ray to the filter's range (docs/algorithm.md §18.5): refined
     # `ok` poses of the benchmark were off along the ray by 5-7 mm (median; p90 11-19 mm), across it by < 1 mm
     refine_range_from_depth: bool = True
+    # The published translation covariance of a refined pose (docs/algorithm.md §15.5): the contour's error in
+    # pixels, across the ray (refined_lateral_px, each axis) and in the object's scale (refined_scale_px, at its
+    # projected radius), moved into metres at the pose's range; the particle cloud's covariance (too wide by ~5x
+    # in σ on refined frames) stays for the rest. None: the particle cloud's for every pose. Fitted on the
+    # development RGB hard scenes (medians of the `ok` refined frames' errors, RESULTS.md session 13).
+    refined_lateral_px: float | None = 0.63
+    refined_scale_px: float | None = 0.79
     lost_after_frames: int = 5  # consecutive bad frames before the track is "lost"
     lost_noise_factor: float = 3.0  # translation noise multiplier while lost
 
@@ -238,6 +245,10 @@ class FilterParams:
             dm = getattr(self, name)
             if dm is not None and not (_is_real(dm) and 0.0 <= dm <= 1.0):
                 raise ParamsError(f"{name} must be None or a number in [0, 1], got {dm!r}")
+        for name in ("refined_lateral_px", "refined_scale_px"):
+            v = getattr(self, name)
+            if v is not None and not (_is_real(v) and v > 0):
+                raise ParamsError(f"{name} must be None or a positive number, got {v!r}")
         ds = self.depth_sigma
         if ds is not None and (not _is_real(ds) or ds <= 0):
             raise ParamsError(f"depth_sigma must be None or a positive number, got {ds!r}")

@@ -150,3 +150,26 @@ def recentred(particles: TranslationParticles, t_center: np.ndarray, K: np.ndarr
     w = particles.weights.copy()
     w[idx] = 1.0 / particles.n
     return TranslationParticles(uvz, np.log(w / w.sum()))
+
+
+def refined_covariance(covariance: np.ndarray, refined: np.ndarray, K: np.ndarray, codebook,
+                       params: FilterParams) -> np.ndarray:
+    """The published 6×6 covariance (x, y, z, rx, ry, rz; m², rad²) of the refined pose ``refined`` (4, 4):
+    ``covariance`` (the filter's) with its translation block replaced by the contour's (docs/algorithm.md
+    §15.5): σ_l = ``refined_lateral_px`` · |c| / f across the ray through the codebook's reference point c
+    (``codebook.center_m`` posed, m) and σ_r = ``refined_scale_px`` · |c| / r_px along it, r_px = f · d / 2 / |c|
+    the object's projected radius (d ``codebook.diameter_m``; f the mean focal of ``K`` (3, 3), px). Unchanged
+    when either parameter is None."""
+    if params.refined_lateral_px is None or params.refined_scale_px is None:
+        return covariance
+    c = refined[:3, :3] @ np.asarray(getattr(codebook, "center_m", (0.0, 0.0, 0.0)), np.float64) + refined[:3, 3]
+    rng = float(np.linalg.norm(c))
+    f = 0.5 * float(K[0, 0] + K[1, 1])
+    ray = c / rng
+    sigma_l = params.refined_lateral_px * rng / f
+    sigma_r = params.refined_scale_px * rng / (f * 0.5 * float(codebook.diameter_m) / rng)
+    out = np.array(covariance, dtype=np.float64)
+    out[:3, :3] = sigma_l ** 2 * (np.eye(3) - np.outer(ray, ray)) + sigma_r ** 2 * np.outer(ray, ray)
+    out[:3, 3:] = 0.0
+    out[3:, :3] = 0.0
+    return out

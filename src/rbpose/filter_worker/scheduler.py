@@ -44,7 +44,7 @@ from .budget import BudgetChoice, ParticleBudget
 from .likelihood import likelihood_reach
 from .params import FilterParams
 from .rbpf import RBPFTracker, ScoreError, ScoringPlan
-from .refinement import RefinedChain, recentred
+from .refinement import RefinedChain, recentred, refined_covariance
 from .rotation import RotationGraph
 
 log = logging.getLogger("rbpose.filter_worker")
@@ -543,12 +543,13 @@ class FilterScheduler:
         status = status or est.status
         if est.status == "lost":
             status = "lost"
-        quaternion, translation = est.quaternion, est.translation
+        quaternion, translation, covariance = est.quaternion, est.translation, est.covariance
         if status == "ok" and tr.refined.contradicts(info.frame_id):
             status = "stale"  # the refiner and the filter disagree: one of them is wrong (refinement.py)
         refined = tr.refined.pose_for(info.frame_id) if status != "lost" else None
         if refined is not None:  # the precise pose the filter agreed with (refinement.py)
             quaternion, translation = matrix_to_quaternion(refined[:3, :3]), refined[:3, 3].copy()
+            covariance = refined_covariance(covariance, refined, tr.tracker.K, tr.tracker.codebook, tr.tracker.params)
         now_ns = self.wall_ns()
         latency = {"filter": (time.perf_counter() - t0) * 1e3}
         if info.publish_ns:
@@ -570,7 +571,7 @@ class FilterScheduler:
             info.stamp_ns,
             quaternion,
             translation,
-            est.covariance,
+            covariance,
             float(np.clip(est.confidence, -1, 1)),
             status,
             publish_ns=now_ns,
