@@ -10,7 +10,13 @@ import pytest
 from rbpose.common.geometry import axis_angle_to_matrix, pose_matrix
 from rbpose.filter_worker.params import FilterParams, ParamsError
 from rbpose.filter_worker.particles import TranslationParticles
-from rbpose.filter_worker.refinement import RefinedChain, recentred, refined_covariance, symmetric_angle_deg
+from rbpose.filter_worker.refinement import (
+    RefinedChain,
+    recentred,
+    refined_covariance,
+    symmetric_angle_deg,
+    too_uncertain,
+)
 
 P = FilterParams(refine_gate_d=0.1, refine_gate_deg=20.0, refine_min_contour=0.5)
 D = 0.2  # object diameter (m): the translation gate is 2 cm
@@ -188,3 +194,21 @@ def test_a_refined_pose_is_published_with_the_contours_covariance():
     assert refined_covariance(filt, T, K, codebook, FilterParams(refined_scale_px=None)) is filt
     with pytest.raises(ParamsError, match="refined_lateral_px"):
         FilterParams(refined_lateral_px=0.0)
+
+
+def test_with_depth_the_range_variance_is_the_filters_and_a_vague_range_is_not_ok():
+    K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
+    codebook = SimpleNamespace(center_m=np.zeros(3), diameter_m=0.2)
+    T = pose_matrix(np.eye(3), np.array([0.0, 0.0, 1.0]))
+    filt = np.diag([1e-4, 1e-4, 4e-6, 1e-2, 1e-2, 1e-2])  # depth measured: 2 mm along the ray
+    p = FilterParams(refined_lateral_px=0.7, refined_scale_px=0.9, ok_max_range_sigma_d=0.08)
+    colour = refined_covariance(filt, T, K, codebook, p)
+    depth = refined_covariance(filt, T, K, codebook, p, measured_depth=True)
+    assert np.isclose(colour[2, 2], 0.015 ** 2) and np.isclose(depth[2, 2], 4e-6)
+    assert np.isclose(depth[0, 0], (0.7 / 600) ** 2)  # across the ray still the contour's
+    # 15 mm along the ray is 0.075 d: still `ok`; the same object at 1.1 m (18 mm, 0.091 d) is not, with depth it is
+    assert not too_uncertain(colour, T[:3, 3], 0.2, p)
+    T[2, 3] = 1.1
+    assert too_uncertain(refined_covariance(filt, T, K, codebook, p), T[:3, 3], 0.2, p)
+    assert not too_uncertain(refined_covariance(filt, T, K, codebook, p, measured_depth=True), T[:3, 3], 0.2, p)
+    assert not too_uncertain(colour * 100, T[:3, 3], 0.2, FilterParams(ok_max_range_sigma_d=None))

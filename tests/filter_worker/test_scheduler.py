@@ -508,3 +508,18 @@ def test_box_starts_ask_for_the_surface_and_tracking_requests_do_not():
     rig.live()
     (box,) = sends(rig.frame(1))
     assert box.request.support is None and box.request.on_surface
+
+
+def test_a_refined_pose_whose_range_is_too_vague_is_published_but_not_ok():
+    """ok_max_range_sigma_d: the refined pose is still the frame's pose, but `stale` when its range σ is above
+    that many diameters (here a bound no colour image meets; the default lets this scene's pose be `ok`)."""
+    for bound, expected in ((1e-4, "stale"), (None, "ok")):
+        rig = Rig()
+        rig.start(params={"refine_gate_d": 0.5, "ok_max_range_sigma_d": bound})
+        (send,) = sends(rig.frame(0))
+        truth = rig.obj.pose(0)
+        reply = rig.answer(send)
+        reply.refined, reply.refined_contour, reply.refine_available = truth.copy(), 0.95, True
+        (pose,) = poses(rig.sched.on_reply(send.track, send.request.request_id, reply))
+        assert pose.refined and np.allclose(pose.translation_m, truth[:3, 3])
+        assert pose.status == expected, (bound, pose.status)

@@ -146,6 +146,12 @@ class FilterParams:
     # development RGB hard scenes (medians of the `ok` refined frames' errors, RESULTS.md session 13).
     refined_lateral_px: float | None = 0.63
     refined_scale_px: float | None = 0.79
+    # A refined pose whose standard deviation along the line of sight (of that covariance; with depth, the
+    # filter's) exceeds ok_max_range_sigma_d diameters is published `stale`, not `ok` (status only; None: off):
+    # a small far object's range is not known from its colour image to the precision `ok` promises. Chosen on the
+    # development RGB benchmark as the smallest of 0.08 / 0.09 / 0.10 keeping >= 95 % of the right `ok` frames
+    # (93.1 / 96.5 / 97.2 %; RESULTS.md session 13).
+    ok_max_range_sigma_d: float | None = 0.09
     lost_after_frames: int = 5  # consecutive bad frames before the track is "lost"
     lost_noise_factor: float = 3.0  # translation noise multiplier while lost
 
@@ -245,7 +251,7 @@ class FilterParams:
             dm = getattr(self, name)
             if dm is not None and not (_is_real(dm) and 0.0 <= dm <= 1.0):
                 raise ParamsError(f"{name} must be None or a number in [0, 1], got {dm!r}")
-        for name in ("refined_lateral_px", "refined_scale_px"):
+        for name in ("refined_lateral_px", "refined_scale_px", "ok_max_range_sigma_d"):
             v = getattr(self, name)
             if v is not None and not (_is_real(v) and v > 0):
                 raise ParamsError(f"{name} must be None or a positive number, got {v!r}")

@@ -38,7 +38,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from rbpose.common.geometry import translation_to_uvz
+from rbpose.common.geometry import matrix_to_quaternion, translation_to_uvz
 from rbpose.filter_worker.params import FilterParams
 from rbpose.filter_worker.particles import TranslationParticles
 
@@ -153,13 +153,14 @@ def recentred(particles: TranslationParticles, t_center: np.ndarray, K: np.ndarr
 
 
 def refined_covariance(covariance: np.ndarray, refined: np.ndarray, K: np.ndarray, codebook,
-                       params: FilterParams) -> np.ndarray:
+                       params: FilterParams, measured_depth: bool = False) -> np.ndarray:
     """The published 6×6 covariance (x, y, z, rx, ry, rz; m², rad²) of the refined pose ``refined`` (4, 4):
     ``covariance`` (the filter's) with its translation block replaced by the contour's (docs/algorithm.md
     §15.5): σ_l = ``refined_lateral_px`` · |c| / f across the ray through the codebook's reference point c
     (``codebook.center_m`` posed, m) and σ_r = ``refined_scale_px`` · |c| / r_px along it, r_px = f · d / 2 / |c|
-    the object's projected radius (d ``codebook.diameter_m``; f the mean focal of ``K`` (3, 3), px). Unchanged
-    when either parameter is None."""
+    the object's projected radius (d ``codebook.diameter_m``; f the mean focal of ``K`` (3, 3), px). With
+    ``measured_depth`` the range is the filter's (§18.5), and so is the variance along the ray. Unchanged when
+    either parameter is None."""
     if params.refined_lateral_px is None or params.refined_scale_px is None:
         return covariance
     c = refined[:3, :3] @ np.asarray(getattr(codebook, "center_m", (0.0, 0.0, 0.0)), np.float64) + refined[:3, 3]
@@ -167,9 +168,38 @@ def refined_covariance(covariance: np.ndarray, refined: np.ndarray, K: np.ndarra
     f = 0.5 * float(K[0, 0] + K[1, 1])
     ray = c / rng
     sigma_l = params.refined_lateral_px * rng / f
-    sigma_r = params.refined_scale_px * rng / (f * 0.5 * float(codebook.diameter_m) / rng)
+    var_r = (params.refined_scale_px * rng / (f * 0.5 * float(codebook.diameter_m) / rng)) ** 2
+    if measured_depth and params.refine_range_from_depth:
+        var_r = float(ray @ np.asarray(covariance, np.float64)[:3, :3] @ ray)
     out = np.array(covariance, dtype=np.float64)
-    out[:3, :3] = sigma_l ** 2 * (np.eye(3) - np.outer(ray, ray)) + sigma_r ** 2 * np.outer(ray, ray)
+    out[:3, :3] = sigma_l ** 2 * (np.eye(3) - np.outer(ray, ray)) + var_r * np.outer(ray, ray)
     out[:3, 3:] = 0.0
     out[3:, :3] = 0.0
     return out
+
+
+def too_uncertain(covariance: np.ndarray, translation: np.ndarray, diameter_m: float, params: FilterParams) -> bool:
+    """Whether a pose's own range uncertainty forbids `ok` (docs/algorithm.md §15.5): its standard deviation
+    along the line of sight (``covariance`` (6, 6) m², at ``translation`` (3,) m) above ``ok_max_range_sigma_d``
+    diameters. False when that parameter is None."""
+    if params.ok_max_range_sigma_d is None:
+        return False
+    t = np.asarray(translation, dtype=np.float64)
+    ray = t / max(float(np.linalg.norm(t)), 1e-12)
+    var = float(ray @ np.asarray(covariance, np.float64)[:3, :3] @ ray)
+    return var > (params.ok_max_range_sigma_d * diameter_m) ** 2
+
+
+def published_refined(refined: np.ndarray, covariance: np.ndarray, status: str,
+                      tracker) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
+    """What a track publishes when its pose is the refined ``refined`` (4, 4): quaternion (4,) wxyz,
+    translation (3,) m, the contour's covariance (:func:`refined_covariance`, from the filter's ``covariance``)
+    and ``status``, `ok` turned `stale` when the pose is :func:`too_uncertain`. ``tracker``: the track's
+    :class:`~rbpose.filter_worker.rbpf.RBPFTracker` (its K, codebook, params, and whether depth was measured)."""
+    p, cb = tracker.params, tracker.codebook
+    cov = refined_covariance(covariance, refined, tracker.K, cb, p,
+                             measured_depth=tracker.life.depth_agreement is not None)
+    translation = refined[:3, 3].copy()
+    if status == "ok" and too_uncertain(cov, translation, float(cb.diameter_m), p):
+        status = "stale"  # its range is not known to the precision `ok` promises
+    return matrix_to_quaternion(refined[:3, :3]), translation, cov, status

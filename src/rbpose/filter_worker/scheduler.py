@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from rbpose.common.geometry import matrix_to_quaternion, pose_matrix, quaternion_to_matrix
+from rbpose.common.geometry import pose_matrix, quaternion_to_matrix
 from rbpose.proto import FrameInfo, PoseEstimate, ScoreReply, ScoreRequest, TrackCommand, TrackList, keys
 from rbpose.proto.messages import MAX_TOP_K
 
@@ -44,7 +44,7 @@ from .budget import BudgetChoice, ParticleBudget
 from .likelihood import likelihood_reach
 from .params import FilterParams
 from .rbpf import RBPFTracker, ScoreError, ScoringPlan
-from .refinement import RefinedChain, recentred, refined_covariance
+from .refinement import RefinedChain, published_refined, recentred
 from .rotation import RotationGraph
 
 log = logging.getLogger("rbpose.filter_worker")
@@ -547,9 +547,8 @@ class FilterScheduler:
         if status == "ok" and tr.refined.contradicts(info.frame_id):
             status = "stale"  # the refiner and the filter disagree: one of them is wrong (refinement.py)
         refined = tr.refined.pose_for(info.frame_id) if status != "lost" else None
-        if refined is not None:  # the precise pose the filter agreed with (refinement.py)
-            quaternion, translation = matrix_to_quaternion(refined[:3, :3]), refined[:3, 3].copy()
-            covariance = refined_covariance(covariance, refined, tr.tracker.K, tr.tracker.codebook, tr.tracker.params)
+        if refined is not None:  # the precise pose the filter agreed with, its covariance, status (refinement.py)
+            quaternion, translation, covariance, status = published_refined(refined, covariance, status, tr.tracker)
         now_ns = self.wall_ns()
         latency = {"filter": (time.perf_counter() - t0) * 1e3}
         if info.publish_ns:
