@@ -30,6 +30,11 @@ the hard-scene benchmark, docs/algorithm.md §15.4); nor is one whose agreed ref
 along fewer than ``refine_ok_contour`` of its lines (the image does not confirm the outline: a lookalike, a
 slide, a wrong rotation of a plain object). A worker without the object's viewpoint model refines
 nothing and contradicts nothing. The refined pose never revives a lost track.
+
+A published refined pose carries the contour fit's translation covariance (:func:`refined_covariance`,
+docs/algorithm.md §15.5), and is not `ok` when that covariance leaves its range vaguer than
+``ok_max_range_sigma_d`` diameters (:func:`too_uncertain`): :func:`published_refined` is what the scheduler
+publishes.
 """
 
 from __future__ import annotations
