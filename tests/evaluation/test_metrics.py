@@ -231,3 +231,13 @@ def test_translation_nees_follows_chi2_when_the_covariance_is_the_errors() -> No
     assert np.isnan(m.translation_nees(t_gt, t_gt, np.full((3, 3), np.nan)))
     with pytest.raises(m.MetricInputError):
         m.translation_nees(np.array([np.nan, 0.0, 1.0]), t_gt, cov)
+
+
+def test_rotation_nees_of_a_left_perturbation_about_the_camera_axes() -> None:
+    R_gt = axis_angle_to_matrix(np.array([0.4, -0.2, 1.0]))
+    e = np.array([0.01, -0.02, 0.005])  # rad, camera frame
+    R_est = axis_angle_to_matrix(e) @ R_gt
+    cov = np.diag([1e-4, 4e-4, 1e-4])
+    assert np.isclose(m.rotation_nees(R_est, R_gt, cov), (0.01 / 0.01) ** 2 + (0.02 / 0.02) ** 2 + (0.005 / 0.01) ** 2)
+    assert np.isclose(m.rotation_nees(R_gt, R_gt, cov), 0.0)
+    assert np.isnan(m.rotation_nees(R_est, R_gt, np.zeros((3, 3))))

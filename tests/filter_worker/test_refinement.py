@@ -171,7 +171,7 @@ def test_with_depth_the_refined_pose_keeps_its_direction_and_rotation_and_takes_
 def test_a_refined_pose_is_published_with_the_contours_covariance():
     """Across the ray refined_lateral_px at the range, along it refined_scale_px of the projected radius: at 1 m
     with f = 600 px a 0.2 m object spans r = 60 px, so 0.7 px → 1.17 mm across and 0.9 px → 1.5 % = 15 mm along;
-    the rotation block stays the filter's, the cross terms go."""
+    the rotation refined_rotation_px / r about each axis, the cross terms go."""
     K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
     c = np.array([0.6, 0.0, 0.8])  # 1 m away, off the optical axis
     filt = np.full((6, 6), 1e-3) + np.eye(6)
@@ -186,7 +186,11 @@ def test_a_refined_pose_is_published_with_the_contours_covariance():
     across /= np.linalg.norm(across)
     assert np.isclose(across @ cov[:3, :3] @ across, (0.7 / 600) ** 2)
     assert np.isclose(np.array([0.0, 1.0, 0.0]) @ cov[:3, :3] @ np.array([0.0, 1.0, 0.0]), (0.7 / 600) ** 2)
-    assert np.array_equal(cov[3:, 3:], filt[3:, 3:]) and not cov[:3, 3:].any() and not cov[3:, :3].any()
+    assert np.allclose(cov[3:, 3:], np.eye(3) * (1.16 / 60) ** 2)  # refined_rotation_px over the radius, rad
+    assert not cov[:3, 3:].any() and not cov[3:, :3].any()
+    # a continuous symmetry: the rotation about its axis is not measured, the filter's block stays
+    turning = SimpleNamespace(center_m=CENTER, diameter_m=0.2, symmetry={"type": "continuous", "axis": [0, 0, 1]})
+    assert np.array_equal(refined_covariance(filt, T, K, turning, p)[3:, 3:], filt[3:, 3:])
     # twice as far: the lateral σ doubles, the scale σ quadruples (the object half as big, at twice the range)
     T[:3, 3] = 2 * c - T[:3, :3] @ CENTER
     far = refined_covariance(filt, T, K, codebook, p)

@@ -215,7 +215,7 @@ def estimates_from_poses(
         cov = p.get("cov")
         out.append(BopEstimate(s, i, o, conf if math.isfinite(conf) else 0.0, R, t, image_time[(s, i)],
                                refined=bool(p.get("refined", False)) and (s, i, o) not in held,
-                               cov_t=np.asarray(cov, float).reshape(6, 6)[:3, :3] if cov is not None and len(cov) == 36
+                               cov=np.asarray(cov, float).reshape(6, 6) if cov is not None and len(cov) == 36
                                else None))
         statuses[(s, i, o)] = "held" if (s, i, o) in held else str(p.get("status", ""))
     return out, statuses
@@ -279,7 +279,10 @@ def score_scene(
             rec = FrameRecord.from_errors(
                 spec.name, im_id, errors, spec.diameter_m, spec.symmetric, status=status, confidence=est.score,
                 refined=est.refined,
-                translation_nees=math.nan if est.cov_t is None else metrics.translation_nees(est.t_m, t_gt, est.cov_t),
+                translation_nees=math.nan if est.cov is None
+                else metrics.translation_nees(est.t_m, t_gt, est.cov[:3, :3]),
+                rotation_nees=math.nan if est.cov is None or spec.symmetric
+                else metrics.rotation_nees(est.R, R_gt, est.cov[3:, 3:]),
             )
             out.append(EvalFrame(scene_id, im_id, obj_id, R_gt, t_gt, est, status, rec, image_width))
     return out

@@ -14,8 +14,9 @@ challenge, thodan/bop_toolkit ``pose_error.py``):
 - :func:`mssd_error` MSSD: max surface distance, minimised over the object's symmetry transformations (m).
 - :func:`mspd_error` MSPD: max projected distance, minimised over the symmetry transformations (px).
 - :func:`rotation_error_deg` geodesic angle between rotations (deg); :func:`translation_error_m` (m).
-- :func:`translation_nees` the squared Mahalanobis distance of the translation error under the estimate's own
-  covariance: is the reported uncertainty the error's (3 degrees of freedom: median 2.37, 95 % below 7.81)?
+- :func:`translation_nees` / :func:`rotation_nees` the squared Mahalanobis distance of the translation / rotation
+  error under the estimate's own covariance: is the reported uncertainty the error's (3 degrees of freedom:
+  median 2.37, 95 % below 7.81)?
 
 Aggregates over frames:
 
@@ -184,7 +185,21 @@ def translation_nees(t_est: np.ndarray, t_gt: np.ndarray, covariance: np.ndarray
     Σ (3, 3) m² (the top-left block of a published 6×6). NaN when Σ is not a finite positive-definite matrix (no
     covariance to judge). A covariance that describes the error gives χ²₃ values (:data:`CHI2_3_MEDIAN`,
     :data:`CHI2_3_95`); much smaller values mean it is too wide, larger too narrow."""
-    e = _translation(t_est, "t_est") - _translation(t_gt, "t_gt")
+    return _mahalanobis_sq(_translation(t_est, "t_est") - _translation(t_gt, "t_gt"), covariance)
+
+
+def rotation_nees(R_est: np.ndarray, R_gt: np.ndarray, covariance: np.ndarray) -> float:
+    """``eᵀ Σ⁻¹ e`` of the rotation error e (3,) rad, the rotation vector of R_est R_gtᵀ (a left perturbation about
+    the camera axes, the convention of the published covariance), under Σ (3, 3) rad² (the bottom-right block of a
+    published 6×6). NaN when Σ is not a finite positive-definite matrix. Meaningless for a symmetric object (its
+    error has no single vector): callers skip those."""
+    from scipy.spatial.transform import Rotation
+
+    e = Rotation.from_matrix(_rotation(R_est, "R_est") @ _rotation(R_gt, "R_gt").T).as_rotvec()
+    return _mahalanobis_sq(e, covariance)
+
+
+def _mahalanobis_sq(e: np.ndarray, covariance: np.ndarray) -> float:
     S = np.asarray(covariance, dtype=np.float64)
     if S.shape != (3, 3) or not np.all(np.isfinite(S)):
         return math.nan

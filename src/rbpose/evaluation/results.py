@@ -69,6 +69,7 @@ class FrameRecord:
     # the translation error's squared Mahalanobis distance under the published covariance (metrics.translation_nees;
     # NaN without one)
     translation_nees: float = math.nan
+    rotation_nees: float = math.nan  # the same for the rotation (metrics.rotation_nees); NaN for symmetric objects
 
     @classmethod
     def from_errors(
@@ -83,6 +84,7 @@ class FrameRecord:
         confidence: float = math.nan,
         refined: bool = False,
         translation_nees: float = math.nan,
+        rotation_nees: float = math.nan,
     ) -> FrameRecord:
         """A record from :class:`rbpose.evaluation.metrics.PoseErrors`."""
         return cls(
@@ -101,6 +103,7 @@ class FrameRecord:
             mspd_px=math.nan if errors.mspd_px is None else errors.mspd_px,
             refined=bool(refined),
             translation_nees=float(translation_nees),
+            rotation_nees=float(rotation_nees),
         )
 
     @classmethod
@@ -113,7 +116,7 @@ class FrameRecord:
 
 
 _FRAME_FIELDS = [f.name for f in dataclasses.fields(FrameRecord)]
-_LATER_FIELDS = {"refined", "translation_nees"}  # written since sessions 7 and 13; absent from older files
+_LATER_FIELDS = {"refined", "translation_nees", "rotation_nees"}  # since sessions 7, 13; absent from older files
 
 
 def write_frame_errors_csv(path: str | Path, records: Iterable[FrameRecord]) -> Path:
@@ -168,8 +171,8 @@ def read_frame_errors_csv(path: str | Path) -> list[FrameRecord]:
 class BopEstimate:
     """One BOP results row: ``R`` (3, 3) row-major, ``t_m`` (3,) metres (written as mm), ``time_s`` seconds
     (BOP wants the same time for every estimate of an image; -1 if unknown); ``refined``: the tracker published
-    the refined pose; ``cov_t``: the published translation covariance (3, 3) m², None if unknown (neither is
-    written to the BOP file)."""
+    the refined pose; ``cov``: the published covariance (6, 6) m², rad², None if unknown (neither is written to the
+    BOP file)."""
 
     scene_id: int
     im_id: int
@@ -179,7 +182,7 @@ class BopEstimate:
     t_m: np.ndarray
     time_s: float = -1.0
     refined: bool = False
-    cov_t: np.ndarray | None = None
+    cov: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         R = np.asarray(self.R, dtype=np.float64)

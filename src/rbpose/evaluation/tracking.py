@@ -139,9 +139,9 @@ def score(
             R, t = _pose(est)
             status = status or est["status"]
             errs = metrics.pose_errors(model.points, R, t, R_gt, t_gt)
-            cov = est.get("cov")
-            nees = metrics.translation_nees(t, t_gt, np.asarray(cov, float).reshape(6, 6)[:3, :3]) \
-                if cov is not None and len(cov) == 36 else np.nan
+            cov = np.asarray(est["cov"], float).reshape(6, 6) if len(est.get("cov") or ()) == 36 else None
+            nees_t = np.nan if cov is None else metrics.translation_nees(t, t_gt, cov[:3, :3])
+            nees_r = np.nan if cov is None or model.symmetric else metrics.rotation_nees(R, R_gt, cov[3:, 3:])
             rec_ = FrameRecord.from_errors(
                 obj,
                 g["frame_id"],
@@ -152,7 +152,8 @@ def score(
                 status=status,
                 confidence=est["confidence"],
                 refined=bool(est.get("refined", False)),
-                translation_nees=nees,
+                translation_nees=nees_t,
+                rotation_nees=nees_r,
             )
             out.append(ScoredFrame(track, obj, g["frame_id"], time_s, t_gt, R_gt, t, R, status, rec_))
     return out

@@ -146,6 +146,10 @@ class FilterParams:
     # development RGB hard scenes (medians of the `ok` refined frames' errors, RESULTS.md session 13).
     refined_lateral_px: float | None = 0.63
     refined_scale_px: float | None = 0.79
+    # ... and its rotation covariance, for objects without a continuous symmetry: refined_rotation_px / r_px rad
+    # about each axis (r_px the projected radius; the posterior's spread, ~10x too wide in σ, stays for symmetric
+    # objects and when None). Fitted the same way (the Maxwell median: the error's median over 1.538).
+    refined_rotation_px: float | None = 1.16
     # A refined pose whose standard deviation along the line of sight (of that covariance; with depth, the
     # filter's) exceeds ok_max_range_sigma_d diameters is published `stale`, not `ok` (status only; None: off):
     # a small far object's range is not known from its colour image to the precision `ok` promises. Chosen on the
@@ -251,7 +255,7 @@ class FilterParams:
             dm = getattr(self, name)
             if dm is not None and not (_is_real(dm) and 0.0 <= dm <= 1.0):
                 raise ParamsError(f"{name} must be None or a number in [0, 1], got {dm!r}")
-        for name in ("refined_lateral_px", "refined_scale_px", "ok_max_range_sigma_d"):
+        for name in ("refined_lateral_px", "refined_scale_px", "refined_rotation_px", "ok_max_range_sigma_d"):
             v = getattr(self, name)
             if v is not None and not (_is_real(v) and v > 0):
                 raise ParamsError(f"{name} must be None or a positive number, got {v!r}")

@@ -164,8 +164,9 @@ def refined_covariance(covariance: np.ndarray, refined: np.ndarray, K: np.ndarra
     §15.5): σ_l = ``refined_lateral_px`` · |c| / f across the ray through the codebook's reference point c
     (``codebook.center_m`` posed, m) and σ_r = ``refined_scale_px`` · |c| / r_px along it, r_px = f · d / 2 / |c|
     the object's projected radius (d ``codebook.diameter_m``; f the mean focal of ``K`` (3, 3), px). With
-    ``measured_depth`` the range is the filter's (§18.5), and so is the variance along the ray. Unchanged when
-    either parameter is None."""
+    ``measured_depth`` the range is the filter's (§18.5), and so is the variance along the ray. The rotation block
+    becomes (``refined_rotation_px`` / r_px)² I (rad²) unless that is None or ``codebook.symmetry`` is
+    continuous (then the filter's stays). Unchanged when either translation parameter is None."""
     if params.refined_lateral_px is None or params.refined_scale_px is None:
         return covariance
     c = refined[:3, :3] @ np.asarray(getattr(codebook, "center_m", (0.0, 0.0, 0.0)), np.float64) + refined[:3, 3]
@@ -173,13 +174,17 @@ def refined_covariance(covariance: np.ndarray, refined: np.ndarray, K: np.ndarra
     f = 0.5 * float(K[0, 0] + K[1, 1])
     ray = c / rng
     sigma_l = params.refined_lateral_px * rng / f
-    var_r = (params.refined_scale_px * rng / (f * 0.5 * float(codebook.diameter_m) / rng)) ** 2
+    r_px = f * 0.5 * float(codebook.diameter_m) / rng
+    var_r = (params.refined_scale_px * rng / r_px) ** 2
     if measured_depth and params.refine_range_from_depth:
         var_r = float(ray @ np.asarray(covariance, np.float64)[:3, :3] @ ray)
     out = np.array(covariance, dtype=np.float64)
     out[:3, :3] = sigma_l ** 2 * (np.eye(3) - np.outer(ray, ray)) + var_r * np.outer(ray, ray)
     out[:3, 3:] = 0.0
     out[3:, :3] = 0.0
+    symmetric = (getattr(codebook, "symmetry", None) or {}).get("type", "none") == "continuous"
+    if params.refined_rotation_px is not None and not symmetric:
+        out[3:, 3:] = np.eye(3) * (params.refined_rotation_px / r_px) ** 2
     return out
 
 

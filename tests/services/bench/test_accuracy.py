@@ -125,6 +125,7 @@ def test_pooled_figures_and_markdown_section() -> None:
     assert p["slide_offs"] == 1 and p["frames_to_lost"] == [None] and p["lost_within_rate"] == 0.0
     # 19 finite values (the NaN: no covariance): median 3.0 (the 10th), 18 of 19 inside the 95 % ellipsoid
     assert p["ok_nees_median"] == 3.0 and p["ok_within_95"] == round(18 / 19, 3)
+    assert p["ok_rotation_nees_median"] is None  # no rotation values in these rows
     report = {"command": "rbpose bench accuracy", "date": "today", "fps": 0.0, "frames": 20, "seeds": 1,
               "particles": 100, "lost_within": 30, "models": None, "machine": machine_info(),
               "git": {"revision": "abc", "dirty": False}, "wall_s": 60.0, "generation_s": 10.0, "evaluation_s": 50.0,
@@ -134,7 +135,7 @@ def test_pooled_figures_and_markdown_section() -> None:
     md = markdown_section(report)
     assert "lockstep" in md and "git abc;" in md and "| **pooled** |" in md
     assert "| hidden_jump | o | hidden_jump scenes |" in md and "100 % (0.10 s)" in md and "0 % of 1 (1 never)" in md
-    assert "| 3.00, 95 % |" in md  # the pooled covariance cell
+    assert "| 3.00, 95 % · – |" in md  # the pooled covariance cell: translation, rotation
     assert isinstance(report["machine"]["amx"], bool) and report["machine"]["cores"] >= 1
 
 

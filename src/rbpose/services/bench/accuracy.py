@@ -140,6 +140,7 @@ def score_family(dataset: Path, eval_out: Path, kinds: list, scene_ids: list[int
                 **fail,
                 "_err": err.tolist(), "_add": add.tolist(), "_adds": adds.tolist(),
                 "_nees_ok": [r.translation_nees for r in recs if r.status == "ok"],
+                "_rot_nees_ok": [r.rotation_nees for r in recs if r.status == "ok"],
             })
     return rows
 
@@ -175,21 +176,23 @@ def summarise_rows(rows: list[dict], lost_within: int) -> dict:
         "lost_within_rate": _round(np.mean([x is not None and x <= lost_within for x in lost]), 3) if lost else None,
         "never_lost": sum(x is None for x in lost),
         "frames_to_lost": lost,
-        **covariance_consistency(np.concatenate([r.get("_nees_ok", []) for r in rows])),
+        **covariance_consistency(np.concatenate([r.get("_nees_ok", []) for r in rows]), "ok"),
+        **covariance_consistency(np.concatenate([r.get("_rot_nees_ok", []) for r in rows]), "ok_rotation"),
     }
 
 
-def covariance_consistency(nees: np.ndarray) -> dict:
-    """Whether the published translation covariance of the `ok` frames describes their error: the median of
-    ``translation_nees`` (χ²₃ 2.37 if it does; smaller: too wide, larger: too narrow) and the share of frames
-    inside the covariance's 95 % ellipsoid (0.95 if it does)."""
+def covariance_consistency(nees: np.ndarray, prefix: str) -> dict:
+    """Whether the published covariance of the `ok` frames describes their error (translation or rotation NEES,
+    NaN entries skipped): ``{prefix}_nees_median`` (χ²₃ 2.37 if it does; smaller: too wide, larger: too narrow)
+    and ``{prefix}_within_95``, the share of frames inside the covariance's 95 % ellipsoid (0.95 if it does)."""
     from rbpose.evaluation.metrics import CHI2_3_95
 
     v = np.asarray(nees, dtype=np.float64)
     v = v[np.isfinite(v)]
     if not len(v):
-        return {"ok_nees_median": None, "ok_within_95": None}
-    return {"ok_nees_median": _round(float(np.median(v)), 3), "ok_within_95": _round(float(np.mean(v <= CHI2_3_95)), 3)}
+        return {f"{prefix}_nees_median": None, f"{prefix}_within_95": None}
+    return {f"{prefix}_nees_median": _round(float(np.median(v)), 3),
+            f"{prefix}_within_95": _round(float(np.mean(v <= CHI2_3_95)), 3)}
 
 
 # ------------------------------------------------------------------------------------------------ report
@@ -215,9 +218,9 @@ def _reacq_cell(s: dict) -> str:
 
 
 def _cov_cell(s: dict) -> str:
-    if s.get("ok_nees_median") is None:
-        return "–"
-    return f"{s['ok_nees_median']:.2f}, {_pct(s['ok_within_95'], nd=0)} %"
+    cells = [f"{s[f'{k}_nees_median']:.2f}, {_pct(s[f'{k}_within_95'], nd=0)} %" if s.get(f"{k}_nees_median")
+             is not None else "–" for k in ("ok", "ok_rotation")]
+    return " · ".join(cells)
 
 
 def _slide_cell(s: dict) -> str:
@@ -250,7 +253,8 @@ def markdown_section(report: dict) -> str:
         f"re-acquired within 1 s (times per occlusion). Lost after slide-off: episodes (wrong >= 10 frames while "
         f">= 25 % visible) declared `lost` within {report['lost_within']} frames (frames to `lost` per episode). "
         f"Covariance: of the `ok` frames, the median squared Mahalanobis distance of the translation error under the "
-        f"published covariance (2.37 if it describes the error) and the share inside its 95 % ellipsoid.",
+        f"published covariance (2.37 if it describes the error) and the share inside its 95 % ellipsoid; then the "
+        f"same for the rotation (objects without symmetry only).",
         "",
         "| kind | object | what | ADD AUC | ADD-S AUC | ADD(-S) < 0.1 d % | confidently wrong % | re-acquired <= 1 s "
         f"| lost <= {report['lost_within']} f after slide-off | covariance |",
