@@ -241,3 +241,12 @@ def test_rotation_nees_of_a_left_perturbation_about_the_camera_axes() -> None:
     assert np.isclose(m.rotation_nees(R_est, R_gt, cov), (0.01 / 0.01) ** 2 + (0.02 / 0.02) ** 2 + (0.005 / 0.01) ** 2)
     assert np.isclose(m.rotation_nees(R_gt, R_gt, cov), 0.0)
     assert np.isnan(m.rotation_nees(R_est, R_gt, np.zeros((3, 3))))
+
+
+def test_pose_nees_skips_what_it_cannot_judge() -> None:
+    R = axis_angle_to_matrix(np.array([0.0, 0.01, 0.0]))
+    t, cov = np.array([0.01, 0.0, 1.0]), np.diag([1e-4] * 3 + [1e-4] * 3)
+    assert np.allclose(m.pose_nees(R, t, np.eye(3), np.array([0.0, 0.0, 1.0]), cov, symmetric=False), (1.0, 1.0))
+    nt, nr = m.pose_nees(R, t, np.eye(3), np.array([0.0, 0.0, 1.0]), cov, symmetric=True)
+    assert np.isclose(nt, 1.0) and np.isnan(nr)
+    assert all(np.isnan(m.pose_nees(R, t, np.eye(3), t, None, symmetric=False)))

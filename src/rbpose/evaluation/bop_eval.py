@@ -30,7 +30,7 @@ import numpy as np
 
 from rbpose.common.geometry import project_points, quaternion_to_matrix
 from rbpose.evaluation import metrics
-from rbpose.evaluation.results import BopEstimate, FrameRecord, summarise
+from rbpose.evaluation.results import BopEstimate, FrameRecord, recorded_covariance, summarise
 
 __all__ = [
     "ObjectSpec",
@@ -212,11 +212,9 @@ def estimates_from_poses(
         if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
             continue
         conf = float(p.get("confidence", math.nan))
-        cov = p.get("cov")
         out.append(BopEstimate(s, i, o, conf if math.isfinite(conf) else 0.0, R, t, image_time[(s, i)],
                                refined=bool(p.get("refined", False)) and (s, i, o) not in held,
-                               cov=np.asarray(cov, float).reshape(6, 6) if cov is not None and len(cov) == 36
-                               else None))
+                               cov=recorded_covariance(p)))
         statuses[(s, i, o)] = "held" if (s, i, o) in held else str(p.get("status", ""))
     return out, statuses
 
@@ -276,13 +274,10 @@ def score_scene(
                 mspd_px=mspd,
             )
             status = statuses.get((scene_id, im_id, obj_id), "")
+            nees_t, nees_r = metrics.pose_nees(est.R, est.t_m, R_gt, t_gt, est.cov, spec.symmetric)
             rec = FrameRecord.from_errors(
                 spec.name, im_id, errors, spec.diameter_m, spec.symmetric, status=status, confidence=est.score,
-                refined=est.refined,
-                translation_nees=math.nan if est.cov is None
-                else metrics.translation_nees(est.t_m, t_gt, est.cov[:3, :3]),
-                rotation_nees=math.nan if est.cov is None or spec.symmetric
-                else metrics.rotation_nees(est.R, R_gt, est.cov[3:, 3:]),
+                refined=est.refined, translation_nees=nees_t, rotation_nees=nees_r,
             )
             out.append(EvalFrame(scene_id, im_id, obj_id, R_gt, t_gt, est, status, rec, image_width))
     return out

@@ -14,9 +14,9 @@ challenge, thodan/bop_toolkit ``pose_error.py``):
 - :func:`mssd_error` MSSD: max surface distance, minimised over the object's symmetry transformations (m).
 - :func:`mspd_error` MSPD: max projected distance, minimised over the symmetry transformations (px).
 - :func:`rotation_error_deg` geodesic angle between rotations (deg); :func:`translation_error_m` (m).
-- :func:`translation_nees` / :func:`rotation_nees` the squared Mahalanobis distance of the translation / rotation
-  error under the estimate's own covariance: is the reported uncertainty the error's (3 degrees of freedom:
-  median 2.37, 95 % below 7.81)?
+- :func:`translation_nees` / :func:`rotation_nees` (both: :func:`pose_nees`) the squared Mahalanobis distance
+  of the translation / rotation error under the estimate's own covariance: is the reported uncertainty the
+  error's (3 degrees of freedom: median 2.37, 95 % below 7.81)?
 
 Aggregates over frames:
 
@@ -197,6 +197,17 @@ def rotation_nees(R_est: np.ndarray, R_gt: np.ndarray, covariance: np.ndarray) -
 
     e = Rotation.from_matrix(_rotation(R_est, "R_est") @ _rotation(R_gt, "R_gt").T).as_rotvec()
     return _mahalanobis_sq(e, covariance)
+
+
+def pose_nees(R_est: np.ndarray, t_est: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray,
+              covariance: np.ndarray | None, symmetric: bool) -> tuple[float, float]:
+    """(:func:`translation_nees`, :func:`rotation_nees`) of a pose under its published ``covariance`` (6, 6) over
+    (x, y, z, rx, ry, rz): both NaN without one, the rotation's NaN for a ``symmetric`` object."""
+    if covariance is None:
+        return math.nan, math.nan
+    S = np.asarray(covariance, dtype=np.float64)
+    return (translation_nees(t_est, t_gt, S[:3, :3]),
+            math.nan if symmetric else rotation_nees(R_est, R_gt, S[3:, 3:]))
 
 
 def _mahalanobis_sq(e: np.ndarray, covariance: np.ndarray) -> float:

@@ -15,7 +15,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,6 +28,7 @@ __all__ = [
     "FrameRecord",
     "write_frame_errors_csv",
     "read_frame_errors_csv",
+    "recorded_covariance",
     "BopEstimate",
     "write_bop_csv",
     "read_bop_csv",
@@ -113,6 +114,12 @@ class FrameRecord:
         """A record for a frame where the tracker gave no estimate: every error is ``inf``."""
         inf = math.inf
         return cls(object_name, int(frame), inf, inf, inf, inf, float(diameter_m), bool(symmetric), **kwargs)
+
+
+def recorded_covariance(pose: Mapping) -> np.ndarray | None:
+    """The 6×6 covariance of a recorded pose (a ``poses.jsonl`` dict: ``cov``, 36 numbers row-major), or None."""
+    cov = pose.get("cov")
+    return np.asarray(cov, dtype=np.float64).reshape(6, 6) if cov is not None and len(cov) == 36 else None
 
 
 _FRAME_FIELDS = [f.name for f in dataclasses.fields(FrameRecord)]

@@ -17,7 +17,7 @@ import numpy as np
 
 from rbpose.common.geometry import quaternion_to_matrix
 from rbpose.evaluation import metrics
-from rbpose.evaluation.results import FrameRecord, summarise
+from rbpose.evaluation.results import FrameRecord, recorded_covariance, summarise
 
 
 @dataclass
@@ -74,17 +74,6 @@ class ScoredFrame:
 
 def _pose(d: dict) -> tuple[np.ndarray, np.ndarray]:
     return quaternion_to_matrix(np.asarray(d["q"], float)), np.asarray(d["t"], float)
-
-
-def _nees(est: dict, R: np.ndarray, t: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray,
-          symmetric: bool) -> tuple[float, float]:
-    """Translation and rotation NEES of a recorded pose under its published covariance (NaN without one; the
-    rotation's NaN for a symmetric object)."""
-    cov = np.asarray(est["cov"], float).reshape(6, 6) if len(est.get("cov") or ()) == 36 else None
-    if cov is None:
-        return np.nan, np.nan
-    return (metrics.translation_nees(t, t_gt, cov[:3, :3]),
-            np.nan if symmetric else metrics.rotation_nees(R, R_gt, cov[3:, 3:]))
 
 
 def score(
@@ -150,7 +139,7 @@ def score(
             R, t = _pose(est)
             status = status or est["status"]
             errs = metrics.pose_errors(model.points, R, t, R_gt, t_gt)
-            nees_t, nees_r = _nees(est, R, t, R_gt, t_gt, model.symmetric)
+            nees_t, nees_r = metrics.pose_nees(R, t, R_gt, t_gt, recorded_covariance(est), model.symmetric)
             rec_ = FrameRecord.from_errors(
                 obj,
                 g["frame_id"],
