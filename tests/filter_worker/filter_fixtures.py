@@ -6,7 +6,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from rbpose.common.geometry import axis_angle_to_matrix, pose_matrix, random_rotations
+from rbpose.common.geometry import axis_angle_to_matrix, pose_matrix, project_points, random_rotations
 from rbpose.filter_worker.rbpf import RBPFTracker, ScoringPlan
 from rbpose.filter_worker.rotation import RotationGraph
 from rbpose.filter_worker.synthetic import SimilarityScores, SyntheticSimilarity, synthetic_codebook
@@ -25,6 +25,15 @@ def grid_codebook(spacing_deg: float = 15.0, k: int = 12):
 @lru_cache(maxsize=4)
 def grid_graph(spacing_deg: float = 15.0) -> RotationGraph:
     return RotationGraph.from_codebook(grid_codebook(spacing_deg))
+
+
+def box_around(T: np.ndarray, offset_px=(12.0, -8.0), scale: float = 1.1) -> tuple[float, float, float, float]:
+    """A square 2D box (x, y, w, h) px around the grid codebook's object at pose ``T`` (4, 4), its centre moved
+    by ``offset_px`` and its side scaled by ``scale`` (1.0: the codebook's crop side at that depth)."""
+    cb = grid_codebook()
+    side = cb.crop_side_px * cb.d_render_m / T[2, 3] * K[0, 0] / cb.f_ref_px * scale
+    u, v = project_points(T[:3, 3], K) + np.asarray(offset_px)
+    return float(u - side / 2), float(v - side / 2), float(side), float(side)
 
 
 class MovingObject:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from rbpose.filter_worker.lifecycle import TRANSITIONS, Event, Lifecycle, Outcome, Phase, TrackLevel
+from rbpose.filter_worker.lifecycle import TRANSITIONS, Event, Lifecycle, Outcome, Phase, TrackLevel, too_ambiguous
 from rbpose.filter_worker.params import FilterParams
 
 # confidence_threshold 0.85, lost_after_frames 5, confirm_frames 5, confirm_margin 0.03; the relative `ok` rule off
@@ -263,3 +263,9 @@ def test_a_search_find_is_refuted_below_its_own_lower_floor():
     assert not life.refuted_by_depth(None) and not life.refuted_by_depth(None, find=True)
     assert not Lifecycle(p.override(find_depth_min=None)).refuted_by_depth(0.0, find=True)
 
+
+
+def test_too_ambiguous_above_the_bound_and_never_when_off():
+    p = FilterParams(ok_max_ambiguity=0.2)
+    assert not too_ambiguous(0.0, p) and not too_ambiguous(0.2, p) and too_ambiguous(0.21, p)
+    assert not too_ambiguous(1.0, FilterParams(ok_max_ambiguity=None))

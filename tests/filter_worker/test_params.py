@@ -40,6 +40,8 @@ def test_from_dict_and_override_coerce_and_keep_the_rest():
         ({"global_top_k": 100}, "global_top_k"),
         ({"search_depths_m": ()}, "search_depths_m"),
         ({"search_threshold": 2.0}, "search_threshold"),
+        ({"ok_max_ambiguity": 1.5}, "ok_max_ambiguity"),
+        ({"ok_max_ambiguity": float("nan")}, "ok_max_ambiguity"),
         ({"velocity": 1.0}, "unknown"),
     ],
 )

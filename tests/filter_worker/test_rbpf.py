@@ -30,6 +30,7 @@ from tests.filter_worker.filter_fixtures import (
     WIDTH,
     K,
     MovingObject,
+    box_around,
     grid_codebook,
     grid_graph,
     score,
@@ -46,13 +47,6 @@ def _tracker(params: FilterParams | None = None, seed: int = 1) -> RBPFTracker:
     return RBPFTracker(grid_codebook(), K, params, np.random.default_rng(seed), grid_graph())
 
 
-def _box_around(T: np.ndarray, offset_px=(12.0, -8.0), scale: float = 1.1):
-    cb = grid_codebook()
-    side = cb.crop_side_px * cb.d_render_m / T[2, 3] * K[0, 0] / cb.f_ref_px * scale
-    u, v = project_points(T[:3, 3], K) + np.asarray(offset_px)
-    return u - side / 2, v - side / 2, side, side
-
-
 def _box_started(rng_seed: int = 0, obj_seed: int = 3, params: FilterParams | None = None):
     """The common opening: a measurement rng, a moving object, its synthetic measurement and a tracker started
     from an offset, mis-scaled box around the object's first pose. Returns (rng, obj, model, tracker)."""
@@ -60,7 +54,7 @@ def _box_started(rng_seed: int = 0, obj_seed: int = 3, params: FilterParams | No
     obj = MovingObject(seed=obj_seed)
     model = SyntheticSimilarity(grid_codebook(), K)
     tracker = _tracker(params)
-    tracker.init_from_box(*_box_around(obj.pose(0)))
+    tracker.init_from_box(*box_around(obj.pose(0)))
     return rng, obj, model, tracker
 
 
@@ -86,6 +80,7 @@ def test_closed_loop_tracking_converges(motion_model):
     assert t_err[0] > 0.02  # the box put the track ~3 cm off
     assert np.mean(t_err[-10:]) < 0.01
     assert max(r_err[-10:]) < 2 * spacing and np.median(r_err[-10:]) < spacing
+    assert est.ambiguity < tracker.params.ok_max_ambiguity  # one mode: nothing far from the estimate
     assert tracker.counters["updates"] == 40 and tracker.counters["rejected_replies"] == 0
 
 
@@ -100,11 +95,13 @@ def test_symmetric_object_keeps_several_rotation_modes():
     obj = MovingObject(seed=4)
     model = SyntheticSimilarity(cb, K, symmetries=np.array([[1.0, 0, 0, 0], flip]))
     tracker = RBPFTracker(cb, K, FilterParams(), np.random.default_rng(2))
-    tracker.init_from_box(*_box_around(obj.pose(0), offset_px=(0, 0), scale=1.0))
+    tracker.init_from_box(*box_around(obj.pose(0), offset_px=(0, 0), scale=1.0))
     for k in range(25):
         est = step(tracker, model, obj.pose(k), rng, k)
     assert est.status == "ok" and est.modes.shape[0] >= 2
     assert est.mode_masses[:2].min() > 0.2
+    # the filter's own status stays `ok`; the twin is the ambiguity a publisher may refuse `ok` for (§10.2)
+    assert 0.2 < est.ambiguity < 0.8
     T = obj.pose(24)
     q_true = matrix_to_quaternion(T[:3, :3])
     q_twin = matrix_to_quaternion(T[:3, :3] @ axis_angle_to_matrix(np.array([0.0, 0.0, np.pi])))
@@ -398,7 +395,7 @@ def test_init_from_pose_and_box_geometry():
     assert abs(np.median(z) - T[2, 3] / (1 + p.box_depth_spread)) < 0.05 * T[2, 3]
     # the old rule, box_to_crop_ratio set: a box exactly the crop size at depth z gives candidates around z
     legacy = _tracker(FilterParams(box_to_crop_ratio=1.0))
-    legacy.init_from_box(*_box_around(T, offset_px=(0, 0), scale=1.0))
+    legacy.init_from_box(*box_around(T, offset_px=(0, 0), scale=1.0))
     assert abs(np.median(legacy.particles.uvz[:, 2]) - T[2, 3]) < 0.05 * T[2, 3]
     with pytest.raises(ValueError, match="box"):
         tracker.init_from_box(10, 10, 0, 5)

@@ -20,6 +20,7 @@ from rbpose.filter_worker.rotation import (
     RotationPosterior,
     correct_rotations,
     joint_and_marginal,
+    rotation_ambiguity,
     rotation_statistics,
 )
 from rbpose.filter_worker.synthetic import SimilarityScores, synthetic_codebook
@@ -177,3 +178,36 @@ def test_rotation_statistics_split_modes_and_average_the_dominant_one():
     assert quaternion_angle_deg(st.modes[1], matrix_to_quaternion(twin)) < 3.0
     # the covariance is the spread of the dominant mode only (~0.05 rad per axis), not of the mixture
     assert np.sqrt(np.diag(st.covariance)).max() < 0.1
+
+
+def _about(axis, deg: float, base: np.ndarray | None = None) -> np.ndarray:
+    """The quaternion (4,) wxyz of ``deg`` about ``axis`` (object frame), after ``base`` (3, 3)."""
+    R = axis_angle_to_matrix(np.radians(deg) * np.asarray(axis, np.float64) / np.linalg.norm(axis))
+    return matrix_to_quaternion(R if base is None else base @ R)
+
+
+def test_rotation_ambiguity_is_the_mass_far_from_the_estimate():
+    """docs/algorithm.md §10.2: mass within the separation does not count, mass beyond it does (q and -q the
+    same rotation); all of it outside the top K is ignored; zero mass is no ambiguity."""
+    base = random_rotations(1, np.random.default_rng(0))[0]
+    est = matrix_to_quaternion(base)
+    near, far = _about([1, 0, 0], 20.0, base), _about([0, 1, 1], 90.0, base)
+    q = np.stack([est, near, -far, _about([0, 0, 1], 179.0, base)])
+    assert rotation_ambiguity(q, np.array([0.5, 0.3, 0.0, 0.0]), est, 300, 30.0) == 0.0
+    assert rotation_ambiguity(q, np.array([0.4, 0.1, 0.5, 0.0]), est, 300, 30.0) == pytest.approx(0.5)
+    assert rotation_ambiguity(q, np.array([0.2, 0.2, 0.2, 0.4]), est, 300, 30.0) == pytest.approx(0.6)
+    assert rotation_ambiguity(q, np.array([0.2, 0.2, 0.2, 0.4]), est, 2, 30.0) == pytest.approx(2 / 3)
+    assert rotation_ambiguity(q, np.zeros(4), est, 300, 30.0) == 0.0
+    assert rotation_ambiguity(q[:0], np.zeros(0), est, 300, 30.0) == 0.0
+
+
+def test_rotation_ambiguity_ignores_turns_about_a_continuous_symmetry_axis():
+    """A can turned 120° about its own axis is the same pose; tilted 60° off it, it is not."""
+    base = random_rotations(1, np.random.default_rng(1))[0]
+    est = matrix_to_quaternion(base)
+    sym = {"type": "continuous", "axis": [0.0, 0.0, 2.0]}
+    q = np.stack([est, _about([0, 0, 1], 120.0, base), _about([1, 0, 0], 60.0, base)])
+    m = np.array([0.5, 0.3, 0.2])
+    assert rotation_ambiguity(q, m, est, 300, 30.0, sym) == pytest.approx(0.2)
+    assert rotation_ambiguity(q, m, est, 300, 30.0, None) == pytest.approx(0.5)
+    assert rotation_ambiguity(q, m, est, 300, 30.0, {"type": "none"}) == pytest.approx(0.5)

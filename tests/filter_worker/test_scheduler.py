@@ -8,8 +8,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from filter_fixtures import HEIGHT, WIDTH, K, MovingObject, grid_codebook
+from filter_fixtures import HEIGHT, WIDTH, K, MovingObject, box_around, grid_codebook
 
+from rbpose.common.geometry import quaternion_multiply
 from rbpose.filter_worker.params import FilterParams
 from rbpose.filter_worker.scheduler import (
     FilterOptions,
@@ -20,7 +21,7 @@ from rbpose.filter_worker.scheduler import (
     owner_of,
     reply_limits,
 )
-from rbpose.filter_worker.synthetic import SyntheticSimilarity
+from rbpose.filter_worker.synthetic import SyntheticSimilarity, synthetic_codebook
 from rbpose.proto import FrameInfo, ScoreReply, TrackCommand
 from rbpose.proto.messages import MAX_TOP_K
 
@@ -523,3 +524,33 @@ def test_a_refined_pose_whose_range_is_too_vague_is_published_but_not_ok():
         (pose,) = poses(rig.sched.on_reply(send.track, send.request.request_id, reply))
         assert pose.refined and np.allclose(pose.translation_m, truth[:3, 3])
         assert pose.status == expected, (bound, pose.status)
+
+
+def test_a_pose_another_rotation_explains_as_well_is_published_but_not_ok():
+    """ok_max_ambiguity (docs/algorithm.md §10.2): an object whose 180° twin looks the same while its codebook
+    does not say so, started from a box, keeps two equal rotation modes (ambiguity ~0.4-0.5): never `ok` under
+    the default bound, `ok` with the rule off. A plain object from the same box becomes `ok`."""
+    flip = np.array([0.0, 0.0, 0.0, 1.0])  # wxyz: 180° about the object's z axis
+    grid = grid_codebook().quaternions.astype(np.float64)
+    twins = synthetic_codebook(quaternions=np.concatenate([grid, quaternion_multiply(grid, flip)]))
+    default = FilterParams().ok_max_ambiguity
+    for twin, bound in ((True, default), (True, None), (False, default)):
+        rig = Rig(params=FilterParams(ok_max_ambiguity=bound))
+        if twin:
+            rig.sched.catalog.add(OBJ, twins)
+            rig.model = SyntheticSimilarity(twins, K, symmetries=np.array([[1.0, 0.0, 0.0, 0.0], flip]))
+        rig.start(bbox=box_around(rig.obj.pose(0), offset_px=(0, 0), scale=1.0))
+        published = []
+        for fid in range(15):
+            rig.t += DT_NS / 1e9
+            for send in sends(rig.frame(fid)):
+                published += poses(rig.reply(send))
+        statuses = [p.status for p in published[1:]]
+        ambiguity = np.array([p.ambiguity for p in published[1:]])
+        assert len(statuses) == 14
+        if not twin:
+            assert np.median(ambiguity) < 0.05 and statuses.count("ok") >= 10, (statuses, ambiguity)
+        elif bound is None:
+            assert ambiguity.min() > 0.3 and statuses.count("ok") >= 10, (statuses, ambiguity)
+        else:
+            assert ambiguity.min() > 0.3 and "ok" not in statuses, (statuses, ambiguity)

@@ -27,7 +27,7 @@ from enum import Enum
 
 from .params import FilterParams
 
-__all__ = ["Event", "Lifecycle", "Outcome", "Phase", "TrackLevel", "TRANSITIONS"]
+__all__ = ["Event", "Lifecycle", "Outcome", "Phase", "TrackLevel", "TRANSITIONS", "too_ambiguous"]
 
 
 class Phase(Enum):
@@ -247,3 +247,10 @@ class Lifecycle:
             return (*outcomes, Outcome.LOST)
         self._go(Event.BAD)
         return outcomes
+
+
+def too_ambiguous(ambiguity: float, params: FilterParams) -> bool:
+    """Whether a pose whose rotation posterior holds ``ambiguity`` (0..1) of its mass far from the reported
+    rotation (:func:`~rbpose.filter_worker.rotation.rotation_ambiguity`) may not be published `ok`
+    (docs/algorithm.md §10.2): above ``ok_max_ambiguity``; False when that is None."""
+    return params.ok_max_ambiguity is not None and ambiguity > params.ok_max_ambiguity

@@ -156,6 +156,12 @@ class FilterParams:
     # development RGB benchmark as the smallest of 0.08 / 0.09 / 0.10 keeping >= 95 % of the right `ok` frames
     # (93.1 / 96.5 / 97.2 %; RESULTS.md session 13).
     ok_max_range_sigma_d: float | None = 0.09
+    # A pose whose rotation posterior holds more than ok_max_ambiguity of its mass farther than 30° from the
+    # reported rotation (symmetric twins excepted; docs/algorithm.md §10.2) is published `stale`, not `ok` (status
+    # only; None: off): another pose explains the image as well. Chosen on the development RGB benchmark as the
+    # smallest of 0.1 / 0.15 / 0.2 keeping >= 99.9 % of the right `ok` frames (99.5 / 99.8 / 99.9 %; RESULTS.md
+    # session 14); LM-O starts from a box are `ok` at 0.3-0.8.
+    ok_max_ambiguity: float | None = 0.2
     lost_after_frames: int = 5  # consecutive bad frames before the track is "lost"
     lost_noise_factor: float = 3.0  # translation noise multiplier while lost
 
@@ -251,7 +257,7 @@ class FilterParams:
         om = self.ok_margin
         if om is not None and (not _is_real(om) or not (0.0 <= om <= 1.0)):
             raise ParamsError(f"ok_margin must be None or a number in [0, 1], got {om!r}")
-        for name in ("depth_ok_min", "depth_hold_min", "find_depth_min", "refine_ok_contour"):
+        for name in ("depth_ok_min", "depth_hold_min", "find_depth_min", "refine_ok_contour", "ok_max_ambiguity"):
             dm = getattr(self, name)
             if dm is not None and not (_is_real(dm) and 0.0 <= dm <= 1.0):
                 raise ParamsError(f"{name} must be None or a number in [0, 1], got {dm!r}")

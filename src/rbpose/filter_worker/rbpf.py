@@ -71,6 +71,7 @@ from rbpose.filter_worker.rotation import (
     RotationPosterior,
     correct_rotations,
     joint_and_marginal,
+    rotation_ambiguity,
     rotation_statistics,
 )
 from rbpose.filter_worker.search import search_candidates
@@ -140,7 +141,9 @@ class TrackEstimate:
     camera axes, ROS PoseWithCovariance order), ``confidence`` the frame's best similarity, ``status``
     "initialising" | "ok" | "stale" | "lost", ``modes`` (K, 4) wxyz egocentric rotation modes (dominant
     first; several for symmetric objects), ``mode_masses`` (K,), ``ess`` effective sample size,
-    ``support_size`` rotations in the track's support.
+    ``support_size`` rotations in the track's support, ``ambiguity`` the posterior's mass far from the
+    estimate's rotation (:func:`~rbpose.filter_worker.rotation.rotation_ambiguity`; 1.0 before any rotation
+    was scored).
     """
 
     T_cam_obj: np.ndarray
@@ -154,6 +157,7 @@ class TrackEstimate:
     frame_id: int | None = None
     ess: float = 0.0
     support_size: int = 0
+    ambiguity: float = 0.0
 
 
 class RBPFTracker:
@@ -432,7 +436,7 @@ class RBPFTracker:
         """The current pose estimate (see :class:`TrackEstimate` and :func:`estimate_pose`)."""
         self._require_started("estimate")
         return estimate_pose(self.particles, self.rotations, self.graph, self.K, self._center, self.params,
-                             self._spacing_rad, self.life.confidence, self.status, self._frame_id)
+                             self._spacing_rad, self.life.confidence, self.status, self._frame_id, self.codebook)
 
     # -------------------------------------------------------------------------------------------- internals
     def _require_started(self, what: str) -> None:
@@ -678,11 +682,13 @@ def estimate_pose(
     confidence: float,
     status: str,
     frame_id: int | None,
+    codebook: CodebookView | None = None,
 ) -> TrackEstimate:
     """The pose estimate of a filter state (docs/algorithm.md §10): the weighted mean translation and its
     covariance, the dominant rotation mode (egocentric) and the rotation covariance about the camera axes, moved
     from the codebook's reference point ``center`` (object frame, m) back to the mesh origin. ``rotations`` None
-    (a start from a box, not yet scored): rotation unknown, its variance that of a uniform rotation."""
+    (a start from a box, not yet scored): rotation unknown, its variance that of a uniform rotation.
+    ``codebook``: the track's, for its ``symmetry`` (turns about a continuous symmetry axis are not ambiguity)."""
     w = particles.weights
     t_all = particles.translations(K)
     t = w @ t_all
@@ -695,12 +701,13 @@ def estimate_pose(
         return TrackEstimate(
             T_cam_obj=pose_matrix(np.eye(3), t), quaternion=np.array([1.0, 0.0, 0.0, 0.0]), translation=t,
             covariance=cov, confidence=confidence, status=status, modes=np.zeros((0, 4)), mode_masses=np.zeros(0),
-            frame_id=frame_id, ess=ess, support_size=0,
+            frame_id=frame_id, ess=ess, support_size=0, ambiguity=1.0,
         )
-    stats = rotation_statistics(
-        graph.quaternions[rotations.support], rotations.weighted(w), p.estimate_top_k, p.mode_separation_deg,
-        p.mode_min_mass, p.max_modes, spacing_rad,
-    )
+    q_support, mass = graph.quaternions[rotations.support], rotations.weighted(w)
+    stats = rotation_statistics(q_support, mass, p.estimate_top_k, p.mode_separation_deg, p.mode_min_mass,
+                                p.max_modes, spacing_rad)
+    ambiguity = rotation_ambiguity(q_support, mass, stats.mean, p.estimate_top_k, p.mode_separation_deg,
+                                   getattr(codebook, "symmetry", None))
     # modes[0] is the dominant mode's mean (the estimate): one batched conversion for all of them.
     R_allo = quaternion_to_matrix(stats.modes)
     R_ego = allocentric_to_egocentric(R_allo, t)
@@ -713,7 +720,7 @@ def estimate_pose(
     return TrackEstimate(
         T_cam_obj=pose_matrix(R_ego[0], t_origin), quaternion=modes[0], translation=t_origin, covariance=cov,
         confidence=confidence, status=status, modes=modes, mode_masses=stats.mode_masses, frame_id=frame_id,
-        ess=ess, support_size=rotations.size,
+        ess=ess, support_size=rotations.size, ambiguity=ambiguity,
     )
 
 

@@ -19,7 +19,8 @@ whose columns sum to 1 (:class:`RotationPosterior`). Everything below is exact o
 
 The estimate side (:func:`rotation_statistics`) splits the K most probable rotations into modes (several for
 a symmetric object), averages the dominant one with the Markley quaternion mean and measures its spread in
-the tangent space.
+the tangent space; :func:`rotation_ambiguity` measures how much of that mass lies far from the estimate
+(another pose the image could be, not a symmetric twin of it: docs/algorithm.md §10.2).
 
 The codebook is anything with the attributes of :class:`CodebookView` (``rbpose.aae.codebook
 .RotationCodebook`` is one).
@@ -54,6 +55,7 @@ __all__ = [
     "RotationStatistics",
     "rotation_statistics",
     "quaternion_log",
+    "rotation_ambiguity",
 ]
 
 
@@ -419,3 +421,47 @@ def rotation_statistics(
     wm = wt[members] / wt[members].sum()
     cov = (delta * wm[:, None]).T @ delta + np.eye(3) * (quantisation_rad**2 / 12.0)
     return RotationStatistics(dominant, cov, np.stack(means), cluster_mass[reported])
+
+
+def rotation_ambiguity(
+    quaternions: np.ndarray,
+    masses: np.ndarray,
+    estimate: np.ndarray,
+    top_k: int,
+    separation_deg: float,
+    symmetry: dict | None = None,
+) -> float:
+    """The share of the ``top_k`` most probable rotations' mass farther than ``separation_deg`` from the
+    estimate (docs/algorithm.md §10.2): 0 for a posterior with one mode, 0.5 for two equal ones.
+
+    ``quaternions`` (S, 4) wxyz and ``masses`` (S,) as for :func:`rotation_statistics` (same frame as
+    ``estimate`` (4,) wxyz); ``symmetry`` ``{"type": "continuous", "axis": a}`` (object frame) measures the
+    angle between the rotated symmetry axes, so turns about the axis — the same pose — are not ambiguity.
+    Other symmetry types count the plain geodesic angle. 0.0 when the masses are all zero.
+    """
+    q = np.asarray(quaternions, dtype=np.float64)
+    mass = np.asarray(masses, dtype=np.float64)
+    k = int(min(top_k, mass.size))
+    if k == 0:
+        return 0.0
+    top = np.argpartition(-mass, k - 1)[:k] if k < mass.size else np.arange(mass.size)
+    qt, wt = normalize_quaternion(q[top]), mass[top]
+    total = float(wt.sum())
+    if not total > 0:
+        return 0.0
+    e = normalize_quaternion(np.asarray(estimate, dtype=np.float64).reshape(4))
+    if symmetry and symmetry.get("type") == "continuous":
+        axis = np.asarray(symmetry["axis"], dtype=np.float64)
+        axis = axis / np.linalg.norm(axis)
+        cos = np.clip(_rotate(qt, axis) @ _rotate(e[None, :], axis)[0], -1.0, 1.0)
+        far = cos < math.cos(math.radians(separation_deg))
+    else:
+        far = np.abs(qt @ e) < math.cos(math.radians(separation_deg) / 2.0)
+    return float(wt[far].sum() / total)
+
+
+def _rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``v`` (3,) rotated by each unit quaternion of ``q`` (K, 4) wxyz: (K, 3)."""
+    w, u = q[:, :1], q[:, 1:]
+    t = 2.0 * np.cross(u, v[None, :])
+    return v[None, :] + w * t + np.cross(u, t)

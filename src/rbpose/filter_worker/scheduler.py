@@ -41,6 +41,7 @@ from rbpose.proto import FrameInfo, PoseEstimate, ScoreReply, ScoreRequest, Trac
 from rbpose.proto.messages import MAX_TOP_K
 
 from .budget import BudgetChoice, ParticleBudget
+from .lifecycle import too_ambiguous
 from .likelihood import likelihood_reach
 from .params import FilterParams
 from .rbpf import RBPFTracker, ScoreError, ScoringPlan
@@ -544,8 +545,9 @@ class FilterScheduler:
         if est.status == "lost":
             status = "lost"
         quaternion, translation, covariance = est.quaternion, est.translation, est.covariance
-        if status == "ok" and tr.refined.contradicts(info.frame_id):
-            status = "stale"  # the refiner and the filter disagree: one of them is wrong (refinement.py)
+        if status == "ok" and (tr.refined.contradicts(info.frame_id)
+                               or too_ambiguous(est.ambiguity, tr.tracker.params)):
+            status = "stale"  # the refiner and the filter disagree, or another rotation fits as well (lifecycle.py)
         refined = tr.refined.pose_for(info.frame_id) if status != "lost" else None
         if refined is not None:  # the precise pose the filter agreed with, its covariance, status (refinement.py)
             quaternion, translation, covariance, status = published_refined(refined, covariance, status, tr.tracker)
@@ -581,6 +583,7 @@ class FilterScheduler:
             n_particles=tr.tracker.particles.n if tr.tracker.particles is not None else 0,
             budget_ms=tr.budget_choice.target_ms if tr.budget_choice is not None else 0.0,
             depth_agreement=-1.0 if tr.tracker.life.depth_agreement is None else float(tr.tracker.life.depth_agreement),
+            ambiguity=float(np.clip(est.ambiguity, 0.0, 1.0)),
         )
         tr.status = status
         tr.published += 1

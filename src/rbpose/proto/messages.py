@@ -635,6 +635,9 @@ class PoseEstimate(Message):
     depth_agreement: float = wire("float", "the depth agreement of the track's last measured frame: its particles' "
                                   "weighted depth score (docs/algorithm.md §18.2); -1: no depth", lo=-1.0, hi=1.0,
                                   default=-1.0, since=4)
+    ambiguity: float = wire("float", "the rotation posterior's mass farther than 30° from the reported rotation, "
+                            "symmetric twins excepted (docs/algorithm.md §10.2); -1: not said", lo=-1.0, hi=1.0,
+                            default=-1.0, since=6)
 
     def __post_init__(self) -> None:
         if self.latency_ms is None:

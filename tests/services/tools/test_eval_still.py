@@ -63,6 +63,13 @@ def test_per_frame_mode_tracks_every_instance_on_its_own(dataset: Path, mustard_
         # Started 2 cm / 15° off on the image it is scored on: the estimates stay near the truth (an image,
         # camera or pose mix-up puts them a diameter or more away).
         assert still["median_error_over_diameter_by_step"][-1] < 0.5, still
+    # every published pose is written with its error and its rotation posterior's ambiguity (0..1); the last
+    # step's errors are the still-camera figure's
+    rows = [json.loads(line) for line in (out / "real_poses.jsonl").read_text().splitlines()]
+    assert len(rows) == 3 * STEPS and all(0.0 <= r["ambiguity"] <= 1.0 and r["error_d"] >= 0.0 for r in rows)
+    last = [r["error_d"] for r in rows if r["step"] == STEPS - 1]
+    assert np.median(last) == pytest.approx(m["real"]["still"]["006_mustard_bottle"][
+        "median_error_over_diameter_by_step"][-1], abs=1e-3)
     g = m["gap"]["006_mustard_bottle"]
     assert g["gap"] == pytest.approx(g["real"] - g["synthetic"], abs=0.011)  # each figure rounded to 0.01
     assert (out / "convergence.png").stat().st_size > 1000

@@ -273,6 +273,7 @@ def score_pass(plan, res: dict, steps: int, bop_metrics: bool) -> dict:
         for f in recs:
             e = f.record.adds_m if f.record.symmetric else f.record.add_m
             err[f.im_id % STEP_STRIDE].append(e / d)
+            res.setdefault("errors", {})[(f.scene_id, f.im_id // STEP_STRIDE, f.obj_id, f.im_id % STEP_STRIDE)] = e / d
             status.append(f.status)
             errors.append(e)
         last = np.asarray(err[steps - 1])
@@ -326,14 +327,19 @@ def plot_convergence(path: Path, figures: dict[str, dict]) -> None:
 
 
 def _write_poses(out: Path, results: dict[str, dict]) -> None:
-    """``<pass>_poses.jsonl``: every published pose (scene, image, object, step; null when none came)."""
+    """``<pass>_poses.jsonl``: every published pose (scene, image, object, step; null when none came) and its
+    ADD(-S) error in diameters (``error_d``, on the scored subsample of the model) once the pass is scored."""
     for kind, res in results.items():
+        errors = res.get("errors", {})
         with (out / f"{kind}_poses.jsonl").open("w") as fh:
             for (s, im, oid, k), est in sorted(res["poses"].items()):
                 row = {"scene": s, "image": im, "obj_id": oid, "step": k}
                 if est is not None:
                     row.update(q=[float(v) for v in est.quaternion_wxyz], t=[float(v) for v in est.translation_m],
-                               confidence=float(est.confidence), status=est.status)
+                               confidence=float(est.confidence), status=est.status,
+                               ambiguity=round(float(est.ambiguity), 4))
+                    if (s, im, oid, k) in errors and math.isfinite(errors[(s, im, oid, k)]):
+                        row["error_d"] = round(float(errors[(s, im, oid, k)]), 4)
                 fh.write(json.dumps(row) + "\n")
 
 
@@ -342,8 +348,8 @@ def run(plan, args: argparse.Namespace, out: Path) -> dict:
     passes = ["real", "synthetic"] if args.twin else ["real"]
     t0 = time.monotonic()
     results = play_still(plan, args, out, passes)
-    _write_poses(out, results)
     figures = {kind: score_pass(plan, results[kind], args.steps, args.bop_metrics) for kind in passes}
+    _write_poses(out, results)
     report = {
         "dataset": str(plan.dataset_path),
         "mode": "per-frame",

@@ -45,6 +45,7 @@ def pose_to_json(p: PoseEstimate) -> dict:
         "filter": p.filter_id,
         "refined": bool(p.refined),
         "depth_agreement": float(p.depth_agreement),
+        "ambiguity": round(float(p.ambiguity), 4),
         "n_particles": int(p.n_particles),
         "budget_ms": round(float(p.budget_ms), 2),
     }
