@@ -105,3 +105,37 @@ def test_refined_depth_is_unbiased_at_working_distances(distance_d):
             centre_z = (R @ info.center_m + T[:3, 3])[2]
             errors.append((res.pose[:3, :3] @ info.center_m + res.pose[:3, 3])[2] / centre_z - 1.0)
     assert abs(np.mean(errors)) < 0.003, np.round(np.array(errors) * 100, 2)
+
+
+def test_a_face_near_edge_on_does_not_pull_the_refiner_off():
+    """Views rendered from 3 diameters (format 2) see a face within ~10° of edge-on on part of the object but not
+    from the tracking distance, so its contour points sat elsewhere: on the clean silhouette of the potted meat
+    can at these two poses (the hard-scene benchmark's hidden-jump scene 0, frames 51 and 54, at 6 d), the
+    refiner started at the truth left it 14° and 28 / 23 mm (3.5 / 2.8 %) nearer. Views from 8 d: it stays."""
+    from rbpose.common.geometry import rotation_angle_deg
+    from rbpose.common.paths import model_folder
+    from rbpose.region.viewpoints import ensure_viewpoint_model
+    from rbpose.scene.objects import get_object
+    from rbpose.scene.renderer import Renderer, RenderMesh
+
+    info = get_object("010_potted_meat_can")
+    refiner = RegionRefiner(ensure_viewpoint_model(model_folder(info.name), progress=False))
+    K_scene = np.array([[1066.778, 0.0, 312.9869], [0.0, 1067.487, 241.3109], [0.0, 0.0, 1.0]])
+    poses = [([0.0194, -0.2168, -0.976, 0.8926, 0.4435, -0.0808, 0.4504, -0.8697, 0.2021], [81.43, 23.81, 789.67]),
+             ([0.0077, -0.1903, -0.9817, 0.8777, 0.4717, -0.0845, 0.4792, -0.861, 0.1706], [79.75, 26.51, 797.01])]
+    with Renderer(640, 480) as r:
+        mesh = RenderMesh.from_object(info, max_texture_px=64)
+        for rot, t_mm in poses:
+            U, _, Vt = np.linalg.svd(np.reshape(rot, (3, 3)))
+            T = np.eye(4)
+            T[:3, :3], T[:3, 3] = U @ Vt, np.asarray(t_mm) / 1000.0
+            mask = r.render([(mesh, T)], K_scene, depth_only=True).depth > 0
+            image = np.repeat(np.where(mask, 200, 60).astype(np.uint8)[..., None], 3, axis=2)
+            P, hist = T, None
+            for _ in range(3):
+                res = refiner.refine(image, K_scene, P, hist)
+                P, hist = res.pose, res.histograms
+            centre = T[:3, :3] @ info.center_m + T[:3, 3]
+            moved = (P[:3, :3] @ info.center_m + P[:3, 3] - centre) @ centre / np.linalg.norm(centre)
+            assert abs(moved) < 0.005 * np.linalg.norm(centre), moved
+            assert rotation_angle_deg(P[:3, :3], T[:3, :3]) < 3.0

@@ -29,7 +29,13 @@ __all__ = ["ViewpointModel", "fibonacci_directions", "build_viewpoint_model", "e
 VIEWPOINTS_NPZ = "viewpoints.npz"
 DEFAULT_VIEWS = 1000
 DEFAULT_POINTS = 200
-_FORMAT = 2  # 2: contour depths extrapolated to the silhouette (_silhouette_depth); 1: the edge pixel's depth
+# Views are rendered from this many diameters (format 3; 3.0 until format 2). From 3 d a face within ~10° of
+# edge-on is seen on part of the object and not from the tracking distance, so its contour sat elsewhere: the
+# refiner, started at the truth on a clean silhouette, left a box-shaped can 14° and 28 mm (3.5 %) off. 8 is the
+# candidate of 3 / 6 / 8 / 10 / 12 with the smallest RMS range error on clean silhouettes (9 objects x 12
+# rotations x 3.5 / 5 / 8 / 12 d: 0.37 / 0.31 / 0.29 / 0.32 / 0.33 %; RESULTS.md session 14).
+_VIEW_DISTANCE_D = 8.0
+_FORMAT = 3  # 3: views from _VIEW_DISTANCE_D; 2: contour depths extrapolated to the silhouette; 1: edge depths
 
 
 def fibonacci_directions(n: int) -> np.ndarray:
@@ -203,7 +209,7 @@ def build_viewpoint_model(render_mesh, object_name: str, center_m: np.ndarray, d
 
     center = np.asarray(center_m, np.float64).reshape(3)
     dirs = fibonacci_directions(n_views)
-    dist = 3.0 * diameter_m
+    dist = _VIEW_DISTANCE_D * diameter_m
     f = 0.55 * image_px * dist / diameter_m
     c = (image_px - 1) / 2.0
     K = np.array([[f, 0.0, c], [0.0, f, c], [0.0, 0.0, 1.0]])
