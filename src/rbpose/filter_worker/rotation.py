@@ -38,8 +38,10 @@ import scipy.sparse as sp
 from rbpose.common.geometry import (
     markley_mean,
     normalize_quaternion,
+    quaternion_angle_deg,
     quaternion_conjugate,
     quaternion_multiply,
+    quaternion_to_matrix,
 )
 
 # Probabilities and kernel weights below this are set to 0. It keeps every product of two stored values a
@@ -389,8 +391,8 @@ def rotation_statistics(
     """
     q = np.asarray(quaternions, dtype=np.float64)
     mass = np.asarray(masses, dtype=np.float64)
-    k = int(min(top_k, mass.size))
-    top = np.argpartition(-mass, k - 1)[:k] if k < mass.size else np.arange(mass.size)
+    top = _top_k(mass, top_k)
+    k = top.size
     top = top[np.argsort(-mass[top], kind="stable")]
     qt, wt = q[top], mass[top]
     total = wt.sum()
@@ -439,29 +441,26 @@ def rotation_ambiguity(
     angle between the rotated symmetry axes, so turns about the axis — the same pose — are not ambiguity.
     Other symmetry types count the plain geodesic angle. 0.0 when the masses are all zero.
     """
-    q = np.asarray(quaternions, dtype=np.float64)
     mass = np.asarray(masses, dtype=np.float64)
-    k = int(min(top_k, mass.size))
-    if k == 0:
-        return 0.0
-    top = np.argpartition(-mass, k - 1)[:k] if k < mass.size else np.arange(mass.size)
-    qt, wt = normalize_quaternion(q[top]), mass[top]
+    top = _top_k(mass, top_k)
+    wt = mass[top]
     total = float(wt.sum())
     if not total > 0:
         return 0.0
-    e = normalize_quaternion(np.asarray(estimate, dtype=np.float64).reshape(4))
+    qt = np.asarray(quaternions, dtype=np.float64)[top]
+    e = np.asarray(estimate, dtype=np.float64).reshape(4)
     if symmetry and symmetry.get("type") == "continuous":
         axis = np.asarray(symmetry["axis"], dtype=np.float64)
         axis = axis / np.linalg.norm(axis)
-        cos = np.clip(_rotate(qt, axis) @ _rotate(e[None, :], axis)[0], -1.0, 1.0)
-        far = cos < math.cos(math.radians(separation_deg))
+        cos = np.clip(quaternion_to_matrix(qt) @ axis @ (quaternion_to_matrix(e) @ axis), -1.0, 1.0)
+        far = np.degrees(np.arccos(cos)) > separation_deg
     else:
-        far = np.abs(qt @ e) < math.cos(math.radians(separation_deg) / 2.0)
+        far = quaternion_angle_deg(qt, e) > separation_deg
     return float(wt[far].sum() / total)
 
 
-def _rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """``v`` (3,) rotated by each unit quaternion of ``q`` (K, 4) wxyz: (K, 3)."""
-    w, u = q[:, :1], q[:, 1:]
-    t = 2.0 * np.cross(u, v[None, :])
-    return v[None, :] + w * t + np.cross(u, t)
+def _top_k(mass: np.ndarray, top_k: int) -> np.ndarray:
+    """Indices of the ``top_k`` largest entries of ``mass`` (S,), in no particular order (all of them when
+    S <= top_k)."""
+    k = int(min(top_k, mass.size))
+    return np.argpartition(-mass, k - 1)[:k] if 0 < k < mass.size else np.arange(k)
