@@ -44,6 +44,20 @@ def test_round_trip(folder, tmp_path):
     assert np.allclose(cb.origin_translation(R, cb.center_translation(R, t)), t)
 
 
+def test_a_discrete_symmetry_survives_the_round_trip_and_a_broken_one_is_refused(folder, tmp_path):
+    """docs/algorithm.md §10.3: the rotations of a discrete symmetry are stored with the codebook; a matrix that
+    is no rotation is a clear error naming the file."""
+    cb = RotationCodebook.load(folder)
+    cb.symmetry = {"type": "discrete", "rotations": [np.diag([-1.0, -1.0, 1.0]).reshape(-1).tolist()]}
+    cb.save(tmp_path / "sym")
+    assert RotationCodebook.load(tmp_path / "sym").symmetry == cb.symmetry
+    meta = json.loads((tmp_path / "sym" / "codebook.json").read_text())
+    meta["symmetry"]["rotations"] = [[2.0, 0, 0, 0, 1, 0, 0, 0, 1]]
+    (tmp_path / "sym" / "codebook.json").write_text(json.dumps(meta))
+    with pytest.raises(ModelFolderError, match="sym: discrete symmetry rotations must be rotations"):
+        RotationCodebook.load(tmp_path / "sym")
+
+
 def test_load_model_loads_both(folder):
     lm = load_model(folder)
     assert lm.codebook.encoder_sha256 == lm.encoder.sha256

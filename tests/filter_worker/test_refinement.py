@@ -14,7 +14,6 @@ from rbpose.filter_worker.refinement import (
     RefinedChain,
     recentred,
     refined_covariance,
-    symmetric_angle_deg,
     too_uncertain,
 )
 
@@ -90,13 +89,15 @@ def test_translations_are_compared_at_the_reference_point():
     assert RefinedChain().fuse(refined, 0.9, 1, _estimate(est), P, 0.05, None, CENTER)
 
 
-def test_symmetric_angle_ignores_turns_about_the_axis():
-    Ra = axis_angle_to_matrix(np.radians([0, 0, 0]))
-    Rb = axis_angle_to_matrix(np.radians([0, 0, 90]))
-    assert symmetric_angle_deg(Ra, Rb, None) == pytest.approx(90.0)
-    assert symmetric_angle_deg(Ra, Rb, {"type": "continuous", "axis": [0, 0, 1]}) == pytest.approx(0.0, abs=1e-6)
-    Rc = axis_angle_to_matrix(np.radians([30, 0, 0]))
-    assert symmetric_angle_deg(Ra, Rc, {"type": "continuous", "axis": [0, 0, 1]}) == pytest.approx(30.0)
+def test_a_discrete_symmetry_turn_of_the_refined_pose_is_agreed_with():
+    """An egg box turned by its 180° symmetry is the same pose: the rotation gate measures modulo it."""
+    est = pose_matrix(np.eye(3), np.array([0.0, 0.0, 0.5]))
+    R = est[:3, :3] @ axis_angle_to_matrix(np.radians([0, 0, 180]))
+    c = est[:3, :3] @ CENTER + est[:3, 3]
+    refined = pose_matrix(R, c - R @ CENTER)
+    sym = {"type": "discrete", "rotations": [axis_angle_to_matrix(np.radians([0, 0, 180])).reshape(-1).tolist()]}
+    assert not RefinedChain().fuse(refined, 0.9, 1, _estimate(est), P, 0.05, None, CENTER)
+    assert RefinedChain().fuse(refined, 0.9, 1, _estimate(est), P, 0.05, sym, CENTER)
 
 
 def test_recentring_moves_the_lowest_weights_to_the_refined_translation():

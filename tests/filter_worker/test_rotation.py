@@ -211,3 +211,17 @@ def test_rotation_ambiguity_ignores_turns_about_a_continuous_symmetry_axis():
     assert rotation_ambiguity(q, m, est, 300, 30.0, sym) == pytest.approx(0.2)
     assert rotation_ambiguity(q, m, est, 300, 30.0, None) == pytest.approx(0.5)
     assert rotation_ambiguity(q, m, est, 300, 30.0, {"type": "none"}) == pytest.approx(0.5)
+
+
+def test_rotation_ambiguity_ignores_a_discrete_symmetry():
+    """An egg box's two modes 180° apart about its symmetry axis are one pose; a third mode off the axis is not
+    (docs/algorithm.md §10.3). Without the symmetry the two modes are the ambiguity the rule refuses."""
+    base = random_rotations(1, np.random.default_rng(2))[0]
+    est = matrix_to_quaternion(base)
+    turn = np.diag([-1.0, -1.0, 1.0])  # 180° about z
+    sym = {"type": "discrete", "rotations": [turn.reshape(-1).tolist()]}
+    twin = matrix_to_quaternion(base @ turn)  # the object turned by its symmetry
+    q = np.stack([est, twin, _about([1, 0, 0], 60.0, base)])
+    m = np.array([0.45, 0.45, 0.1])
+    assert rotation_ambiguity(q, m, est, 300, 30.0, None) == pytest.approx(0.55)
+    assert rotation_ambiguity(q, m, est, 300, 30.0, sym) == pytest.approx(0.1)

@@ -529,15 +529,19 @@ def test_a_refined_pose_whose_range_is_too_vague_is_published_but_not_ok():
 def test_a_pose_another_rotation_explains_as_well_is_published_but_not_ok():
     """ok_max_ambiguity (docs/algorithm.md §10.2): an object whose 180° twin looks the same while its codebook
     does not say so, started from a box, keeps two equal rotation modes (ambiguity ~0.4-0.5): never `ok` under
-    the default bound, `ok` with the rule off. A plain object from the same box becomes `ok`."""
+    the default bound, `ok` with the rule off — and `ok` when its codebook states the symmetry (§10.3: the two
+    modes are one pose). A plain object from the same box becomes `ok`."""
     flip = np.array([0.0, 0.0, 0.0, 1.0])  # wxyz: 180° about the object's z axis
     grid = grid_codebook().quaternions.astype(np.float64)
     twins = synthetic_codebook(quaternions=np.concatenate([grid, quaternion_multiply(grid, flip)]))
+    stated = synthetic_codebook(quaternions=twins.quaternions)
+    stated.symmetry = {"type": "discrete", "rotations": [np.diag([-1.0, -1.0, 1.0]).reshape(-1).tolist()]}
     default = FilterParams().ok_max_ambiguity
-    for twin, bound in ((True, default), (True, None), (False, default)):
+    for twin, bound, declared in ((True, default, False), (True, None, False), (False, default, False),
+                                  (True, default, True)):
         rig = Rig(params=FilterParams(ok_max_ambiguity=bound))
         if twin:
-            rig.sched.catalog.add(OBJ, twins)
+            rig.sched.catalog.add(OBJ, stated if declared else twins)
             rig.model = SyntheticSimilarity(twins, K, symmetries=np.array([[1.0, 0.0, 0.0, 0.0], flip]))
         rig.start(bbox=box_around(rig.obj.pose(0), offset_px=(0, 0), scale=1.0))
         published = []
@@ -548,7 +552,7 @@ def test_a_pose_another_rotation_explains_as_well_is_published_but_not_ok():
         statuses = [p.status for p in published[1:]]
         ambiguity = np.array([p.ambiguity for p in published[1:]])
         assert len(statuses) == 14
-        if not twin:
+        if not twin or declared:
             assert np.median(ambiguity) < 0.05 and statuses.count("ok") >= 10, (statuses, ambiguity)
         elif bound is None:
             assert ambiguity.min() > 0.3 and statuses.count("ok") >= 10, (statuses, ambiguity)

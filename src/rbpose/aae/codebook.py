@@ -52,22 +52,18 @@ class ModelFolderError(ValueError):
     """A model folder (encoder weights, model.json, codebook) is missing, corrupt or inconsistent."""
 
 
-# A symmetry description, JSON-able: {"type": "none"} or {"type": "continuous", "axis": [x, y, z]}
-# (rotation about ``axis`` through the object origin, object frame, leaves the object's appearance unchanged).
+# A symmetry description, JSON-able: {"type": "none"}, {"type": "continuous", "axis": [x, y, z]} or
+# {"type": "discrete", "rotations": [[9 numbers], ...]} (rbpose.common.symmetry, object frame).
 Symmetry = dict
 
 
 def _check_symmetry(sym: object, where: str) -> dict:
-    if isinstance(sym, str):  # tolerate the short forms "none" / "continuous_z"
-        sym = {"type": "none"} if sym == "none" else {"type": "continuous", "axis": [0.0, 0.0, 1.0]}
-    if not isinstance(sym, dict) or sym.get("type") not in ("none", "continuous"):
-        raise ModelFolderError(f"{where}: symmetry must be {{'type': 'none'|'continuous', ...}}, got {sym!r}")
-    if sym["type"] == "continuous":
-        axis = np.asarray(sym.get("axis", []), dtype=np.float64)
-        if axis.shape != (3,) or not np.isfinite(axis).all() or np.linalg.norm(axis) < 1e-9:
-            raise ModelFolderError(f"{where}: continuous symmetry needs a 3-vector axis, got {sym.get('axis')!r}")
-        sym = {"type": "continuous", "axis": (axis / np.linalg.norm(axis)).tolist()}
-    return sym
+    from rbpose.common.symmetry import SymmetryError, check_symmetry
+
+    try:
+        return check_symmetry(sym, where)
+    except SymmetryError as e:
+        raise ModelFolderError(str(e)) from None
 
 
 def codebook_location(folder: str | os.PathLike) -> Path:

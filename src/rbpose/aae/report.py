@@ -24,7 +24,8 @@ from rbpose.aae.model_folder import geometry_from_meta, load_model
 from rbpose.aae.precision import encoder_throughput
 from rbpose.aae.target_object import object_from_meta
 from rbpose.aae.views import ViewRenderer
-from rbpose.common.geometry import quaternion_to_matrix, random_rotations, rotation_angle_deg
+from rbpose.common.geometry import quaternion_to_matrix, random_rotations
+from rbpose.common.symmetry import symmetric_angle_deg, symmetry_rotations
 
 __all__ = ["rotation_errors_deg", "model_report", "BOX_AND_DRILL"]
 
@@ -35,18 +36,9 @@ DEPTH_SCALES = tuple(float(x) for x in np.round(np.arange(0.70, 1.4001, 0.05), 2
 
 
 def rotation_errors_deg(R_est: np.ndarray, R_gt: np.ndarray, symmetry: dict | None = None) -> np.ndarray:
-    """Rotation errors (N,) degrees between (N, 3, 3) estimates and truths.
-
-    ``symmetry`` {"type": "continuous", "axis": a}: the angle between ``R_est a`` and ``R_gt a`` (the
-    smallest error over all rotations about the axis); otherwise the geodesic angle.
-    """
-    R_est, R_gt = np.asarray(R_est, np.float64), np.asarray(R_gt, np.float64)
-    if symmetry and symmetry.get("type") == "continuous":
-        a = np.asarray(symmetry["axis"], np.float64)
-        a = a / np.linalg.norm(a)
-        cos = np.einsum("ni,ni->n", R_est @ a, R_gt @ a)
-        return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
-    return rotation_angle_deg(R_est, R_gt)
+    """Rotation errors (N,) degrees between (N, 3, 3) estimates and truths, modulo the object's ``symmetry``
+    (:func:`rbpose.common.symmetry.symmetric_angle_deg`)."""
+    return symmetric_angle_deg(np.asarray(R_est, np.float64), np.asarray(R_gt, np.float64), symmetry)
 
 
 def _nearest_grid_error(R_q: np.ndarray, R_cb: np.ndarray, symmetry: dict) -> np.ndarray:
@@ -56,8 +48,10 @@ def _nearest_grid_error(R_q: np.ndarray, R_cb: np.ndarray, symmetry: dict) -> np
         a = a / np.linalg.norm(a)
         cos = (R_q @ a) @ (R_cb @ a).T  # (N, M)
         return np.degrees(np.arccos(np.clip(cos.max(1), -1.0, 1.0)))
-    tr = np.einsum("nij,mij->nm", R_q, R_cb)  # trace(R_q^T R_cb)
-    return np.degrees(np.arccos(np.clip((tr.max(1) - 1.0) / 2.0, -1.0, 1.0)))
+    best = np.full(len(R_q), -1.0)
+    for S in symmetry_rotations(symmetry):  # the nearest codebook rotation to any symmetric twin
+        best = np.maximum(best, np.einsum("nij,mij->nm", R_q @ S, R_cb).max(1))  # trace((R_q S)^T R_cb)
+    return np.degrees(np.arccos(np.clip((best - 1.0) / 2.0, -1.0, 1.0)))
 
 
 def _encode_views(encoder, views_rgba: np.ndarray) -> torch.Tensor:

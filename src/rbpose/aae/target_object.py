@@ -15,9 +15,9 @@ __all__ = ["TargetObject", "resolve_object", "object_from_meta"]
 class TargetObject:
     """An object ready to render.
 
-    ``vertices`` (V, 3) metres in the mesh frame; ``diameter_m``; ``symmetry`` ({"type": "none"} or
-    {"type": "continuous", "axis": [x, y, z]}); ``render_mesh`` a ``rbpose.scene.renderer.RenderMesh``;
-    ``source`` the JSON description stored in model.json to find the mesh again.
+    ``vertices`` (V, 3) metres in the mesh frame; ``diameter_m``; ``symmetry`` (a :mod:`rbpose.common.symmetry`
+    description: none, continuous about an axis, or discrete rotations); ``render_mesh`` a
+    ``rbpose.scene.renderer.RenderMesh``; ``source`` the JSON description stored in model.json to find the mesh again.
     """
 
     name: str
@@ -67,6 +67,8 @@ def resolve_object(name: str | None = None, mesh_path: str | os.PathLike | None 
         sym = {"type": "none"}
         if info.symmetry == "continuous" and info.symmetry_axis is not None:
             sym = {"type": "continuous", "axis": [float(a) for a in info.symmetry_axis]}
+        elif info.symmetry == "discrete":
+            sym = _discrete_from_mesh(mesh, float(info.diameter_m), info.name)
         return TargetObject(info.name, float(info.diameter_m), sym, np.asarray(mesh.vertices, np.float64),
                             RenderMesh.from_trimesh(mesh, info.name), {"kind": "registry", "name": info.name})
     import trimesh
@@ -92,7 +94,44 @@ def resolve_object(name: str | None = None, mesh_path: str | os.PathLike | None 
     if path.resolve().is_relative_to(assets_root()):
         source["asset"] = path.resolve().relative_to(assets_root()).as_posix()
     label = mesh_name or path.stem
-    return TargetObject(label, _diameter(v), {"type": "none"}, v, RenderMesh.from_trimesh(mesh, label), source)
+    sym = _bop_symmetry(path)
+    return TargetObject(label, _diameter(v), sym, v, RenderMesh.from_trimesh(mesh, label), source)
+
+
+def _discrete_from_mesh(mesh, diameter_m: float, name: str) -> dict:
+    """The rotations of an object declared discretely symmetric, found from its mesh (m)
+    (:func:`rbpose.scene.symmetries.discrete_symmetries`); none found: a warning, and no symmetry."""
+    import logging
+
+    from rbpose.common.symmetry import check_symmetry
+    from rbpose.scene.symmetries import discrete_symmetries
+
+    found, evidence = discrete_symmetries(mesh, diameter_m)
+    if not found:
+        logging.getLogger("rbpose.train").warning(
+            "%s is declared discretely symmetric but no rotation maps its mesh onto itself (best: %s); "
+            "trained without a symmetry", name, evidence[:1])
+        return {"type": "none"}
+    return check_symmetry({"type": "discrete", "rotations": [T[:3, :3].reshape(-1).tolist() for T in found]}, name)
+
+
+def _bop_symmetry(mesh_path: Path) -> dict:
+    """The symmetry a BOP dataset states for its model ``.../models/obj_NNNNNN.ply`` (the ``models_info.json``
+    beside it; :func:`rbpose.common.symmetry.from_models_info`), else none."""
+    import json
+    import re
+
+    from rbpose.common.symmetry import from_models_info
+
+    match = re.fullmatch(r"obj_(\d+)", mesh_path.stem)
+    info_path = mesh_path.parent / "models_info.json"
+    if match is None or not info_path.is_file():
+        return {"type": "none"}
+    try:
+        info = json.loads(info_path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"{info_path} is unreadable: {e}") from None
+    return from_models_info(info.get(str(int(match.group(1)))))
 
 
 def object_from_meta(obj: dict) -> TargetObject:

@@ -4,7 +4,7 @@ Each track keeps a *refined chain*: the last refined pose the filter agreed with
 the worker to refine that pose (or, with no chain, the filter's own estimate) on the new frame. When the reply
 comes, the refined pose is accepted only if it agrees with the filter's posterior — translation within
 ``refine_gate_d`` object diameters of the particles' mean, rotation within ``refine_gate_deg`` of the
-posterior's dominant mode (about the symmetry axis for a continuously symmetric object) — and its contour was found
+posterior's dominant mode (modulo the object's symmetry: ``rbpose.common.symmetry``) — and its contour was found
 along at least ``refine_min_contour`` of its lines. An accepted pose
 
 * is the pose the track reports for that frame (the filter's rotation lives on a 10° grid; the refiner's does
@@ -44,22 +44,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from rbpose.common.geometry import matrix_to_quaternion, translation_to_uvz
+from rbpose.common.symmetry import symmetric_angle_deg
 from rbpose.filter_worker.params import FilterParams
 from rbpose.filter_worker.particles import TranslationParticles
 
-__all__ = ["RefinedChain", "recentred", "symmetric_angle_deg"]
-
-
-def symmetric_angle_deg(Ra: np.ndarray, Rb: np.ndarray, symmetry: dict | None) -> float:
-    """Rotation distance (deg) of ``Ra`` and ``Rb`` (3, 3); for ``{"type": "continuous", "axis": a}`` the angle
-    between the rotated symmetry axes (rotations about the axis are the same pose)."""
-    if symmetry and symmetry.get("type") == "continuous":
-        a = np.asarray(symmetry["axis"], np.float64)
-        a = a / np.linalg.norm(a)
-        c = float(np.clip((Ra @ a) @ (Rb @ a), -1.0, 1.0))
-        return float(np.degrees(np.arccos(c)))
-    c = (np.trace(Ra.T @ Rb) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+__all__ = ["RefinedChain", "recentred"]
 
 
 @dataclass
@@ -105,7 +94,7 @@ class RefinedChain:
             refined[:3, 3] = c_ref * (np.linalg.norm(c_est) / np.linalg.norm(c_ref)) - refined[:3, :3] @ center
         # the dominant mode only: a minor mode is often the flip of a near-symmetric view, and a refined pose
         # accepted there was followed 180° off (measured: plain hard scene, mustard bottle seen from the side)
-        turned = symmetric_angle_deg(refined[:3, :3], estimate.T_cam_obj[:3, :3], symmetry)
+        turned = float(symmetric_angle_deg(refined[:3, :3], estimate.T_cam_obj[:3, :3], symmetry))
         if near and turned <= params.refine_gate_deg and contour >= params.refine_min_contour:
             self.pose, self.accepted_frame = np.array(refined, dtype=np.float64), frame_id
             self.agreed_frame, self.held = frame_id, 0

@@ -38,11 +38,11 @@ import scipy.sparse as sp
 from rbpose.common.geometry import (
     markley_mean,
     normalize_quaternion,
-    quaternion_angle_deg,
     quaternion_conjugate,
     quaternion_multiply,
     quaternion_to_matrix,
 )
+from rbpose.common.symmetry import symmetric_angle_deg
 
 # Probabilities and kernel weights below this are set to 0. It keeps every product of two stored values a
 # normal float64 (> 2.2e-308): denormal arithmetic is ~50x slower on x86 and would stall the filter.
@@ -437,9 +437,9 @@ def rotation_ambiguity(
     estimate (docs/algorithm.md §10.2): 0 for a posterior with one mode, 0.5 for two equal ones.
 
     ``quaternions`` (S, 4) wxyz and ``masses`` (S,) as for :func:`rotation_statistics` (same frame as
-    ``estimate`` (4,) wxyz); ``symmetry`` ``{"type": "continuous", "axis": a}`` (object frame) measures the
-    angle between the rotated symmetry axes, so turns about the axis — the same pose — are not ambiguity.
-    Other symmetry types count the plain geodesic angle. 0.0 when the masses are all zero.
+    ``estimate`` (4,) wxyz); angles are taken modulo the object's ``symmetry``
+    (:func:`rbpose.common.symmetry.symmetric_angle_deg`): turns about a continuous symmetry axis and a discrete
+    symmetry's rotations are the same pose, not ambiguity. 0.0 when the masses are all zero.
     """
     mass = np.asarray(masses, dtype=np.float64)
     top = _top_k(mass, top_k)
@@ -448,14 +448,8 @@ def rotation_ambiguity(
     if not total > 0:
         return 0.0
     qt = np.asarray(quaternions, dtype=np.float64)[top]
-    e = np.asarray(estimate, dtype=np.float64).reshape(4)
-    if symmetry and symmetry.get("type") == "continuous":
-        axis = np.asarray(symmetry["axis"], dtype=np.float64)
-        axis = axis / np.linalg.norm(axis)
-        cos = np.clip(quaternion_to_matrix(qt) @ axis @ (quaternion_to_matrix(e) @ axis), -1.0, 1.0)
-        far = np.degrees(np.arccos(cos)) > separation_deg
-    else:
-        far = quaternion_angle_deg(qt, e) > separation_deg
+    e = quaternion_to_matrix(np.asarray(estimate, dtype=np.float64).reshape(4))
+    far = symmetric_angle_deg(quaternion_to_matrix(qt), e, symmetry) > separation_deg
     return float(wt[far].sum() / total)
 
 

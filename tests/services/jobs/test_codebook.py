@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -30,11 +31,17 @@ def test_every_shipped_model_has_its_codebook_after_install():
 
 
 def test_a_model_whose_mesh_is_missing_is_named(tmp_path):
-    shipping_none = [n for n, f in shipped_model_folders().items() if codebook_location(f) != f]
-    env = {**os.environ, "RBPOSE_ASSETS": str(tmp_path)}  # an empty assets folder: no meshes, no cached codebooks
+    """A model folder that ships no codebook, in an empty assets folder (no mesh, no cache): the command fails
+    naming the model. Only that model is served (``RBPOSE_MODELS``), so nothing else is fetched or built."""
+    shipping_none = sorted(n for n, f in shipped_model_folders().items() if codebook_location(f) != f)
+    models = tmp_path / "models"
+    models.mkdir()
+    for name in shipping_none[:1]:
+        shutil.copytree(shipped_model_folders()[name], models / name)
+    env = {**os.environ, "RBPOSE_ASSETS": str(tmp_path / "assets"), "RBPOSE_MODELS": str(models)}
     r = _codebook("--shipped", env=env)
     if not shipping_none:
         assert r.returncode == 0
         return
     assert r.returncode != 0
-    assert f"rbpose codebook --shipped: {sorted(shipping_none)[0]}:" in r.stderr and "not found" in r.stderr
+    assert f"rbpose codebook --shipped: {shipping_none[0]}:" in r.stderr and "not found" in r.stderr, r.stderr[-2000:]
