@@ -352,11 +352,9 @@ def write_models(root: str | os.PathLike, infos: Sequence, max_texture_px: int =
         out.export(str(models / f"obj_{info.bop_id:06d}.ply"))
         models_info[info.bop_id] = models_info_entry(info)
         if info.symmetry == "discrete":  # the rotations that map the mesh (mm) onto itself (scene/symmetries.py)
-            from rbpose.scene.symmetries import discrete_symmetries
+            from rbpose.scene.symmetries import models_info_entries
 
-            found, _ = discrete_symmetries(out, info.diameter_m * 1000.0)
-            if found:
-                models_info[info.bop_id]["symmetries_discrete"] = [[float(x) for x in T.reshape(-1)] for T in found]
+            models_info[info.bop_id].update(models_info_entries(out, info.diameter_m * 1000.0))
         names[info.bop_id] = info.name
     _write_json(info_path, {str(k): models_info[k] for k in sorted(models_info)})
     _write_json(names_path, {str(k): names[k] for k in sorted(names)})

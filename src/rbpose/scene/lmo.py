@@ -46,7 +46,7 @@ from rbpose.scene.assets import (
     _write_manifest,
     assets_root,
 )
-from rbpose.scene.symmetries import SYMMETRY_MAX_SURFACE_DISTANCE, discrete_symmetries
+from rbpose.scene.symmetries import models_info_entries
 
 __all__ = [
     "LMO_SPEC",
@@ -86,19 +86,6 @@ def lmo_dir(root: str | os.PathLike | None = None) -> Path:
 
 # ---------------------------------------------------------------------------------------------------------
 # Derived model facts
-
-
-def _symmetry_entries(mesh) -> dict:
-    """The ``models_info.json`` entries our symmetry search adds (mesh in mm): ``symmetries_discrete`` when one
-    was found, and ``rbpose_symmetry`` (the rule and the best candidates) always."""
-    from rbpose.scene.objects import _diameter
-
-    syms, evidence = discrete_symmetries(mesh, _diameter(np.asarray(mesh.vertices, dtype=np.float64)))
-    out: dict = {"rbpose_symmetry": {"rule": f"mean surface distance < {SYMMETRY_MAX_SURFACE_DISTANCE} diameter",
-                                     "best_candidates": evidence}}
-    if syms:
-        out["symmetries_discrete"] = [[round(float(x), 8) for x in T.reshape(-1)] for T in syms]
-    return out
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -170,7 +157,7 @@ def fetch_lmo(dest: str | os.PathLike | None = None, progress: bool = True) -> P
     import trimesh
 
     from rbpose.scene.bop import models_info_entry
-    from rbpose.scene.objects import import_object
+    from rbpose.scene.objects import _diameter, import_object
     from rbpose.scene.renderer import RenderMesh
 
     root = assets_root(dest)
@@ -193,7 +180,8 @@ def fetch_lmo(dest: str | os.PathLike | None = None, progress: bool = True) -> P
     meshes, info = {}, {}
     for oid in LMO_OBJECTS:
         ply = base / "models" / f"obj_{oid:06d}.ply"
-        extra = _symmetry_entries(trimesh.load(str(ply), process=False))
+        mesh = trimesh.load(str(ply), process=False)
+        extra = models_info_entries(mesh, _diameter(np.asarray(mesh.vertices, dtype=np.float64)))
         registered = import_object(ply, object_name(oid), units="mm", root=root, overwrite=True,
                                    symmetry="discrete" if "symmetries_discrete" in extra else "none")
         info[str(oid)] = {**models_info_entry(registered), **extra}  # diameter and box from the registry's facts

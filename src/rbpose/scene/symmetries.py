@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["SYMMETRY_MAX_SURFACE_DISTANCE", "discrete_symmetries"]
+__all__ = ["SYMMETRY_MAX_SURFACE_DISTANCE", "discrete_symmetries", "models_info_entries"]
 
 SYMMETRY_MAX_SURFACE_DISTANCE = 0.025
 """A candidate rotation is a symmetry when the mean distance between the model's surface and its rotated copy
@@ -74,6 +74,18 @@ def discrete_symmetries(mesh, diameter: float, n_points: int = 4000) -> tuple[li
         T[:3, 3] = centre - R @ centre
         out.append(T)
     return out, evidence
+
+
+def models_info_entries(mesh, diameter: float) -> dict:
+    """The BOP ``models_info.json`` entries the search gives a mesh (``diameter`` in the mesh's units, as the
+    translations written): ``symmetries_discrete`` (4×4 row-major) when one was found, and ``rbpose_symmetry``
+    (the rule and the best candidates) always."""
+    syms, evidence = discrete_symmetries(mesh, diameter)
+    out: dict = {"rbpose_symmetry": {"rule": f"mean surface distance < {SYMMETRY_MAX_SURFACE_DISTANCE} diameter",
+                                     "best_candidates": evidence}}
+    if syms:
+        out["symmetries_discrete"] = [[round(float(x), 8) for x in T.reshape(-1)] for T in syms]
+    return out
 
 
 _SAME_ROTATION_DEG = 5.0

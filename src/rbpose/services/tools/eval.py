@@ -187,14 +187,15 @@ def _object_spec(dataset, obj_id: int, name: str) -> ObjectSpec:
     from rbpose.scene.objects import get_object, load_mesh
 
     info = get_object(dataset.names.get(obj_id, obj_id))
-    points = np.asarray(load_mesh(info, max_texture_px=16).vertices, dtype=np.float64)
+    mesh = load_mesh(info, max_texture_px=16)
+    points = np.asarray(mesh.vertices, dtype=np.float64)
     cont, disc = [], []
     if info.symmetry == "continuous" and info.symmetry_axis is not None:
         cont = [(np.asarray(info.symmetry_axis), np.asarray(info.symmetry_offset_m or (0.0, 0.0, 0.0)))]
     elif info.symmetry == "discrete":
         from rbpose.scene.symmetries import discrete_symmetries
 
-        disc, _ = discrete_symmetries(load_mesh(info, max_texture_px=16), info.diameter_m)
+        disc, _ = discrete_symmetries(mesh, info.diameter_m)
     log.warning("object %d: no model in the dataset's models/ folder; scoring with the mesh of %s", obj_id, info.name)
     symmetries = symmetry_transformations(disc, cont)
     return ObjectSpec(obj_id, name, points, info.diameter_m, info.symmetry != "none", symmetries)
