@@ -48,3 +48,23 @@ def test_occluders_respect_the_budget():
     frac = (occ * alpha).flatten(1).sum(1) / alpha.flatten(1).sum(1)
     assert float(frac.max()) <= 0.3 + 1e-6
     assert float(frac.mean()) > 0.1  # occluders do land on the object
+
+
+def test_input_colours_can_come_from_another_render_and_the_target_stays_the_view():
+    quiet = AugmentConfig(p_occlusion=0, p_dropout=0, brightness=0, contrast=(1, 1), gain=(1, 1), gain_per_channel=0,
+                          hue_deg=0, saturation=(1, 1), p_blur=0, noise_sigma=0)
+    pool = BackgroundPool.noise(64, n=64)
+    views = _views()
+    lit = (views[:, :3].float() * 0.5).to(torch.uint8)  # the same silhouette, half as bright
+    x0, y0 = augment_batch(views, pool, quiet, torch.Generator().manual_seed(3))
+    x1, y1 = augment_batch(views, pool, quiet, torch.Generator().manual_seed(3), input_rgb=lit)
+    assert torch.equal(y0, y1)  # the target is the codebook view, whatever lit the input
+    obj = y0.sum(1, keepdim=True) > 0.6
+    inner = (-torch.nn.functional.max_pool2d(-obj.float(), 5, 1, 2) > 0.5).expand_as(x0)
+    assert torch.allclose(x1[inner], 0.5 * x0[inner], atol=0.02)  # warped alike, colours from input_rgb
+    bg = (y0.sum(1, keepdim=True) == 0).expand_as(x0)
+    assert bg.sum() > 1000 and torch.allclose(x1[bg], x0[bg])  # the same background
+    import pytest
+
+    with pytest.raises(ValueError, match="input_rgb"):
+        augment_batch(views, pool, quiet, torch.Generator(), input_rgb=lit[:, :2])

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 import torch
 from aae_fixtures import tiny_config
 
@@ -65,3 +66,17 @@ def test_resume_continues_exactly(tmp_path, box_mesh_file, tiny_run):
                    progress=False)
     assert second.iteration == 30
     assert np.allclose(second.losses, full.losses, rtol=1e-5), (second.losses[14:18], full.losses[14:18])
+
+
+def test_relit_inputs_are_cached_recorded_and_a_checkpoint_keeps_its_setting(tmp_path, box_mesh_file):
+    """With relit renders the run caches them and records the setting; a checkpoint made with them refuses to
+    continue without them (the resumed run would train on other inputs)."""
+    run = train(tiny_config(box_mesh_file, iters=6, build_codebook=False, relit_per_view=1), tmp_path,
+                progress=False)
+    assert run.status == "done" and np.isfinite(run.losses).all()
+    with np.load(tmp_path / "cache" / "relit.npz") as z:
+        assert z["relit"].shape == (64, 1, 64, 64, 3)
+    meta = json.loads((tmp_path / "model.json").read_text())
+    assert meta["training"]["relit_per_view"] == 1 and meta["training"]["p_relit"] == 0.75
+    with pytest.raises(ValueError, match="relit_per_view"):
+        train(tiny_config(box_mesh_file, iters=12, build_codebook=False), tmp_path, resume=True, progress=False)

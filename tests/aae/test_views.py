@@ -60,3 +60,30 @@ def test_codebook_view_equals_the_gpu_worker_crop_of_a_camera_image(box_views):
     assert np.abs(crop - view).mean() < 4.0, np.abs(crop - view).mean()  # measured 1.5
     shifted = np.roll(view, 3, axis=1)
     assert np.abs(crop - shifted).mean() > np.abs(crop - view).mean()
+
+
+def test_relit_views_keep_the_silhouette_and_change_the_shading(box_views, tmp_path):
+    from rbpose.aae.views import TrainingViews, load_or_render_relit_views, random_view_lights
+
+    rng = np.random.default_rng(0)
+    draws = [random_view_lights(rng) for _ in range(200)]
+    assert all(0.05 <= d.ambient[0] <= 0.5 and 1 <= len(d.lights) <= 2 for d in draws)
+    # every light comes from the camera's side, at most 80° off the optical axis
+    cosines = [d.lights[0].direction[2] for d in draws]
+    assert min(cosines) >= np.cos(np.radians(80.0)) - 1e-9 and max(cosines) <= 1.0
+    assert 0.1 < np.mean([len(d.lights) == 2 for d in draws]) < 0.5
+
+    rotations = random_rotations(3, np.random.default_rng(1))
+    views = TrainingViews(np.stack([box_views.render(R) for R in rotations]), rotations.astype(np.float32),
+                          box_views.geometry)
+    relit = load_or_render_relit_views(tmp_path, box_views, views, 2, seed=0, progress=False)
+    assert relit.shape == (3, 2, 64, 64, 3) and relit.dtype == np.uint8
+    alpha = views.views[..., 3]
+    for k in range(2):
+        lit = relit[:, k].astype(int)
+        assert np.all(lit[alpha == 0] == 0)  # premultiplied: nothing outside the view's own silhouette
+        inside = alpha == 255
+        assert np.abs(lit[inside] - views.views[..., :3][inside].astype(int)).mean() > 5  # another light
+    assert np.abs(relit[:, 0].astype(int) - relit[:, 1]).mean() > 1  # two different lights per view
+    again = load_or_render_relit_views(tmp_path, box_views, views, 2, seed=0, progress=False)  # from the cache
+    assert np.array_equal(again, relit)

@@ -13,6 +13,7 @@ from filter_fixtures import HEIGHT, WIDTH, K, MovingObject, box_around, grid_cod
 from rbpose.common.geometry import quaternion_multiply
 from rbpose.filter_worker.params import FilterParams
 from rbpose.filter_worker.scheduler import (
+    LOCKSTEP_REPLY_S,
     FilterOptions,
     FilterScheduler,
     ModelCatalog,
@@ -233,6 +234,21 @@ def test_reply_that_never_comes_is_abandoned_without_new_frames():
     rig.t += 0.02  # > 4 × 0.25 s
     rig.sched.expire()
     assert not rig.sched.tracks["t1"].in_flight and rig.sched.counters["timeouts"] == 1
+
+
+def test_lockstep_waits_for_a_slow_reply_instead_of_giving_it_up():
+    """In lockstep the figures must not depend on the machine's load: a reply 5 s late is still the frame's
+    measurement (at a camera rate it would have been abandoned after 1 s and the frame published stale)."""
+    rig = Rig(reply_timeout_ms=250, lockstep=True, budget_fraction=None)
+    rig.start()
+    (send,) = sends(rig.frame(0))
+    assert send.query_timeout_s == LOCKSTEP_REPLY_S
+    rig.t += 5.0
+    rig.sched.expire()
+    assert rig.sched.tracks["t1"].in_flight and rig.sched.counters["timeouts"] == 0
+    (est,) = poses(rig.reply(send))
+    assert est.frame_id == 0 and est.status == "ok"
+    assert reply_limits(rig.sched.options, "search") == reply_limits(rig.sched.options, "track")
 
 
 def test_worker_failover_and_no_worker():

@@ -277,21 +277,25 @@ def photometric(x: torch.Tensor, cfg: AugmentConfig, g: torch.Generator) -> torc
 
 def augment_batch(views: torch.Tensor, backgrounds: BackgroundPool, cfg: AugmentConfig,
                   g: torch.Generator, random_inplane: bool = True, info: dict | None = None,
-                  ) -> tuple[torch.Tensor, torch.Tensor]:
+                  input_rgb: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """(input, target) pair (B, 3, S, S) float in [0, 1] from clean views (B, 4, S, S) uint8 RGBA.
 
     Target: the view after a uniformly random in-plane rotation (``random_inplane``: the cached views have
     in-plane angle 0, so this completes uniform SO(3) sampling) and the RoI scale / shift jitter (black
     background). Input: the same warped view on a real background, occluded, dropped out and
-    photometrically jittered. ``info`` (a dict), if given, receives ``occlusion`` (B,): the fraction of
-    each object covered by occluders.
+    photometrically jittered; with ``input_rgb`` (B, 3, S, S) uint8 (the same views under other lights,
+    premultiplied like them: :func:`rbpose.aae.views.load_or_render_relit_views`) the input's object colours
+    are those, warped alike. ``info`` (a dict), if given, receives ``occlusion`` (B,): the fraction of each
+    object covered by occluders.
     """
     if views.ndim != 4 or views.shape[1] != 4:
         raise ValueError(f"views must be (B, 4, S, S) RGBA, got {tuple(views.shape)}")
     b, _, s, _ = views.shape
     if backgrounds.size != s:
         raise ValueError(f"background patches are {backgrounds.size} px, views {s} px")
-    v = views.float().div_(255.0)
+    if input_rgb is not None and tuple(input_rgb.shape) != (b, 3, s, s):
+        raise ValueError(f"input_rgb must be {(b, 3, s, s)}, got {tuple(input_rgb.shape)}")
+    v = views.float().div_(255.0) if input_rgb is None else torch.cat([views, input_rgb], 1).float().div_(255.0)
     log_s = _uniform(b, math.log(cfg.scale_min), math.log(cfg.scale_max), g)
     shift = (torch.rand(b, 2, generator=g) * 2 - 1) * cfg.shift_frac
     gamma = torch.rand(b, generator=g) * 360.0 if random_inplane else None
@@ -299,7 +303,7 @@ def augment_batch(views: torch.Tensor, backgrounds: BackgroundPool, cfg: Augment
         v = geometric_jitter(v, torch.exp(log_s), shift, gamma)
     rgb, alpha = v[:, :3], v[:, 3:4].clamp(0, 1)
     target = rgb.clamp(0, 1)
-    x = rgb + (1 - alpha) * backgrounds.sample(b, g)
+    x = (rgb if input_rgb is None else v[:, 4:7]) + (1 - alpha) * backgrounds.sample(b, g)
     # Occluders (input only): image patches or flat colours.
     occ_on = (torch.rand(b, generator=g) < cfg.p_occlusion).float()
     budget = _uniform(b, cfg.min_occlusion, cfg.max_occlusion, g) * occ_on

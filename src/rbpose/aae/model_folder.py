@@ -8,7 +8,8 @@ Layout (docs/CONTRACTS.md), e.g. ``models/006_mustard_bottle/``::
     decoder.pt      decoder state dict (fp16, optional; used for previews / reports)
     codebook.npz    + codebook.json (rbpose.aae.codebook.RotationCodebook)
     preview.png     reconstruction preview (input / target / output rows)
-    checkpoint.pt   training state (not shipped), cache/views.npz training views (not shipped)
+    checkpoint.pt   training state (not shipped), cache/views.npz training views and cache/relit.npz their
+                    relit renders (not shipped)
 
 :func:`load_model` loads the encoder and the codebook with one call and refuses a codebook that was built by
 another encoder (``encoder_sha256`` mismatch).

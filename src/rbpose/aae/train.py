@@ -34,7 +34,7 @@ from rbpose.aae.loss import bootstrapped_l2
 from rbpose.aae.model import AutoEncoder, get_profile, select_device
 from rbpose.aae.model_folder import git_revision, save_model_folder
 from rbpose.aae.target_object import TargetObject, resolve_object
-from rbpose.aae.views import ViewRenderer, choose_geometry, load_or_render_training_views
+from rbpose.aae.views import ViewRenderer, choose_geometry, load_or_render_relit_views, load_or_render_training_views
 from rbpose.scene.renderer import COLOUR_REVISION
 
 __all__ = ["TrainConfig", "TrainResult", "CheckpointExistsError", "train", "background_pool", "CHECKPOINT_FILE",
@@ -62,6 +62,10 @@ class TrainConfig:
     lr: float = 2e-4
     seed: int = 0
     n_views: int = 4000
+    # Randomly lit renders of each view (views.random_view_lights), shown as the input of a p_relit share of
+    # the samples; the target keeps the codebook's light. 0: off (the models up to session 15).
+    relit_per_view: int = 0
+    p_relit: float = 0.75
     bootstrap_fraction: float = 0.25
     # Penalty on decoder logits beyond ±logit_bound: a decoder whose sigmoid saturates (logits → −100s, all
     # black output) gets no L2 gradient and never recovers; measured on 035_power_drill without it.
@@ -128,15 +132,20 @@ def _checkpoint_compatible(ck: dict, cfg: TrainConfig) -> None:
         if old.get(key) != getattr(cfg, key):
             raise ValueError(f"checkpoint was trained with {key}={old.get(key)!r}, this run asks for "
                              f"{getattr(cfg, key)!r}; use another --out or the same settings")
+    if int(old.get("relit_per_view", 0)) != cfg.relit_per_view:
+        raise ValueError(f"checkpoint was trained with relit_per_view={old.get('relit_per_view', 0)!r}, this run "
+                         f"asks for {cfg.relit_per_view!r}; use another --out or the same settings")
 
 
 class _Session:
     """One training run's state: the model, optimiser and random generators, the fixed preview batch, and the
     loss history; checkpoints and the final model folder are written from here."""
 
-    def __init__(self, cfg: TrainConfig, out: Path, views: torch.Tensor, pool: BackgroundPool, profile) -> None:
+    def __init__(self, cfg: TrainConfig, out: Path, views: torch.Tensor, pool: BackgroundPool, profile,
+                 relit: torch.Tensor | None = None) -> None:
         choice = select_device()
         self.cfg, self.out, self.views, self.pool, self.profile, self.choice = cfg, out, views, pool, profile, choice
+        self.relit = relit  # (N, K, 3, S, S) uint8 or None
         self.device = choice.device
         self.use_bf16 = choice.dtype == torch.bfloat16
         self.amp_dtype = choice.dtype if choice.dtype != torch.float32 else torch.bfloat16
@@ -169,13 +178,25 @@ class _Session:
         """A fixed preview batch (own generator) so that previews of successive checkpoints are comparable."""
         pg = torch.Generator().manual_seed(self.cfg.seed + 7)
         pidx = torch.randint(0, self.views.shape[0], (8,), generator=pg)
-        self.px, self.py = augment_batch(self.views[pidx], self.pool, self.cfg.augment, pg)
+        self.px, self.py = augment_batch(self.views[pidx], self.pool, self.cfg.augment, pg,
+                                         input_rgb=self._input_rgb(pidx, pg))
+
+    def _input_rgb(self, idx: torch.Tensor, g: torch.Generator) -> torch.Tensor | None:
+        """The input colours of views ``idx``: a random relit render on a ``p_relit`` share, else the view's."""
+        if self.relit is None:
+            return None
+        b, k = idx.shape[0], self.relit.shape[1]
+        pick = torch.randint(0, k, (b,), generator=g)
+        use = torch.rand(b, generator=g) < self.cfg.p_relit
+        lit = self.relit[idx, pick]
+        return torch.where(use.view(b, 1, 1, 1), lit, self.views[idx, :3])
 
     def step(self) -> float:
         """One optimisation step on a fresh augmented batch; returns its loss."""
         cfg = self.cfg
         idx = torch.randint(0, self.views.shape[0], (cfg.batch_size,), generator=self.gen)
-        x, y = augment_batch(self.views[idx], self.pool, cfg.augment, self.gen)
+        x, y = augment_batch(self.views[idx], self.pool, cfg.augment, self.gen,
+                             input_rgb=self._input_rgb(idx, self.gen))
         x = x.to(self.device).contiguous(memory_format=torch.channels_last)
         y = y.to(self.device)
         with torch.autocast(self.device.type, dtype=self.amp_dtype, enabled=self.use_bf16):
@@ -285,7 +306,11 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = False, pr
     try:
         cache = load_or_render_training_views(out, view_renderer, cfg.n_views, cfg.seed, progress=progress)
         views = torch.from_numpy(cache.views).permute(0, 3, 1, 2).contiguous()  # (N, 4, S, S) uint8
-        session = _Session(cfg, out, views, background_pool(profile.input_size, cfg.seed), profile)
+        relit = None
+        if cfg.relit_per_view > 0:
+            lit = load_or_render_relit_views(out, view_renderer, cache, cfg.relit_per_view, cfg.seed, progress)
+            relit = torch.from_numpy(lit).permute(0, 1, 4, 2, 3).contiguous()  # (N, K, 3, S, S) uint8
+        session = _Session(cfg, out, views, background_pool(profile.input_size, cfg.seed), profile, relit)
         session.restore()
         session.fix_preview_batch()
         status = session.loop(t_start, time_limit_s, progress, target.name)

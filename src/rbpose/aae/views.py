@@ -37,7 +37,10 @@ __all__ = [
     "inplane_warp",
     "TrainingViews",
     "load_or_render_training_views",
+    "random_view_lights",
+    "load_or_render_relit_views",
     "VIEWS_CACHE",
+    "RELIT_CACHE",
 ]
 
 VIEWS_CACHE = "cache/views.npz"
@@ -136,12 +139,13 @@ class ViewRenderer:
         self._own = renderer is None
         self.renderer = Renderer(r, r, msaa=False) if renderer is None else renderer
 
-    def render(self, R: np.ndarray, crop_scale: float = 1.0) -> np.ndarray:
-        """RGBA view (S, S, 4) uint8 of the object with rotation ``R`` (3, 3), ``center_m`` at (0, 0, d)."""
+    def render(self, R: np.ndarray, crop_scale: float = 1.0, lights=None) -> np.ndarray:
+        """RGBA view (S, S, 4) uint8 of the object with rotation ``R`` (3, 3), ``center_m`` at (0, 0, d);
+        ``lights``: a ``rbpose.scene.renderer.Lights`` (default: the renderer's, which codebooks use)."""
         g = self.geometry
         T = g.pose(R)
         r = g.render_size
-        out = self.renderer.render([(self.mesh, T)], g.render_K(crop_scale), width=r, height=r)
+        out = self.renderer.render([(self.mesh, T)], g.render_K(crop_scale), width=r, height=r, lights=lights)
         alpha = (out.depth > 0).astype(np.float32)
         rgb = out.rgb.astype(np.float32) * alpha[..., None]
         rgba = np.concatenate([rgb, alpha[..., None] * 255.0], axis=2)
@@ -215,3 +219,64 @@ def load_or_render_training_views(out_dir: str | os.PathLike, view_renderer: Vie
     np.savez(tmp, views=views, rotations=rotations.astype(np.float32), key=key)
     os.replace(tmp, path)
     return TrainingViews(views, rotations.astype(np.float32), g)
+
+
+RELIT_CACHE = "cache/relit.npz"
+LIGHT_REVISION = 1
+"""Bumped when :func:`random_view_lights` changes (the relit cache is keyed by it)."""
+
+
+def random_view_lights(rng: np.random.Generator):
+    """A random lighting for a training input (docs/algorithm.md §3): grey ambient U(0.05, 0.5) and a
+    directional light of intensity U(1.5, 4) travelling at up to 80° from the optical axis (cos uniform, any
+    azimuth), on 30 % of the draws a second one of U(0.5, 1.5). The codebook's views keep the renderer's
+    default (ambient 0.5, 2 along the axis): a real scene is lit from wherever its lamps are, not from the
+    camera, and its shading (bright tops, dark undersides, highlights) is what the encoder must see through."""
+    from rbpose.scene.renderer import Light, Lights
+
+    def one(lo: float, hi: float) -> Light:
+        c = rng.uniform(math.cos(math.radians(80.0)), 1.0)
+        phi = rng.uniform(0.0, 2.0 * math.pi)
+        s = math.sqrt(max(0.0, 1.0 - c * c))
+        return Light(direction=(s * math.cos(phi), s * math.sin(phi), c), intensity=float(rng.uniform(lo, hi)))
+
+    lights = [one(1.5, 4.0)]
+    if rng.random() < 0.3:
+        lights.append(one(0.5, 1.5))
+    a = float(rng.uniform(0.05, 0.5))
+    return Lights(ambient=(a, a, a), lights=tuple(lights))
+
+
+def load_or_render_relit_views(out_dir: str | os.PathLike, view_renderer: ViewRenderer, views: TrainingViews,
+                               per_view: int, seed: int, progress: bool = True) -> np.ndarray:
+    """``per_view`` randomly lit renders of each training view (:func:`random_view_lights`), RGB
+    premultiplied by coverage like the views: (N, K, S, S, 3) uint8, cached in ``<out_dir>/cache/relit.npz``
+    (keyed by the views, ``per_view``, seed and light revision). The silhouette is the view's own (same pose),
+    so a relit render replaces only the input's colours; the target stays the codebook-lit view."""
+    from tqdm import tqdm
+
+    from rbpose.scene.renderer import COLOUR_REVISION
+
+    path = Path(out_dir) / RELIT_CACHE
+    n = len(views.rotations)
+    key = np.array([n, per_view, seed, LIGHT_REVISION, COLOUR_REVISION,
+                    float(np.asarray(views.rotations, np.float64).sum()), float(views.views[..., 3].mean())])
+    if path.is_file():
+        try:
+            with np.load(path) as z:
+                if z["key"].shape == key.shape and np.allclose(z["key"], key):
+                    return z["relit"]
+        except (OSError, ValueError, KeyError, EOFError):
+            pass
+    rng = np.random.default_rng([seed, 17])
+    s = views.geometry.input_size
+    relit = np.empty((n, per_view, s, s, 3), np.uint8)
+    for i in tqdm(range(n), desc="render relit views", disable=not progress, unit="view", leave=False):
+        for k in range(per_view):
+            R = views.rotations[i].astype(np.float64)
+            relit[i, k] = view_renderer.render(R, lights=random_view_lights(rng))[..., :3]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".part.npz")
+    np.savez(tmp, relit=relit, key=key)
+    os.replace(tmp, path)
+    return relit

@@ -113,12 +113,21 @@ class ReplyLimits:
     query_s: float  # the bus query's own timeout
 
 
+LOCKSTEP_REPLY_S = 30.0
+"""In lockstep every reply is waited for this long (late, abandon and query alike): no frame comes before the
+last one's poses are out, and a reply given up for being slow would make the figures depend on the machine's
+load (session 16: a loaded 2-core machine abandoned replies after 1 s and two runs differed)."""
+
+
 def reply_limits(options: FilterOptions, kind: str) -> ReplyLimits:
     """The one rule for reply time limits of a plan of ``kind`` ("track" | "init" | "search"):
     ``late = reply_timeout × (search_timeout_factor for full-codebook plans, else max_in_flight)``,
-    ``abandon = 4 × late``, ``query = max(1 s, abandon)``. A tracking request sent while another is in flight
-    waits behind it at the worker, so with ``max_in_flight`` 2 its round trip is up to twice as long (measured
-    over a 20 ms link: p99 210-290 ms against 140-180 ms with one)."""
+    ``abandon = 4 × late``, ``query = max(1 s, abandon)``; in lockstep all three are :data:`LOCKSTEP_REPLY_S`.
+    A tracking request sent while another is in flight waits behind it at the worker, so with ``max_in_flight``
+    2 its round trip is up to twice as long (measured over a 20 ms link: p99 210-290 ms against 140-180 ms with
+    one)."""
+    if options.lockstep:
+        return ReplyLimits(LOCKSTEP_REPLY_S, LOCKSTEP_REPLY_S, LOCKSTEP_REPLY_S)
     factor = float(options.max_in_flight) if kind == "track" else options.search_timeout_factor
     late = options.reply_timeout_ms / 1e3 * factor
     return ReplyLimits(late, 4.0 * late, max(1.0, 4.0 * late))

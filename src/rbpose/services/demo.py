@@ -31,6 +31,7 @@ from rbpose.scene.depth_sensor import DEPTH_NOISE_MODELS
 
 from .camera import depth_arguments
 from .filter_worker import budget_arguments, lockstep_arguments
+from .gpu_worker import lockstep_arguments as gpu_lockstep_arguments
 from .launcher import ProcessGroup, bus_env, free_port
 
 log = logging.getLogger("rbpose.demo")
@@ -177,7 +178,8 @@ def run(args: argparse.Namespace) -> int:
 
 def _start_processes(group: ProcessGroup, args: argparse.Namespace, folder: Path, out: Path) -> None:
     """The demo's services, each its own process: GPU worker, filter worker, a recording consumer, the camera."""
-    group.start("gpu", ["gpu-worker", "--id", "gpu0", "--model", str(folder), *args.gpu_arg])
+    group.start("gpu", ["gpu-worker", "--id", "gpu0", "--model", str(folder),
+                        *gpu_lockstep_arguments(0.0 if args.lockstep else args.fps), *args.gpu_arg])
     params = [a for p in args.param for a in ("--param", p)]
     group.start(
         "filter",

@@ -11,6 +11,16 @@ from rbpose.common.paths import model_folder, shipped_model_folders
 
 log = logging.getLogger("rbpose.gpu_worker")
 
+LOCKSTEP_FRAME_WAIT_MS = 10_000.0
+"""How long a request may wait for its frame in a lockstep evaluation (the default 150 ms fails it on a loaded
+machine, and the figures would depend on the load)."""
+
+
+def lockstep_arguments(fps: float) -> list[str]:
+    """The GPU worker's arguments for an evaluation at ``fps`` (0: lockstep, every frame waits for its poses, so a
+    request waits for its frame as long as it takes), else nothing."""
+    return ["--frame-wait-ms", f"{LOCKSTEP_FRAME_WAIT_MS:g}"] if fps == 0 else []
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_bus_arguments(parser)

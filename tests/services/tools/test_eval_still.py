@@ -73,6 +73,15 @@ def test_per_frame_mode_tracks_every_instance_on_its_own(dataset: Path, mustard_
     g = m["gap"]["006_mustard_bottle"]
     assert g["gap"] == pytest.approx(g["real"] - g["synthetic"], abs=0.011)  # each figure rounded to 0.01
     assert (out / "convergence.png").stat().st_size > 1000
+    # Each step waits for the last one's poses, so the services run in lockstep: every frame scores the asked
+    # particles (no compute budget sized from the machine's speed) and the same command gives the same poses.
+    assert {r["particles"] for r in rows} == {50}
+    again = tmp_path / "again"
+    r = run_rbpose("eval", "--dataset", str(dataset), "--model", f"{OBJ_ID}={mustard_model}", "--per-frame",
+                   "--init", "perturbed", "--steps", str(STEPS), "--max-images", "3", "--particles", "50",
+                   "--out", str(again), timeout=TIMEOUT_S)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert (again / "real_poses.jsonl").read_text() == (out / "real_poses.jsonl").read_text()
 
 
 def test_per_frame_flags_are_checked(dataset: Path, mustard_model: Path, tmp_path: Path) -> None:

@@ -30,6 +30,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     parser.add_argument("--views", type=int, default=4000, help="cached training views (default 4000)")
     parser.add_argument("--batch", type=int, default=64, help="batch size (default 64)")
+    parser.add_argument("--relit", type=int, default=0, metavar="K",
+                        help="randomly lit renders per training view, the input of 75 %% of the samples "
+                             "(docs/algorithm.md §3; default 0: off)")
     parser.add_argument("--lr", type=float, default=2e-4, help="Adam learning rate (default 2e-4)")
     parser.add_argument("--spacing", type=float, default=10.0, help="codebook grid spacing, degrees (default 10)")
     parser.add_argument("--checkpoint-every", type=int, default=500, help="iterations between checkpoints")
@@ -49,10 +52,12 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--name names a --mesh; an --object keeps its registry name")
     if args.iters < 1 or args.views < 1 or args.batch < 1:
         raise ValueError("--iters, --views and --batch must be positive")
+    if args.relit < 0:
+        raise ValueError("--relit must be >= 0")
     cfg = TrainConfig(
         object_name=args.object, mesh_path=args.mesh, mesh_name=args.name, units=args.units, profile=args.profile,
-        iters=args.iters,
-        batch_size=args.batch, lr=args.lr, seed=args.seed, n_views=args.views, spacing_deg=args.spacing,
+        iters=args.iters, batch_size=args.batch, lr=args.lr, seed=args.seed, n_views=args.views,
+        relit_per_view=args.relit, spacing_deg=args.spacing,
         checkpoint_every=args.checkpoint_every, threads=args.threads, save_decoder=not args.no_decoder,
     )
     limit = None if args.time_limit_min is None else 60.0 * args.time_limit_min

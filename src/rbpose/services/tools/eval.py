@@ -41,7 +41,7 @@ from rbpose.common.config import BusConfig
 from rbpose.common.paths import model_folder, runs_dir
 from rbpose.evaluation.bop_eval import ObjectSpec, camera_id, track_id
 from rbpose.scene.depth_sensor import DEPTH_NOISE_MODELS
-from rbpose.services import filter_worker
+from rbpose.services import filter_worker, gpu_worker
 from rbpose.services.camera import depth_arguments
 from rbpose.services.launcher import ProcessGroup, bus_env, free_port
 
@@ -63,7 +63,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--init", choices=INIT_MODES, default="first-pose", help="how tracks start")
     parser.add_argument("--out", help="output folder (default runs/eval-<timestamp>)")
     parser.add_argument("--fps", type=float, default=30.0,
-                        help="frames published per second (0: as fast as possible, each frame once its poses are out)")
+                        help="frames published per second (0: as fast as possible, each frame once its poses are out; "
+                             "--per-frame is always lockstep)")
     parser.add_argument("--particles", type=int, default=100, help="particles per track (default 100)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
@@ -397,7 +398,7 @@ def running_services(plan: EvalPlan, args: argparse.Namespace, out: Path, record
         hub_cfg = BusConfig(mode="peer", listen=(endpoint,), connect=(), multicast=False)
         echo = bool(getattr(args, "verbose", 0))
         with session(hub_cfg) as hub, ProcessGroup(env, out / "logs", echo=echo) as group:
-            gpu_args = ["gpu-worker", "--id", "gpu0"]
+            gpu_args = ["gpu-worker", "--id", "gpu0", *gpu_worker.lockstep_arguments(args.fps)]
             for name in sorted({s.name for s in plan.objects.values()}):
                 gpu_args += ["--model", str(Path(tmp) / name)]
             group.start("gpu", gpu_args)

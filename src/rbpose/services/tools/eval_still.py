@@ -44,7 +44,7 @@ from rbpose.evaluation.bop_eval import ObjectSpec
 STEP_STRIDE = 1000
 """Scored pseudo-image id of step k of image i: ``i * STEP_STRIDE + k`` (so every step is scored like an image)."""
 FRAME_PERIOD_NS = 33_333_333  # a still camera at 30 Hz
-POSE_TIMEOUT_S = 20.0
+POSE_TIMEOUT_S = 60.0  # longer than the filter's lockstep reply limit (LOCKSTEP_REPLY_S)
 STEP_POINTS = 2000
 
 
@@ -150,6 +150,10 @@ def play_still(plan, args: argparse.Namespace, out: Path, passes: list[str]) -> 
     from rbpose.scene.bop import BopDataset
     from rbpose.services.tools.eval import running_services
 
+    # Every step is published once the previous one's poses are out, so the services run in lockstep whatever
+    # --fps says: at a camera rate the filter's adaptive budget sized each track's particles from the measured
+    # round trip, and two runs of the same command differed (session 16: 157 of 750 poses of one object).
+    args = argparse.Namespace(**{**vars(args), "fps": 0.0})
     dataset = BopDataset(plan.dataset_path, plan.split)
     rng = np.random.default_rng(args.seed)
     results: dict[str, dict] = {p: {"poses": {}, "gt": {}, "cameras": {}, "skipped": {}} for p in passes}
@@ -327,8 +331,9 @@ def plot_convergence(path: Path, figures: dict[str, dict]) -> None:
 
 
 def _write_poses(out: Path, results: dict[str, dict]) -> None:
-    """``<pass>_poses.jsonl``: every published pose (scene, image, object, step; null when none came) and its
-    ADD(-S) error in diameters (``error_d``, on the scored subsample of the model) once the pass is scored."""
+    """``<pass>_poses.jsonl``: every published pose (scene, image, object, step; null when none came), the
+    particles it scored and its ADD(-S) error in diameters (``error_d``, on the scored subsample of the model)
+    once the pass is scored."""
     for kind, res in results.items():
         errors = res.get("errors", {})
         with (out / f"{kind}_poses.jsonl").open("w") as fh:
@@ -337,7 +342,7 @@ def _write_poses(out: Path, results: dict[str, dict]) -> None:
                 if est is not None:
                     row.update(q=[float(v) for v in est.quaternion_wxyz], t=[float(v) for v in est.translation_m],
                                confidence=float(est.confidence), status=est.status,
-                               ambiguity=round(float(est.ambiguity), 4))
+                               ambiguity=round(float(est.ambiguity), 4), particles=int(est.n_particles))
                     if (s, im, oid, k) in errors and math.isfinite(errors[(s, im, oid, k)]):
                         row["error_d"] = round(float(errors[(s, im, oid, k)]), 4)
                 fh.write(json.dumps(row) + "\n")
