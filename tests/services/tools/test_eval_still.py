@@ -95,3 +95,53 @@ def test_per_frame_flags_are_checked(dataset: Path, mustard_model: Path, tmp_pat
     r = run_rbpose("eval", "--dataset", str(dataset), "--model", model, "--per-frame", "--init", "first-box",
                    "--steps", "0", "--out", str(tmp_path), timeout=TIMEOUT_S)
     assert r.returncode == 2 and "--steps" in r.stderr
+
+
+def test_the_twin_keeps_the_real_pixels_where_an_untracked_object_hides_a_tracked_one(tmp_path: Path) -> None:
+    """Two annotated boxes, the untracked one in front of the left half of the tracked one: the twin renders the
+    tracked box where it is visible and keeps the real image where the untracked box hides it (and over the
+    untracked box itself); without the occluder's depth the whole tracked box would be drawn."""
+    import trimesh
+
+    from rbpose.scene.bop import BopFrame, BopGt
+    from rbpose.scene.renderer import Renderer, RenderMesh
+    from rbpose.services.tools.eval_still import occluder_mesh, twin_image
+
+    tracked = trimesh.creation.box((0.1, 0.1, 0.1))
+    tracked.visual.vertex_colors = np.tile([200, 40, 40, 255], (len(tracked.vertices), 1))
+    front = trimesh.creation.box((0.06, 0.2, 0.02))
+    models = tmp_path / "models"
+    models.mkdir()
+    (front.copy().apply_scale(1000.0)).export(models / "obj_000002.ply")  # BOP models are in mm
+
+    class Dataset:  # the one method occluder_mesh uses, on a real PLY file
+        def model_path(self, obj_id: int) -> Path:
+            p = models / f"obj_{obj_id:06d}.ply"
+            if not p.is_file():
+                from rbpose.scene.bop import BopFormatError
+                raise BopFormatError(str(p))
+            return p
+
+    K = np.array([[500.0, 0, 159.5], [0, 500.0, 119.5], [0, 0, 1]])
+    T_tracked, T_front = np.eye(4), np.eye(4)
+    T_tracked[:3, 3] = [0.0, 0.0, 0.8]
+    T_front[:3, 3] = [-0.03, 0.0, 0.5]  # nearer, covering the left part of the tracked box
+    real = np.full((240, 320, 3), 7, np.uint8)
+    frame = BopFrame(0, 0, real, None, K, [BopGt(1, "a", T_tracked), BopGt(2, None, T_front)])
+    occluders = {2: occluder_mesh(Dataset(), 2), 3: occluder_mesh(Dataset(), 3)}
+    assert occluders[3] is None  # no model: left real, occludes nothing
+    r = Renderer(320, 240)
+    try:
+        mesh = {1: RenderMesh.from_trimesh(tracked, "tracked")}
+        objects = [(1, T_tracked), (2, T_front), (3, T_front)]
+        twin = twin_image(r, mesh, frame, objects, occluders)
+        naive = twin_image(r, mesh, frame, objects)
+        alone = r.render([(mesh[1], T_tracked)], K, width=320, height=240).mask > 0
+        hidden = r.render([(occluders[2], T_front)], K, width=320, height=240).mask > 0
+    finally:
+        r.close()
+    changed, naive_changed = (twin != real).any(2), (naive != real).any(2)
+    assert naive_changed.sum() >= 0.95 * alone.sum()  # without the occluder: the whole box drawn
+    assert not changed[hidden].any()  # behind the untracked box: the real pixels
+    visible = alone & ~hidden
+    assert visible.sum() > 1000 and changed[visible].mean() > 0.95

@@ -13,10 +13,12 @@ once the previous one's poses are out (lockstep), through the real services: a G
 each its own process, fed by this process's :class:`rbpose.client.CameraClient`. No ground truth reaches the
 tracker after the start. The estimate of an instance is its pose after the last step; every step is scored too.
 
-``--twin`` plays each image a second time as a *synthetic twin*: the annotated objects rendered by the project's
-renderer at their ground-truth poses over the real image (so background, clutter and occlusion between annotated
-objects are the real ones and only the objects' appearance is synthetic). The gap between the two is the
-sim-to-real gap of each object's model, one number per object.
+``--twin`` plays each image a second time as a *synthetic twin*: the tracked objects rendered by the project's
+renderer at their ground-truth poses over the real image, where no other annotated object (drawn for its depth
+from the dataset's model) is in front of them (so background, clutter and occlusion by annotated objects are the
+real ones and only the tracked objects' appearance is synthetic; since session 16 — before, a tracked object
+hidden by an untracked one appeared whole in the twin). The gap between the two is the sim-to-real gap of each
+object's model, one number per object. Occlusion by unannotated clutter cannot be reproduced (no model, no pose).
 
 ``metrics.json`` holds, for the real images (and the twin): the figures of :func:`rbpose.evaluation.bop_eval.
 summarise_eval` on the final estimates (ADD(-S) < 0.1 d recall, BOP MSSD / MSPD recalls, AUCs, medians) and
@@ -105,17 +107,43 @@ def instances(scene, im_id: int, objects: dict[int, ObjectSpec], args: argparse.
     return out, skipped
 
 
-def twin_image(renderer, meshes: dict, frame, objects_in_image: list[tuple[int, np.ndarray]]) -> np.ndarray:
-    """The real image with every annotated object rendered over it at its ground-truth pose (see the module
-    docstring); ``meshes``: obj_id -> RenderMesh (objects without one are left real)."""
-    items = [(meshes[o], T) for o, T in objects_in_image if o in meshes]
-    if not items:
+def twin_image(renderer, meshes: dict, frame, objects_in_image: list[tuple[int, np.ndarray]],
+               occluders: dict | None = None) -> np.ndarray:
+    """The real image with the tracked objects rendered over it at their ground-truth poses (see the module
+    docstring); ``meshes``: obj_id -> RenderMesh of the tracked objects. ``occluders``: obj_id -> RenderMesh (or
+    None) of the other annotated objects, drawn for their depth only: where one of them is in front of a tracked
+    object the real pixels stay (its real appearance), so the twin hides a tracked object as the real frame does.
+    Objects without a mesh are left real (and occlude nothing: unannotated clutter cannot)."""
+    occluders = occluders or {}
+    items, tracked = [], []
+    for o, T in objects_in_image:
+        mesh = meshes.get(o) or occluders.get(o)
+        if mesh is not None:
+            tracked.append(o in meshes)
+            items.append((mesh, T))
+    if not any(tracked):
         return frame.rgb
     r = renderer.render(items, frame.K, width=frame.rgb.shape[1], height=frame.rgb.shape[0])
     out = frame.rgb.copy()
-    drawn = r.mask > 0
+    drawn = np.isin(r.mask, [i + 1 for i, t in enumerate(tracked) if t])
     out[drawn] = r.rgb[drawn]
     return out
+
+
+def occluder_mesh(dataset, obj_id: int):
+    """The dataset's model of an untracked annotated object as a depth-only RenderMesh (metres; BOP PLYs are in
+    mm), or None when the dataset has none."""
+    import trimesh
+
+    from rbpose.scene.bop import BopFormatError
+    from rbpose.scene.renderer import RenderMesh
+
+    try:
+        mesh = trimesh.load(str(dataset.model_path(obj_id)), force="mesh", process=False)
+    except (BopFormatError, ValueError, OSError):
+        return None
+    mesh.apply_scale(1e-3)
+    return RenderMesh.from_trimesh(mesh, f"occluder-{obj_id}")
 
 
 class PoseBook:
@@ -158,6 +186,7 @@ def play_still(plan, args: argparse.Namespace, out: Path, passes: list[str]) -> 
     rng = np.random.default_rng(args.seed)
     results: dict[str, dict] = {p: {"poses": {}, "gt": {}, "cameras": {}, "skipped": {}} for p in passes}
     renderer, meshes = _twin_renderer(plan) if "synthetic" in passes else (None, {})
+    occluders: dict = {}  # obj_id -> depth-only mesh (or None) of the untracked annotated objects, loaded once
     book = PoseBook()
     try:
         with running_services(plan, args, out, recorder=False) as (hub, group, client):
@@ -182,8 +211,12 @@ def play_still(plan, args: argparse.Namespace, out: Path, passes: list[str]) -> 
                                 res["skipped"][f"scene_{sp.scene_id}/image_{im}/obj_{oid}"] = why
                             if not todo:
                                 continue
+                            if kind == "synthetic":
+                                for g in frame.gt:
+                                    if g.obj_id not in meshes and g.obj_id not in occluders:
+                                        occluders[g.obj_id] = occluder_mesh(dataset, g.obj_id)
                             rgb = frame.rgb if kind == "real" else twin_image(
-                                renderer, meshes, frame, [(g.obj_id, g.T_cam_obj) for g in frame.gt])
+                                renderer, meshes, frame, [(g.obj_id, g.T_cam_obj) for g in frame.gt], occluders)
                             _play_image(client, cam, book, todo, rgb, frame.K, sp, im, args, res)
             sub.close()
     finally:
