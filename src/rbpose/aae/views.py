@@ -202,22 +202,15 @@ def load_or_render_training_views(out_dir: str | os.PathLike, view_renderer: Vie
     g = view_renderer.geometry
     key = np.array([g.d_render_m, g.f_ref_px, g.crop_side_px, g.input_size, g.render_scale, *g.center_m,
                     n_views, seed, COLOUR_REVISION])
-    if path.is_file():
-        try:
-            with np.load(path) as z:
-                if z["key"].shape == key.shape and np.allclose(z["key"], key):
-                    return TrainingViews(z["views"], z["rotations"], g)
-        except (OSError, ValueError, KeyError, EOFError):
-            pass  # corrupt / old cache: render again
+    cached = _load_keyed(path, key, ("views", "rotations"))
+    if cached is not None:
+        return TrainingViews(cached["views"], cached["rotations"], g)
     rng = np.random.default_rng(seed)
     d = rng.normal(size=(n_views, 3))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     rotations = view_rotation(d)
     views = view_renderer.render_many(rotations, progress=progress, desc="render training views")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".part.npz")
-    np.savez(tmp, views=views, rotations=rotations.astype(np.float32), key=key)
-    os.replace(tmp, path)
+    _save_keyed(path, key, views=views, rotations=rotations.astype(np.float32))
     return TrainingViews(views, rotations.astype(np.float32), g)
 
 
@@ -261,13 +254,9 @@ def load_or_render_relit_views(out_dir: str | os.PathLike, view_renderer: ViewRe
     n = len(views.rotations)
     key = np.array([n, per_view, seed, LIGHT_REVISION, COLOUR_REVISION,
                     float(np.asarray(views.rotations, np.float64).sum()), float(views.views[..., 3].mean())])
-    if path.is_file():
-        try:
-            with np.load(path) as z:
-                if z["key"].shape == key.shape and np.allclose(z["key"], key):
-                    return z["relit"]
-        except (OSError, ValueError, KeyError, EOFError):
-            pass
+    cached = _load_keyed(path, key, ("relit",))
+    if cached is not None:
+        return cached["relit"]
     rng = np.random.default_rng([seed, 17])
     s = views.geometry.input_size
     relit = np.empty((n, per_view, s, s, 3), np.uint8)
@@ -275,8 +264,27 @@ def load_or_render_relit_views(out_dir: str | os.PathLike, view_renderer: ViewRe
         for k in range(per_view):
             R = views.rotations[i].astype(np.float64)
             relit[i, k] = view_renderer.render(R, lights=random_view_lights(rng))[..., :3]
+    _save_keyed(path, key, relit=relit)
+    return relit
+
+
+def _load_keyed(path: Path, key: np.ndarray, names: tuple[str, ...]) -> dict[str, np.ndarray] | None:
+    """The arrays ``names`` of the cache ``path`` when its stored ``key`` matches, else None (missing, stale or
+    corrupt: rendered again)."""
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path) as z:
+            if z["key"].shape == key.shape and np.allclose(z["key"], key):
+                return {n: z[n] for n in names}
+    except (OSError, ValueError, KeyError, EOFError):
+        pass
+    return None
+
+
+def _save_keyed(path: Path, key: np.ndarray, **arrays: np.ndarray) -> None:
+    """Write a cache with its ``key`` atomically (a partial file never replaces a good one)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".part.npz")
-    np.savez(tmp, relit=relit, key=key)
+    np.savez(tmp, key=key, **arrays)
     os.replace(tmp, path)
-    return relit
