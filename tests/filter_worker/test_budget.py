@@ -83,3 +83,32 @@ def test_the_period_ignores_gaps_and_bad_values():
 def test_bad_settings_are_refused(args):
     with pytest.raises(ValueError):
         ParticleBudget(*args)
+
+
+def test_a_request_given_up_as_late_shrinks_the_next_count_and_a_wait_shorter_than_predicted_changes_nothing():
+    fresh = ParticleBudget(0.8, 25, 100)
+    fresh.observe_period(PERIOD)
+    fresh.observe_late(100, 0.30)  # nothing measured yet: at least 3 ms per RoI
+    assert fresh.choose().n_particles == 75  # one step down, not the full count again
+    b = ParticleBudget(0.8, 25, 100)
+    settled(b, fixed_s=0.006, per_roi_s=0.0004)
+    before = (b.per_roi_s, b.fixed_s)
+    b.observe_late(51, 0.010)  # the model already predicts more than this wait: no news
+    assert (b.per_roi_s, b.fixed_s) == before
+    b.observe_late(51, float("nan"))
+    b.observe_late(0, 1.0)
+    assert (b.per_roi_s, b.fixed_s) == before
+
+
+def test_a_slow_camera_does_not_license_round_trips_the_filter_would_give_up():
+    """A 2 Hz camera (or one that waits for the poses) and a worker of 10 ms + 4 ms per RoI: 100 particles
+    (410 ms) fit 0.8 × 500 ms, but the filter gives a reply up after 250 ms, so the count must fit that."""
+    def run(limit):
+        b = ParticleBudget(0.8, 25, 100)
+        for _ in range(40):
+            b.observe_period(0.5)
+            n = b.choose(limit).n_particles
+            b.observe_reply(n, 0.010 + 0.004 * n, 0.004 * n)
+        return n
+    assert run(None) == 97  # (0.4 − 0.01) / 0.004
+    assert run(0.25) == int((0.8 * 0.25 - 0.010) / 0.004)  # 47: under the limit, with the same headroom

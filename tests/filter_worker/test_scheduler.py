@@ -574,3 +574,37 @@ def test_a_pose_another_rotation_explains_as_well_is_published_but_not_ok():
             assert ambiguity.min() > 0.3 and statuses.count("ok") >= 10, (statuses, ambiguity)
         else:
             assert ambiguity.min() > 0.3 and "ok" not in statuses, (statuses, ambiguity)
+
+
+def test_a_worker_too_slow_for_the_full_count_is_learned_from_late_replies_and_tracking_resumes():
+    """A worker that needs 10 ms + 4 ms per RoI (100 particles: 410 ms, later than the 250 ms limit, every
+    time) on a 30 Hz camera. Given-up requests used to teach the budget nothing: it kept asking for 100, every
+    reply came late and every pose went out stale, for good (seen on a slow 2-core machine after a worker
+    restart). Now a give-up says the round trip was at least that long, a late reply is still measured, and the
+    count falls to what fits: measured poses again."""
+    rig = Rig(reply_timeout_ms=250)
+    rig.start()
+    pending: list[tuple[float, SendScore]] = []  # (reply arrives at, request)
+    statuses, counts = [], []
+    for fid in range(150):
+        t_frame = 100.0 + fid / 30.0
+
+        def act(actions) -> None:
+            nonlocal statuses
+            statuses += [e.status for e in poses(actions)]
+            for send in sends(actions):
+                n = send.request.translations.shape[0]
+                counts.append(n)
+                pending.append((rig.t + 0.010 + 0.004 * n, send))
+
+        while any(p[0] <= t_frame for p in pending):
+            arrive, send = min((p for p in pending if p[0] <= t_frame), key=lambda p: p[0])
+            pending.remove((arrive, send))
+            rig.t = arrive
+            act(rig.reply(send, encode_ms=4.0 * send.request.translations.shape[0]))
+        rig.t = t_frame
+        act(rig.frame(fid))
+    assert counts[0] == 100 and counts[-1] == 25, counts  # down to the floor (25 RoIs: 110 ms, not late)
+    tail = statuses[-20:]
+    assert tail.count("ok") >= 10, tail  # measured again (13 of 20 here), not stale for good (0 before)
+    assert rig.sched.counters["timeouts"] >= 1

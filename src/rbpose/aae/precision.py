@@ -36,8 +36,13 @@ __all__ = ["encoder_throughput", "smooth_crops", "PrecisionProbe", "probe_cpu_pr
 
 PROBE_BATCHES = (25, 100)
 """Batch sizes timed by the probe (RoIs): the budget's floor and the default particle count."""
-PROBE_ROUNDS = 2
-"""Interleaved timing rounds per candidate (the best counts)."""
+PROBE_ROUNDS = 3
+"""Interleaved timing rounds per candidate (the best counts). Two were too few on the AVX2 kind, where one
+process's rates swing by ±25 % (session 17, five probes of one model: fp32 1,651–2,414, int8 3,282–4,175 RoIs/s)
+and an install-time probe once measured int8 only 1.15 × fp32 against 1.8 × in a longer run, so kept fp32."""
+OUT_OF_THE_RUNNING = 0.5
+"""After the first round a candidate slower than this × fp32 is not timed again: it cannot reach
+:data:`SPEEDUP_MIN` within the probe's noise (bf16 without AVX-512 BF16 or AMX: 0.1 × fp32, 1–2 s per round)."""
 PROBE_CROPS = 64
 """Crops on which a candidate's codes are compared with fp32's."""
 AGREEMENT_MIN = 0.995
@@ -48,7 +53,7 @@ SPEEDUP_MIN = 1.2
 ±10 %, it stays)."""
 CANDIDATES = ("float32", "bfloat16", "int8")
 """torch fp32 (the reference), torch bf16, int8 convolutions on ONNX Runtime (``rbpose.aae.onnx_int8``)."""
-PROBE_VERSION = 2
+PROBE_VERSION = 3  # 3: three rounds (session 17); a cache entry of another version is measured again
 
 log = logging.getLogger("rbpose.precision")
 
@@ -143,8 +148,10 @@ def probe_cpu_precision(net, crops: np.ndarray | None = None, seconds: float = 0
             skipped[name] = why_not[:200]
             continue
         agreement[name] = round(float((encoders[name].encode(crops) * reference).sum(1).median()), 5)
-    for _ in range(PROBE_ROUNDS):  # interleaved rounds, the best of each: a moment of load or a cold start
+    for round_ in range(PROBE_ROUNDS):  # interleaved rounds, the best of each: a moment of load or a cold start
         for name, enc in encoders.items():  # (ONNX Runtime's first calls) does not decide
+            if round_ > 0 and name != "float32" and rates[name] < OUT_OF_THE_RUNNING * rates["float32"]:
+                continue
             r = encoder_throughput(enc, PROBE_BATCHES, seconds=seconds)
             rate = sum(PROBE_BATCHES) / (sum(r[f"batch{b}_ms"] for b in PROBE_BATCHES) / 1000.0)
             rates[name] = round(max(rate, rates.get(name, 0.0)), 1)

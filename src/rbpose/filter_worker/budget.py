@@ -80,17 +80,31 @@ class ParticleBudget:
             self.per_roi_s += SMOOTHING * (per - self.per_roi_s)
             self.fixed_s += SMOOTHING * (fixed - self.fixed_s)
 
+    def observe_late(self, n_rois: int, waited_s: float) -> None:
+        """A tracking request of ``n_rois`` given up after ``waited_s`` without its reply: its round trip was at
+        least that. When the model predicts less (or has no measurement yet), the wait is taken as a round trip
+        scaling with n, so the next choice shrinks instead of repeating a count that cannot fit."""
+        if n_rois < 1 or not (math.isfinite(waited_s) and waited_s > 0):
+            return
+        predicted = self.predicted_s(n_rois)
+        if predicted is None or predicted < waited_s:
+            self.observe_reply(n_rois, waited_s, None)
+
     def predicted_s(self, n: int) -> float | None:
         """The model's round trip for ``n`` RoIs (s), None before the first reply."""
         if self.per_roi_s is None:
             return None
         return self.fixed_s + self.per_roi_s * n
 
-    def choose(self) -> BudgetChoice:
-        """The particle count for the next frame (remembered: the next choice steps from it)."""
+    def choose(self, reply_limit_s: float | None = None) -> BudgetChoice:
+        """The particle count for the next frame (remembered: the next choice steps from it). ``reply_limit_s``:
+        the round trip after which the caller gives a reply up; the target never exceeds ``fraction`` × it, so
+        a slow camera (a long period) does not license round trips that will be given up as late."""
         if self.fraction is None or self.per_roi_s is None or self.period_s is None:
             return BudgetChoice(self.n)
         target = self.fraction * self.period_s
+        if reply_limit_s is not None and math.isfinite(reply_limit_s) and reply_limit_s > 0:
+            target = min(target, self.fraction * reply_limit_s)
         room = target - self.fixed_s
         fit = int(room / self.per_roi_s) if self.per_roi_s > 0 else self.n_max
         lo = max(self.n_min, int(math.floor(self.n * MAX_STEP_DOWN)))

@@ -184,6 +184,42 @@ class HostedTrack:
     budget: ParticleBudget | None = None  # the compute budget (budget.py), made with the tracker
     budget_choice: BudgetChoice | None = None  # its latest choice, said with the poses
     seen_stamp_ns: int | None = None  # capture stamp of the newest frame seen (planned or not): the camera period
+    # tracking requests given up as late, by request id, whose replies may still come: their round trips are
+    # still the budget's measurements (a slow machine whose every reply is late must learn it is slow)
+    given_up: dict[int, Outstanding] = field(default_factory=dict)
+
+
+GIVEN_UP_KEPT = 8
+"""Requests given up per track whose late replies are still measured by the budget (the newest)."""
+
+
+def remember_given_up(tr: HostedTrack, gone: list[Outstanding], live_gpus: list[str], now_s: float) -> None:
+    """Requests of ``tr`` just given up (late or abandoned; not those whose worker is gone, which says nothing of
+    speed): a tracking request's wait tells the budget its round trip was at least that long
+    (``ParticleBudget.observe_late``), and it is kept so that its reply, if it comes after all, is measured
+    (:func:`measure_late_reply`). Without this a machine on which every reply is late never learns it and
+    scores the full count forever, every frame stale (docs/algorithm.md §16)."""
+    for o in gone:
+        if o.plan.kind != "track" or tr.budget is None or o.worker not in live_gpus:
+            continue
+        tr.budget.observe_late(len(o.plan.translations), now_s - o.sent_s)
+        tr.given_up[o.request_id] = o
+        while len(tr.given_up) > GIVEN_UP_KEPT:
+            tr.given_up.pop(next(iter(tr.given_up)))
+
+
+def measure_late_reply(tr: HostedTrack, request_id: int, reply: ScoreReply | None, now_s: float) -> None:
+    """The reply of a request given up before (:func:`remember_given_up`): its round trip for the budget."""
+    late = tr.given_up.pop(request_id, None)
+    if late is not None and reply is not None and reply.ok and tr.budget is not None:
+        tr.budget.observe_reply(len(late.plan.translations), now_s - late.sent_s, _worker_compute_s(reply))
+
+
+def _worker_compute_s(reply: ScoreReply) -> float | None:
+    """The worker's own time for a reply (crop + encode + compare, s); None when it did not report it."""
+    if "encode" not in reply.timings_ms:
+        return None
+    return sum(reply.timings_ms.get(k, 0.0) for k in ("crop", "encode", "compare")) / 1e3
 
 
 class ModelCatalog:
@@ -308,8 +344,9 @@ class FilterScheduler:
         tr.seen_stamp_ns = max(info.stamp_ns, tr.seen_stamp_ns or 0)
         live = [o for o in tr.in_flight if not self._give_up(o)]
         given_up = len(tr.in_flight) - len(live)
-        tr.in_flight = live
         self.counters["timeouts"] += given_up
+        remember_given_up(tr, [o for o in tr.in_flight if o not in live], self.gpus, self.clock())
+        tr.in_flight = live
         if live:
             if live[-1].plan.kind == "search" and tr.tracker.particles is not None:
                 self._advance_stale(track, tr, info, actions)  # lost: keep predicting while the search runs
@@ -350,7 +387,7 @@ class FilterScheduler:
             self._mark(tr, info)
             return
         if not tr.in_flight:  # a pipelined frame keeps the count of the plan below it
-            tr.budget_choice = tr.budget.choose()
+            tr.budget_choice = tr.budget.choose(reply_limits(self.options, "track").late_s)
         plan = tracker.plan(dt, info.frame_id, pipelined=bool(tr.in_flight), n_particles=tr.budget_choice.n_particles)
         self._mark(tr, info)
         if plan is not None:
@@ -485,7 +522,9 @@ class FilterScheduler:
         tr = self.tracks.get(track)
         at = next((i for i, o in enumerate(tr.in_flight) if o.request_id == request_id), None) if tr else None
         if at is None:
-            return []  # abandoned, superseded, or for a stopped track
+            if tr is not None:
+                measure_late_reply(tr, request_id, reply, self.clock())
+            return []  # given up (its round trip still measured), superseded, or for a stopped track
         out = tr.in_flight[at]
         tr.in_flight = tr.in_flight[at + 1:]  # an older request still out is superseded (the tracker counts it)
         info = out.info
@@ -501,8 +540,7 @@ class FilterScheduler:
         if reply is not None and out.plan.kind == "track":
             w = sum(reply.timings_ms.get(k, 0.0) for k in ("crop", "encode", "compare")) / 1e3
             tr.worker_s = w if tr.worker_s is None else 0.8 * tr.worker_s + 0.2 * w
-            tr.budget.observe_reply(len(out.plan.translations), t_reply - out.sent_s,
-                                    w if "encode" in reply.timings_ms else None)
+            tr.budget.observe_reply(len(out.plan.translations), t_reply - out.sent_s, _worker_compute_s(reply))
         status = None
         if reply is None:
             tr.counters["errors"] += 1
@@ -535,6 +573,7 @@ class FilterScheduler:
         for tr in self.tracks.values():
             kept = [o for o in tr.in_flight if now - o.sent_s <= reply_limits(self.options, o.plan.kind).abandon_s]
             self.counters["timeouts"] += len(tr.in_flight) - len(kept)
+            remember_given_up(tr, [o for o in tr.in_flight if o not in kept], self.gpus, now)
             tr.in_flight = kept
 
     # -- outputs -------------------------------------------------------------------------------------------

@@ -32,7 +32,7 @@ from rbpose.scene.depth_sensor import DEPTH_NOISE_MODELS
 from .camera import depth_arguments
 from .filter_worker import budget_arguments, lockstep_arguments
 from .gpu_worker import lockstep_arguments as gpu_lockstep_arguments
-from .launcher import ProcessGroup, bus_env, free_port
+from .launcher import CpuHog, ProcessGroup, bus_env, free_port
 
 log = logging.getLogger("rbpose.demo")
 
@@ -79,6 +79,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the camera sends the scene's depth too: RGB-D tracking (docs/algorithm.md §18)")
     parser.add_argument("--depth-noise", choices=DEPTH_NOISE_MODELS, default="none",
                         help="with --depth: add a stereo depth camera's errors (rbpose camera --depth-noise)")
+    parser.add_argument("--cpu-hog", type=float, default=0.0, metavar="SHARE",
+                        help="benchmark under load: a process keeps SHARE (0-1) of one core busy while the demo runs "
+                             "(0.6 on a 2-core machine = 30 %% of the CPU; recorded in summary.json)")
 
 
 def _scene_args(args: argparse.Namespace) -> list[str]:
@@ -133,6 +136,7 @@ def listen_endpoint(value: str | None) -> tuple[str, str]:
 
 def run(args: argparse.Namespace) -> int:
     endpoint, join = listen_endpoint(args.listen)
+    hog = CpuHog(args.cpu_hog)  # checked before anything starts
     folder = model_folder(args.object)
     out = Path(args.out) if args.out else runs_dir() / datetime.now().strftime("%Y%m%d-%H%M%S")
     out.mkdir(parents=True, exist_ok=True)
@@ -148,7 +152,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"rbpose demo: bus on {endpoint}; join it with: rbpose watch --connect {join}   (or rbpose view "
           f"--connect {join} --foxglove)", flush=True)
     hub_cfg = BusConfig(mode="peer", listen=(endpoint,), connect=(), multicast=False)
-    with session(hub_cfg) as hub, ProcessGroup(env, out / "logs", echo=True) as group:
+    with session(hub_cfg) as hub, ProcessGroup(env, out / "logs", echo=True) as group, hog:
         _start_processes(group, args, folder, out)
         if not _track(hub, group, args, scene, T0, stop, out):
             return 1
@@ -266,6 +270,7 @@ def write_report(out: Path, args: argparse.Namespace, scene, folder: Path) -> di
         "particles": args.particles,
         "budget": args.budget or ("off" if args.lockstep else "default"),
         "depth": args.depth_noise if args.depth else False,
+        "cpu_hog": args.cpu_hog,  # share of one core kept busy by another process during the run
         # what the compute budget chose per frame (docs/algorithm.md §16): counts and the round trip aimed at
         "particles_scored": tm["particles"],
         "device": worker.get("device", "unknown"),

@@ -138,3 +138,43 @@ class ProcessGroup:
 
 def _have(tool: str) -> bool:
     return any((Path(d) / tool).is_file() for d in os.environ.get("PATH", "").split(os.pathsep))
+
+
+def burn_cpu(fraction: float, period_s: float = 0.02) -> None:
+    """Keep one core busy ``fraction`` of every ``period_s`` (spin, then sleep) until killed: a stand-in for
+    another job on the machine (``rbpose demo --cpu-hog``). On a 2-core machine ``fraction`` 0.6 takes 30 % of
+    the CPU."""
+    if not 0.0 < fraction <= 1.0:
+        raise ValueError(f"the hog's share of a core must be in (0, 1], got {fraction}")
+    busy = fraction * period_s
+    while True:
+        t0 = time.perf_counter()
+        while time.perf_counter() - t0 < busy:
+            pass
+        if fraction < 1.0:
+            time.sleep(period_s - busy)
+
+
+class CpuHog:
+    """A child process that burns ``fraction`` of one core (pinned to the last core where it can be) while
+    the context is open: the benchmark's "the machine made slower". ``fraction`` None or 0 starts nothing."""
+
+    def __init__(self, fraction: float | None) -> None:
+        if fraction is not None and not 0.0 <= fraction <= 1.0:
+            raise ValueError(f"--cpu-hog must be in [0, 1] (a share of one core), got {fraction}")
+        self.fraction = fraction or 0.0
+        self.proc: subprocess.Popen | None = None
+
+    def __enter__(self) -> CpuHog:
+        if self.fraction > 0:
+            cmd = [sys.executable, "-c", f"from rbpose.services.launcher import burn_cpu; burn_cpu({self.fraction!r})"]
+            ncpu = os.cpu_count() or 1
+            if ncpu > 1 and _have("taskset"):
+                cmd = ["taskset", "-c", str(ncpu - 1), *cmd]
+            self.proc = subprocess.Popen(cmd, preexec_fn=_die_with_parent)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
