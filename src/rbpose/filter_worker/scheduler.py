@@ -215,6 +215,14 @@ def measure_late_reply(tr: HostedTrack, request_id: int, reply: ScoreReply | Non
         tr.budget.observe_reply(len(late.plan.translations), now_s - late.sent_s, _worker_compute_s(reply))
 
 
+def _partition(requests: list[Outstanding], keep) -> tuple[list[Outstanding], list[Outstanding]]:
+    """``requests`` split by the predicate ``keep``: (kept, the others), each in the given order."""
+    kept, others = [], []
+    for o in requests:
+        (kept if keep(o) else others).append(o)
+    return kept, others
+
+
 def _worker_compute_s(reply: ScoreReply) -> float | None:
     """The worker's own time for a reply (crop + encode + compare, s); None when it did not report it."""
     if "encode" not in reply.timings_ms:
@@ -342,10 +350,9 @@ class FilterScheduler:
         if tr.budget is not None and tr.seen_stamp_ns is not None and info.stamp_ns > tr.seen_stamp_ns:
             tr.budget.observe_period((info.stamp_ns - tr.seen_stamp_ns) / 1e9)
         tr.seen_stamp_ns = max(info.stamp_ns, tr.seen_stamp_ns or 0)
-        live = [o for o in tr.in_flight if not self._give_up(o)]
-        given_up = len(tr.in_flight) - len(live)
-        self.counters["timeouts"] += given_up
-        remember_given_up(tr, [o for o in tr.in_flight if o not in live], self.gpus, self.clock())
+        live, gone = _partition(tr.in_flight, lambda o: not self._give_up(o))
+        self.counters["timeouts"] += len(gone)
+        remember_given_up(tr, gone, self.gpus, self.clock())
         tr.in_flight = live
         if live:
             if live[-1].plan.kind == "search" and tr.tracker.particles is not None:
@@ -359,7 +366,7 @@ class FilterScheduler:
             if tr.next_info is not None:  # this newer frame goes instead
                 tr.counters["skipped_frames"] += 1
                 tr.next_info = None
-        elif given_up:  # late, or its worker is gone
+        elif gone:  # late, or its worker is gone
             if tr.tracker is not None and tr.tracker.particles is not None:
                 self._advance_stale(track, tr, info, actions)
                 return
@@ -571,9 +578,10 @@ class FilterScheduler:
         """Give up requests older than their ``abandon_s`` (called every loop turn, new frames or not)."""
         now = self.clock()
         for tr in self.tracks.values():
-            kept = [o for o in tr.in_flight if now - o.sent_s <= reply_limits(self.options, o.plan.kind).abandon_s]
-            self.counters["timeouts"] += len(tr.in_flight) - len(kept)
-            remember_given_up(tr, [o for o in tr.in_flight if o not in kept], self.gpus, now)
+            kept, gone = _partition(
+                tr.in_flight, lambda o: now - o.sent_s <= reply_limits(self.options, o.plan.kind).abandon_s)
+            self.counters["timeouts"] += len(gone)
+            remember_given_up(tr, gone, self.gpus, now)
             tr.in_flight = kept
 
     # -- outputs -------------------------------------------------------------------------------------------
