@@ -17,6 +17,8 @@ from rbpose.aae.precision import (
     probe_cpu_precision,
 )
 
+QUICK = 0.02  # s of timing per candidate: these tests check the cache and the rule, not the measurement
+
 
 def _net() -> EncoderNet:
     torch.manual_seed(0)
@@ -37,7 +39,7 @@ def test_the_rule_takes_the_fastest_candidate_that_agrees_and_pays():
 def test_the_probe_measures_every_candidate_and_leaves_the_weights_exact():
     net = _net()
     before = {k: v.clone() for k, v in net.state_dict().items()}
-    probe, encoders = probe_cpu_precision(net, seconds=0.02)
+    probe, encoders = probe_cpu_precision(net, seconds=QUICK)
     assert set(probe.rois_per_s) | set(probe.skipped) == set(CANDIDATES) and min(probe.rois_per_s.values()) > 0
     assert "int8" in probe.rois_per_s, probe.skipped  # onnxruntime is a dependency: it must be measured
     assert probe.agreement["float32"] == pytest.approx(1.0, abs=1e-5)
@@ -50,33 +52,33 @@ def test_the_probe_measures_every_candidate_and_leaves_the_weights_exact():
 
 def test_the_choice_is_cached_per_machine_and_model_and_a_damaged_entry_is_measured_again(tmp_path, caplog):
     net = _net()
-    first = cpu_encoder(net, "model-a", cache_dir=tmp_path)
+    first = cpu_encoder(net, "model-a", cache_dir=tmp_path, probe_seconds=QUICK)
     (entry_file,) = tmp_path.glob("*.json")
     assert "cached" not in first.reason and first.sha256 == "model-a"
     entry = json.loads(entry_file.read_text())
     assert entry["chosen"] == first.precision and entry["key"]["model"] == "model-a"
     assert (entry_file.with_suffix(".int8.onnx").is_file()) == (first.precision == "int8")
-    again = cpu_encoder(net, "model-a", cache_dir=tmp_path)
+    again = cpu_encoder(net, "model-a", cache_dir=tmp_path, probe_seconds=QUICK)
     assert again.precision == first.precision and "cached" in again.reason
-    cpu_encoder(net, "model-b", cache_dir=tmp_path)  # another model: measured apart
+    cpu_encoder(net, "model-b", cache_dir=tmp_path, probe_seconds=QUICK)  # another model: measured apart
     assert len(list(tmp_path.glob("*.json"))) == 2
     entry_file.write_text("{not json")
     with caplog.at_level("WARNING", logger="rbpose.precision"):
-        redone = cpu_encoder(net, "model-a", cache_dir=tmp_path)
+        redone = cpu_encoder(net, "model-a", cache_dir=tmp_path, probe_seconds=QUICK)
     assert "cached" not in redone.reason and "damaged" in caplog.text
     assert json.loads(entry_file.read_text())["key"]["model"] == "model-a"  # rewritten whole
 
 
 def test_forced_int8_keeps_its_quantised_model_and_a_damaged_one_is_quantised_again(tmp_path, caplog):
     net = _net()
-    enc = cpu_encoder(net, "model-c", cache_dir=tmp_path, only="int8")
+    enc = cpu_encoder(net, "model-c", cache_dir=tmp_path, only="int8", probe_seconds=QUICK)
     (onnx_file,) = tmp_path.glob("*.int8.onnx")
     assert enc.precision == "int8" and "$RBPOSE_DTYPE" in enc.reason
-    again = cpu_encoder(net, "model-c", cache_dir=tmp_path, only="int8")
+    again = cpu_encoder(net, "model-c", cache_dir=tmp_path, only="int8", probe_seconds=QUICK)
     assert again.model_bytes == enc.model_bytes == onnx_file.read_bytes()
     onnx_file.write_bytes(b"\x00broken")
     with caplog.at_level("WARNING", logger="rbpose.precision"):
-        redone = cpu_encoder(net, "model-c", cache_dir=tmp_path, only="int8")
+        redone = cpu_encoder(net, "model-c", cache_dir=tmp_path, only="int8", probe_seconds=QUICK)
     assert "damaged" in caplog.text and redone.precision in CANDIDATES  # measured instead, never an error
 
 

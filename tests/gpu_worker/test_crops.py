@@ -167,6 +167,24 @@ def test_outside_the_image_is_black() -> None:
         assert crops[1, 32, 32].tolist() == [200, 200, 200], method
 
 
+@pytest.mark.parametrize("perspective", [True, False], ids=["perspective", "affine"])
+@pytest.mark.parametrize("shape", [(480, 640), (481, 639)], ids=["even", "odd"])
+def test_a_crop_does_not_depend_on_the_other_particles_of_its_job(perspective: bool, shape: tuple) -> None:
+    """The cv2 path builds the pyramid of the window the job's RoIs read only; a RoI's crop must be the same
+    bits alone, among its job's particles, and beside particles at the frame's far corners (whose window is
+    the whole frame), whatever the frame's size."""
+    h, w = shape
+    img = textured_image(h, w, seed=3)
+    t = random_translations(40, seed=4)
+    corners = uvz_to_translation(np.array([[-30.0, -30.0, 0.45], [w + 30.0, h + 30.0, 0.45]]), K)
+    together = crop_rois_cv2(img, K, t, GEOM, perspective=perspective)
+    whole = crop_rois_cv2(img, K, np.concatenate([t, corners.astype(np.float32)]), GEOM, perspective=perspective)
+    assert pyramid_levels(roi_centres_and_sides(K, t, GEOM)[1], GEOM.input_size).max() >= 2  # deep levels in use
+    assert np.array_equal(whole[: len(t)], together)
+    for i in range(0, len(t), 7):
+        assert np.array_equal(crop_rois_cv2(img, K, t[i : i + 1], GEOM, perspective=perspective)[0], together[i]), i
+
+
 def test_output_follows_the_input_type_and_empty_batches_work() -> None:
     img = textured_image()
     t = random_translations(4)

@@ -26,7 +26,14 @@ from rbpose.common.geometry import (
     uvz_to_translation,
 )
 from rbpose.gpu_worker.crops import crop_rois
-from rbpose.gpu_worker.scorer import ObjectScorer, ScoreJob, Scorer, ScoreResult, UnknownObjectError
+from rbpose.gpu_worker.scorer import (
+    ObjectScorer,
+    ScoreJob,
+    Scorer,
+    ScoreResult,
+    UnknownObjectError,
+    exact_code_scale,
+)
 
 torch.set_num_threads(2)
 
@@ -184,6 +191,42 @@ def test_all_rotations_support_is_the_whole_similarity_row(scorers: dict) -> Non
     assert np.array_equal(np.take_along_axis(full, res.top_idx.astype(np.int64), axis=1), res.top_sims)
     (sub,) = scorer.score([ScoreJob("bowl", textured_image(0), K, translations(9, 3), np.arange(M)[::-1])])
     assert np.array_equal(sub.support_sims, res.support_sims[:, ::-1])
+
+
+def test_the_cpu_comparison_is_exact_whatever_the_rows_around_it() -> None:
+    """The codebook product on integer-valued float32 codes: a row's similarities are the same bits alone,
+    among 99 others, or in any position, and equal the exact (float64) product of the same integers; they
+    differ from the unrounded cosines by less than the float16 step of the replies near 1 (4.9e-4)."""
+    rng = np.random.default_rng(5)
+    obj = random_object("bowl", 3, 2000, torch.float32)
+    assert obj.exact_scale == exact_code_scale(128) == 4049.0
+    e = rng.normal(size=(100, 128))
+    e = torch.as_tensor(e / np.linalg.norm(e, axis=1, keepdims=True), dtype=torch.float32)
+    together = obj.similarities(e).numpy()
+    for i in (0, 37, 99):
+        assert np.array_equal(obj.similarities(e[i : i + 1]).numpy()[0], together[i])
+    assert np.array_equal(obj.similarities(e.flip(0)).numpy()[::-1], together)
+    s = obj.exact_scale
+    q = np.round(e.numpy().astype(np.float64) * s)
+    exact = (q @ obj.codes_t.numpy().astype(np.float64)) / (s * s)
+    assert np.abs(together - exact).max() < 1e-7  # only the final scaling rounds
+    cosines = e.numpy() @ obj.codes_t.numpy() / s  # the codebook's own integers, unrounded queries
+    assert np.abs(together - cosines).max() < 3e-3  # the bound of exact_code_scale's docstring
+    assert np.sqrt(np.mean((together - cosines) ** 2)) < 1e-4
+
+
+def test_codes_that_are_not_unit_rows_are_compared_unrounded() -> None:
+    """A codebook whose rows are far from unit norm would overflow the exact integer range: the scorer then
+    keeps the padded float32 product (still batch invariant)."""
+    rng = np.random.default_rng(6)
+    enc = make_encoder(4)
+    cb = make_codebook("box", rng.normal(size=(30, 128)))
+    cb.codes = (cb.codes.astype(np.float32) * 3).astype(np.float16)
+    obj = ObjectScorer(enc, cb)
+    assert obj.exact_scale is None
+    e = torch.as_tensor(rng.normal(size=(3, 128)), dtype=torch.float32)
+    assert np.array_equal(obj.similarities(e[1:2]).numpy()[0], obj.similarities(e).numpy()[1])
+    assert np.allclose(obj.similarities(e).numpy(), e.numpy() @ cb.codes.astype(np.float32).T, atol=1e-4)
 
 
 def test_encoder_and_codebook_sizes_must_match() -> None:

@@ -198,13 +198,14 @@ def _write_atomic(path: Path, data: bytes) -> None:
 
 
 def cpu_encoder(net, sha256: str, calibration: Callable[[], np.ndarray] | None = None,
-                cache_dir: str | os.PathLike | None = None, only: str | None = None):
+                cache_dir: str | os.PathLike | None = None, only: str | None = None, probe_seconds: float = 0.3):
     """The CPU encoder of ``net`` (an ``EncoderNet``) whose weights have checksum ``sha256``, in the precision
     measured fastest for it on this machine: read from the cache (``<key>.json``, the int8 model
     ``<key>.int8.onnx``) when this machine measured it before, else probed (``calibration()``: crops for int8
     and the agreement check; default smooth random crops) and cached. ``only``: that precision without a probe
     (``$RBPOSE_DTYPE=int8``; its quantised model cached all the same). A cache that cannot be read or written
-    costs a probe, never an error."""
+    costs a probe, never an error. ``probe_seconds``: timing per candidate, batch and round (the default is what
+    a decision needs; tests of the caching pass less)."""
     from rbpose.common.paths import precision_cache_dir
 
     key, what = _cache_key(sha256)
@@ -233,7 +234,7 @@ def cpu_encoder(net, sha256: str, calibration: Callable[[], np.ndarray] | None =
         log.warning("ignoring the damaged precision cache entry %s: %s", entry_path, exc)
     if encoder is None:
         crops = calibration() if calibration is not None else None
-        probe, encoders = probe_cpu_precision(net, crops)
+        probe, encoders = probe_cpu_precision(net, crops, seconds=probe_seconds)
         log.info("encoder precision on this CPU: %s", probe.reason)
         encoder, reason = encoders[probe.chosen], probe.reason
 

@@ -143,6 +143,31 @@ def _box_down_torch(img: torch.Tensor) -> torch.Tensor:
     return torch.nn.functional.avg_pool2d(img, 2)
 
 
+def _pyramid_window(maps: np.ndarray, levels: np.ndarray, S: int, shape: tuple[int, int]) -> tuple[int, int, int, int]:
+    """The part ``(x0, y0, x1, y1)`` of a frame of ``shape`` (H, W) that the RoIs sampled from pyramid levels ≥ 1
+    read (level-0 pixels, end exclusive): their footprints (corners of each crop through its map, level-0
+    coordinates) widened by two pixels of their level, with x0, y0 multiples of 2^L and x1, y1 too or the frame's
+    edge (L the deepest level), so every 2^l block of the window is a block of the whole frame's pyramid and the
+    window's pyramid is the frame's, cut."""
+    deep = levels > 0
+    h, w = shape
+    corners = np.array([[0.0, 0.0, 1.0], [S - 1.0, 0.0, 1.0], [0.0, S - 1.0, 1.0], [S - 1.0, S - 1.0, 1.0]])
+    q = np.einsum("nij,kj->nki", maps[deep], corners)  # (n, 4, 3)
+    wq = q[..., 2]
+    if not np.all(np.isfinite(q)) or np.any(wq <= 0):  # a map the corners do not bound: the whole frame
+        return 0, 0, w, h
+    xy = q[..., :2] / wq[..., None]
+    margin = (2.0 ** (levels[deep] + 1) + 1.0)[:, None]
+    lo = (xy.min(axis=1) - margin).min(axis=0)
+    hi = (xy.max(axis=1) + margin).max(axis=0)
+    a = 2 ** int(levels.max())
+    x0, y0 = (max(0, int(np.floor(v / a)) * a) for v in lo)
+    x1, y1 = (min(n, int(np.ceil(v / a)) * a) for v, n in zip(hi, (w, h), strict=True))
+    if x1 <= x0 or y1 <= y0:  # entirely outside: any window samples black
+        return 0, 0, min(w, a), min(h, a)
+    return x0, y0, x1, y1
+
+
 def crop_rois_cv2(
     image: np.ndarray,
     K: np.ndarray,
@@ -164,10 +189,16 @@ def crop_rois_cv2(
     levels = pyramid_levels(sides, S, antialias)
     out = np.empty((len(sides), S, S, 3), dtype=np.uint8)
     pyramid: list[np.ndarray] = [np.ascontiguousarray(image)]
-    for _ in range(int(levels.max(initial=0))):
-        prev = pyramid[-1] if len(pyramid) > 1 else image.astype(np.float32)
-        pyramid.append(_box_down_numpy(prev))
-    level_maps = {int(lev): _level_maps(maps, int(lev)) for lev in np.unique(levels)}
+    x0 = y0 = 0
+    if len(sides) and int(levels.max()) > 0:  # the deeper levels only of the window the RoIs read (float32)
+        x0, y0, x1, y1 = _pyramid_window(maps, levels, S, image.shape[:2])
+        prev = image[y0:y1, x0:x1].astype(np.float32)
+        for _ in range(int(levels.max())):
+            prev = _box_down_numpy(prev)
+            pyramid.append(prev)
+    shift = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
+    level_maps = {int(lev): _level_maps(maps if lev == 0 else shift[None] @ maps, int(lev))
+                  for lev in np.unique(levels)}
     flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
     tmp = np.empty((S, S, 3), dtype=np.float32)
     warp = cv2.warpPerspective if perspective else cv2.warpAffine

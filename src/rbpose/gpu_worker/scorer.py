@@ -13,11 +13,18 @@ object's jobs. Results are returned per job, in the order given.
 Batch invariance: matrix products on CPU (MKL/oneDNN) and GPU (cuBLAS/cuDNN) pick kernels by shape, so a
 particle's code can change in the last bits with the batch it is encoded in (measured here: fully connected
 layers and the codebook matmul differ by ~1e-6 between batch sizes, convolutions do not). With
-``batch_invariant=True`` (default) the encoder and the matmul always run on fixed-size chunks of
-``chunk_rois`` rows (the convolutions unpadded, the fully connected head and the matmul on chunks zero-padded
-to ``chunk_rois`` rows), which makes every result bit-identical whatever the batch composition; the padding
-costs only head and matmul rows. ``batch_invariant=False``
-makes one call per object (results then agree to ~1e-6 in float32 and ~1e-2 in bfloat16).
+``batch_invariant=True`` (default) every result is bit-identical whatever the batch composition:
+
+- the encoder's convolutions run unpadded on chunks of ``chunk_rois`` rows and its fully connected head on
+  chunks zero-padded to ``chunk_rois`` rows (an encoder invariant by itself, int8 on ONNX Runtime, runs whole);
+- the codebook comparison on the CPU is **exact**: codes and codebook are rounded to integers at the scale of
+  :func:`exact_code_scale` (a step of 1 / 4049 for D = 128, so cosines move by ~1e-4 RMS, below the float16 step
+  of the results near 1) and held as float32, where every partial sum of their products is an integer below
+  2^24 and so exact in any summation order: one unpadded matmul for the whole batch, a 1-particle request
+  costs one row (docs/algorithm.md §12). On CUDA (float16 codes) the matmul runs on zero-padded chunks.
+
+``batch_invariant=False`` makes one call per object, unquantised (results then agree to ~1e-6 in float32 and
+~1e-2 in bfloat16).
 
 Precision: codes are held on the encoder's device, float32 on CPU (bf16 matmul output would quantise cosines
 to ~0.004, 8× coarser than the float16 results) and float16 on CUDA (tensor cores; codebooks are stored as
@@ -47,7 +54,11 @@ __all__ = [
     "ObjectScorer",
     "Scorer",
     "default_chunk_rois",
+    "exact_code_scale",
 ]
+
+EXACT_FLOAT32_INTEGER = 2**24  # every integer of magnitude up to this is exact in float32
+MAX_CODE_NORM = 1.01  # codes are unit rows; stored float16 codebooks deviate by ~1e-3
 
 
 class UnknownObjectError(KeyError):
@@ -85,6 +96,17 @@ def default_chunk_rois(device: torch.device) -> int:
     177 ms for 800 RoIs (smaller working set); chunks of 32 would cost 18.7 ms for 100 RoIs.
     """
     return 200 if device.type == "cuda" else 50
+
+
+def exact_code_scale(dim: int, max_norm: float = MAX_CODE_NORM) -> float:
+    """Scale s at which codes (rows of norm ≤ ``max_norm``, D = ``dim``) rounded to integers have exact dot
+    products in float32, whatever the summation order.
+
+    A rounded row q = round(s·x) has |q| ≤ s·|x| + √D / 2, so by Cauchy–Schwarz every partial sum of Σ q_i r_i
+    (any subset of the products, which is all a BLAS kernel ever adds) is an integer of magnitude ≤
+    (s·max_norm + √D / 2)² ≤ 2^24, exactly representable: s = ⌊(2^12 − √D / 2) / max_norm⌋ (4049 for D = 128).
+    """
+    return float(np.floor((np.sqrt(EXACT_FLOAT32_INTEGER) - 0.5 * np.sqrt(dim)) / max_norm))
 
 
 @dataclass
@@ -179,14 +201,21 @@ class ObjectScorer:
         if code_dtype is None:
             code_dtype = torch.float16 if self.device.type == "cuda" else torch.float32
         self.code_dtype = code_dtype
+        self.batch_invariant = bool(batch_invariant)
+        codes32 = codes.astype(np.float32)
+        # Exact integer comparison (module docstring): CPU float32, batch invariant, codes of bounded norm.
+        self.exact_scale: float | None = None
+        if (self.batch_invariant and self.device.type == "cpu" and code_dtype == torch.float32
+                and float(np.linalg.norm(codes32, axis=1).max()) <= MAX_CODE_NORM):
+            self.exact_scale = exact_code_scale(codes.shape[1])
+            codes32 = np.round(codes32 * np.float32(self.exact_scale))
         # (D, M) so the similarity is one (B, D) @ (D, M) product.
-        self.codes_t = torch.as_tensor(codes.astype(np.float32)).to(self.device, code_dtype).T.contiguous()
+        self.codes_t = torch.as_tensor(codes32).to(self.device, code_dtype).T.contiguous()
         if crop_method == "auto":
             crop_method = "grid_sample" if self.device.type == "cuda" else "cv2"
         if crop_method not in ("cv2", "grid_sample"):
             raise ValueError(f"crop_method must be 'auto', 'cv2' or 'grid_sample', got {crop_method!r}")
         self.crop_method: CropMethod = crop_method
-        self.batch_invariant = bool(batch_invariant)
         self.chunk_rois = int(chunk_rois) if chunk_rois is not None else default_chunk_rois(self.device)
         if self.chunk_rois <= 0:
             raise ValueError(f"chunk_rois must be positive, got {chunk_rois}")
@@ -275,6 +304,13 @@ class ObjectScorer:
         """Cosine similarities (B, M) (``code_dtype``) of unit codes (B, D) against the codebook."""
         e = codes.to(self.device, self.code_dtype)
         n = int(e.shape[0])
+        if self.exact_scale is not None:  # integer-valued float32: exact in any order, one unpadded call
+            s = self.exact_scale
+            norms = torch.linalg.vector_norm(e, dim=1, keepdim=True)
+            e = e * torch.clamp(MAX_CODE_NORM / torch.clamp(norms, min=1e-12), max=1.0)  # unit rows: unchanged
+            sims = torch.round(e * s) @ self.codes_t
+            # the rounding can lift a cosine of ~1 past 1 by ~1e-4: clamped, so a reply stays a valid cosine
+            return sims.mul_(1.0 / (s * s)).clamp_(-1.0, 1.0)
         if not self.batch_invariant or n == 0:
             return e @ self.codes_t
         C = self.chunk_rois
