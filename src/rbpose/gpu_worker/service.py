@@ -16,6 +16,7 @@ import logging
 import threading
 import time
 from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -60,6 +61,8 @@ class GpuWorker:
         self.batcher = Batcher(self.frames, self.options.policy)
         self.bad = BadInputLog(log)
         self.refinement = RefinementService(getattr(scorer, "folders", {}))
+        # One thread refines while this one scores (a track's refinements stay in order: one thread, FIFO).
+        self._refine_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="refine")
         self.depth = DepthScoring({name: (folder, scorer[name].spacing_deg)
                                    for name, folder in getattr(scorer, "folders", {}).items()})
         self.depth.load_cached()  # those missing are rendered on the first frame with depth
@@ -182,6 +185,9 @@ class GpuWorker:
 
     def _score_batch(self, batch: list[Pending]) -> None:
         t0 = time.monotonic()
+        for p in batch:  # refinements need the frame and the pose asked for, not the scores: they run meanwhile
+            if p.request.refine_from is not None:
+                p.extra["refine"] = self._refine_pool.submit(self._refine, p)
         jobs = []
         for p in batch:
             r = p.request
@@ -224,6 +230,12 @@ class GpuWorker:
         p.extra["translations"] = moved
         return moved
 
+    def _refine(self, p: Pending) -> tuple:
+        """(refined pose result or None, whether the object has a refiner, ms) of ``p``'s ``refine_from``."""
+        r, t_ref = p.request, time.monotonic()
+        refined, available = self.refinement.refine(r.track, r.object, p.frame.image, p.frame.K, r.refine_from)
+        return refined, available, (time.monotonic() - t_ref) * 1e3
+
     def _send(self, p: Pending, res, t0: float, batch_rois: int) -> None:
         r = p.request
         scored = p.extra.get("translations", r.translations)
@@ -245,9 +257,8 @@ class GpuWorker:
             timings["depth"] = (time.monotonic() - t_depth) * 1e3 + p.extra.get("on_surface_ms", 0.0)
         refined, available = None, False
         if r.refine_from is not None:
-            t_ref = time.monotonic()
-            refined, available = self.refinement.refine(r.track, r.object, p.frame.image, p.frame.K, r.refine_from)
-            timings["refine"] = (time.monotonic() - t_ref) * 1e3
+            future = p.extra.get("refine")
+            refined, available, timings["refine"] = future.result() if future is not None else self._refine(p)
         reply = ScoreReply(
             r.request_id,
             r.track,
@@ -383,6 +394,7 @@ class GpuWorker:
         finally:
             status_stop.set()
             status_thread.join(5.0)
+            self._refine_pool.shutdown(wait=True)
             for p in self.batcher.ready + self.batcher.waiting:
                 self._fail(p.reply, p.request.request_id, p.request.track, p.request.frame_id, "worker stopping")
             token.undeclare()
