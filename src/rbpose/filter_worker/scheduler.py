@@ -223,11 +223,14 @@ def _partition(requests: list[Outstanding], keep) -> tuple[list[Outstanding], li
     return kept, others
 
 
-def _worker_compute_s(reply: ScoreReply) -> float | None:
-    """The worker's own time for a reply (crop + encode + compare, s); None when it did not report it."""
-    if "encode" not in reply.timings_ms:
-        return None
+def _worker_time_s(reply: ScoreReply) -> float:
+    """The worker's own time for a reply: crop + encode + compare (s), those it reported."""
     return sum(reply.timings_ms.get(k, 0.0) for k in ("crop", "encode", "compare")) / 1e3
+
+
+def _worker_compute_s(reply: ScoreReply) -> float | None:
+    """:func:`_worker_time_s`, or None when the worker did not report its encoding (the budget's input)."""
+    return _worker_time_s(reply) if "encode" in reply.timings_ms else None
 
 
 class ModelCatalog:
@@ -545,7 +548,7 @@ class FilterScheduler:
             reply = None
         self.counters["replies"] += 1
         if reply is not None and out.plan.kind == "track":
-            w = sum(reply.timings_ms.get(k, 0.0) for k in ("crop", "encode", "compare")) / 1e3
+            w = _worker_time_s(reply)
             tr.worker_s = w if tr.worker_s is None else 0.8 * tr.worker_s + 0.2 * w
             tr.budget.observe_reply(len(out.plan.translations), t_reply - out.sent_s, _worker_compute_s(reply))
         status = None

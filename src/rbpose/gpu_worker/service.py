@@ -257,8 +257,7 @@ class GpuWorker:
             timings["depth"] = (time.monotonic() - t_depth) * 1e3 + p.extra.get("on_surface_ms", 0.0)
         refined, available = None, False
         if r.refine_from is not None:
-            future = p.extra.get("refine")
-            refined, available, timings["refine"] = future.result() if future is not None else self._refine(p)
+            refined, available, timings["refine"] = p.extra["refine"].result()  # submitted by _score_batch
         reply = ScoreReply(
             r.request_id,
             r.track,
