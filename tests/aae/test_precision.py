@@ -11,9 +11,12 @@ from rbpose.aae.model import PROFILES, EncoderNet, load_encoder
 from rbpose.aae.precision import (
     AGREEMENT_MIN,
     CANDIDATES,
+    PROBE_BATCHES,
+    PROBE_ROUNDS,
     SPEEDUP_MIN,
     choose_precision,
     cpu_encoder,
+    measured_rates,
     probe_cpu_precision,
 )
 
@@ -34,6 +37,28 @@ def test_the_rule_takes_the_fastest_candidate_that_agrees_and_pays():
     chosen, why = choose_precision({"float32": 1000.0, "bfloat16": 1500.0, "int8": 5000.0},
                                    {**agree, "int8": AGREEMENT_MIN - 0.01})
     assert chosen == "bfloat16" and "int8 refused" in why and "5,000" in why
+
+
+def test_a_candidate_far_behind_fp32_gets_one_scout_call_and_the_others_every_round():
+    # A scripted clock instead of the machine's: fp32 1,000 RoIs/s, "slow" 100 (bf16 on AVX2), "fast" 1,800 whose
+    # scout call is cold (600, above half of fp32: it stays in); "dips" scouts at 900 and then times 400 in its
+    # first round, so it is not timed again.
+    speed = {"float32": [1000.0], "slow": [100.0], "fast": [600.0, 1800.0], "dips": [900.0, 400.0, 5000.0]}
+    calls: list[tuple[str, tuple[int, ...], int]] = []
+
+    def timer(name, batches, seconds, warmup=3, min_calls=5):
+        calls.append((name, tuple(batches), min_calls))
+        rate = speed[name][min(len([c for c in calls if c[0] == name]) - 1, len(speed[name]) - 1)]
+        return {**{f"batch{b}_ms": 1000.0 * b / rate for b in batches},
+                **{f"batch{b}_rois_per_s": rate for b in batches}}
+
+    rates = measured_rates({n: n for n in speed}, seconds=0.1, timer=timer)
+    assert rates == {"float32": 1000.0, "slow": 100.0, "fast": 1800.0, "dips": 400.0}
+    scout = (PROBE_BATCHES[0],)
+    assert [c for c in calls if c[0] == "slow"] == [("slow", scout, 1)]
+    assert [c[1] for c in calls if c[0] == "fast"] == [scout] + [PROBE_BATCHES] * PROBE_ROUNDS
+    assert [c[1] for c in calls if c[0] == "dips"] == [scout, PROBE_BATCHES]
+    assert all(c[1] == PROBE_BATCHES and c[2] == 5 for c in calls if c[0] == "float32")
 
 
 def test_the_probe_measures_every_candidate_and_leaves_the_weights_exact():

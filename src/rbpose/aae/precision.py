@@ -31,8 +31,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-__all__ = ["encoder_throughput", "smooth_crops", "PrecisionProbe", "probe_cpu_precision", "choose_precision",
-           "cpu_encoder", "AGREEMENT_MIN", "SPEEDUP_MIN", "PROBE_BATCHES", "CANDIDATES"]
+__all__ = ["encoder_throughput", "measured_rates", "smooth_crops", "PrecisionProbe", "probe_cpu_precision",
+           "choose_precision", "cpu_encoder", "AGREEMENT_MIN", "SPEEDUP_MIN", "PROBE_BATCHES", "CANDIDATES"]
 
 PROBE_BATCHES = (25, 100)
 """Batch sizes timed by the probe (RoIs): the budget's floor and the default particle count."""
@@ -41,8 +41,9 @@ PROBE_ROUNDS = 3
 process's rates swing by ±25 % (session 17, five probes of one model: fp32 1,651–2,414, int8 3,282–4,175 RoIs/s)
 and an install-time probe once measured int8 only 1.15 × fp32 against 1.8 × in a longer run, so kept fp32."""
 OUT_OF_THE_RUNNING = 0.5
-"""After the first round a candidate slower than this × fp32 is not timed again: it cannot reach
-:data:`SPEEDUP_MIN` within the probe's noise (bf16 without AVX-512 BF16 or AMX: 0.1 × fp32, 1–2 s per round)."""
+"""A candidate slower than this × fp32 — in one scout call of the smaller batch (after one warm-up) before its
+first round, or in any round — is not timed further: it cannot reach :data:`SPEEDUP_MIN` within the probe's noise
+(bf16 without AVX-512 BF16 or AMX: 0.1 × fp32, 3–4 s for one full round of the fast profile on the AVX2 kind)."""
 PROBE_CROPS = 64
 """Crops on which a candidate's codes are compared with fp32's."""
 AGREEMENT_MIN = 0.995
@@ -58,19 +59,21 @@ PROBE_VERSION = 3  # 3: three rounds (session 17); a cache entry of another vers
 log = logging.getLogger("rbpose.precision")
 
 
-def encoder_throughput(encoder, batch_sizes: tuple[int, ...] = (1, 100), seconds: float = 1.0) -> dict:
-    """RoIs/s of ``encoder.encode`` on random uint8 crops for each batch size (median of repeated calls):
-    ``{"batch<B>_ms": ms, "batch<B>_rois_per_s": RoIs/s}``."""
+def encoder_throughput(encoder, batch_sizes: tuple[int, ...] = (1, 100), seconds: float = 1.0,
+                       warmup: int = 3, min_calls: int = 5) -> dict:
+    """RoIs/s of ``encoder.encode`` on random uint8 crops for each batch size (median of repeated calls: at
+    least ``min_calls`` and ``seconds`` s, after ``warmup`` calls): ``{"batch<B>_ms": ms, "batch<B>_rois_per_s":
+    RoIs/s}``."""
     out = {}
     s = encoder.input_size
     rng = np.random.default_rng(0)
     for b in batch_sizes:
         crops = torch.from_numpy(rng.integers(0, 256, (b, s, s, 3), dtype=np.uint8))
-        for _ in range(3):
+        for _ in range(warmup):
             encoder.encode(crops)
         times = []
         t_end = time.perf_counter() + seconds
-        while time.perf_counter() < t_end or len(times) < 5:
+        while time.perf_counter() < t_end or len(times) < min_calls:
             t0 = time.perf_counter()
             z = encoder.encode(crops)
             if z.is_cuda:
@@ -122,6 +125,32 @@ def candidate_encoder(name: str, net, crops: np.ndarray | None = None, int8_mode
     return Encoder(copy.deepcopy(net).float(), torch.device("cpu"), TORCH_PRECISIONS[name])
 
 
+def measured_rates(encoders: dict, seconds: float, timer: Callable[..., dict] = encoder_throughput
+                   ) -> dict[str, float]:
+    """RoIs/s of each of ``encoders`` ({candidate: encoder}, fp32 first) over one batch of each of
+    :data:`PROBE_BATCHES`: the best of :data:`PROBE_ROUNDS` interleaved rounds of ``timer`` (the signature of
+    :func:`encoder_throughput`, ``seconds`` per batch size), so that a moment of load or a cold start (ONNX
+    Runtime's first calls) does not decide. A candidate whose scout call (one batch of the smaller size, after one
+    warm-up, before its first round) or any round falls below :data:`OUT_OF_THE_RUNNING` × fp32 is not timed
+    further; its rate is that figure."""
+    rates: dict[str, float] = {}
+    small = PROBE_BATCHES[0]
+    for round_ in range(PROBE_ROUNDS):
+        for name, enc in encoders.items():
+            behind = OUT_OF_THE_RUNNING * rates["float32"] if name != "float32" else 0.0
+            if round_ == 0 and behind:
+                scout = timer(enc, (small,), seconds=0.0, warmup=1, min_calls=1)[f"batch{small}_rois_per_s"]
+                if scout < behind:
+                    rates[name] = scout
+                    continue
+            elif rates.get(name, np.inf) < behind:
+                continue
+            r = timer(enc, PROBE_BATCHES, seconds=seconds)
+            rate = sum(PROBE_BATCHES) / (sum(r[f"batch{b}_ms"] for b in PROBE_BATCHES) / 1000.0)
+            rates[name] = round(max(rate, rates.get(name, 0.0)), 1)
+    return rates
+
+
 def probe_cpu_precision(net, crops: np.ndarray | None = None, seconds: float = 0.3,
                         candidates: tuple[str, ...] = CANDIDATES) -> tuple[PrecisionProbe, dict]:
     """Time and check each candidate for ``net`` (an ``EncoderNet``) on the CPU at the current torch thread
@@ -132,7 +161,6 @@ def probe_cpu_precision(net, crops: np.ndarray | None = None, seconds: float = 0
     from rbpose.common.machine import machine_info
 
     crops = smooth_crops(net.profile.input_size).numpy() if crops is None else np.asarray(crops)
-    rates: dict[str, float] = {}
     agreement: dict[str, float] = {}
     skipped: dict[str, str] = {}
     encoders: dict = {}
@@ -148,13 +176,7 @@ def probe_cpu_precision(net, crops: np.ndarray | None = None, seconds: float = 0
             skipped[name] = why_not[:200]
             continue
         agreement[name] = round(float((encoders[name].encode(crops) * reference).sum(1).median()), 5)
-    for round_ in range(PROBE_ROUNDS):  # interleaved rounds, the best of each: a moment of load or a cold start
-        for name, enc in encoders.items():  # (ONNX Runtime's first calls) does not decide
-            if round_ > 0 and name != "float32" and rates[name] < OUT_OF_THE_RUNNING * rates["float32"]:
-                continue
-            r = encoder_throughput(enc, PROBE_BATCHES, seconds=seconds)
-            rate = sum(PROBE_BATCHES) / (sum(r[f"batch{b}_ms"] for b in PROBE_BATCHES) / 1000.0)
-            rates[name] = round(max(rate, rates.get(name, 0.0)), 1)
+    rates = measured_rates(encoders, seconds)
     chosen, reason = choose_precision(rates, agreement)
     if skipped:
         reason += "; not measured: " + ", ".join(f"{n} ({w})" for n, w in skipped.items())

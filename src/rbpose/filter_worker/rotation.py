@@ -47,6 +47,7 @@ from rbpose.common.symmetry import symmetric_angle_deg
 # Probabilities and kernel weights below this are set to 0. It keeps every product of two stored values a
 # normal float64 (> 2.2e-308): denormal arithmetic is ~50x slower on x86 and would stall the filter.
 _FLUSH = 1e-150
+_KERNELS_KEPT = 4  # diffusion widths whose full kernel table a graph keeps (M × W float64 each)
 
 __all__ = [
     "CodebookView",
@@ -122,6 +123,7 @@ class RotationGraph:
         finite = nearest[np.isfinite(nearest)]
         self.spacing_rad = float(np.median(finite)) if finite.size else math.radians(10.0)
         self._norm_cache: dict[float, float] = {}
+        self._kernel_cache: dict[float, np.ndarray] = {}
         self.reference_sigma_rad = math.radians(reference_sigma_deg)
 
     @classmethod
@@ -140,6 +142,17 @@ class RotationGraph:
             c = 1.0 + float(w.sum(axis=1).max()) if w.size else 1.0
             self._norm_cache[key] = c
         return c
+
+    def _kernel(self, sigma_rad: float) -> np.ndarray:
+        """``exp(−θ² / 2σ²)`` (M, W) of every rotation's neighbour slots, computed once per σ (a few σ kept) and
+        gathered for each step's support: the same values as computing them on the support."""
+        key = float(sigma_rad)
+        k = self._kernel_cache.get(key)
+        if k is None:
+            if len(self._kernel_cache) >= _KERNELS_KEPT:
+                self._kernel_cache.pop(next(iter(self._kernel_cache)))
+            k = self._kernel_cache[key] = np.exp(self.theta2 * (-0.5 / (key * key)))
+        return k
 
     def diffusion_operator(
         self, support: np.ndarray, sigma_rad: float, fraction: float = 1.0
@@ -160,7 +173,7 @@ class RotationGraph:
             raise ValueError(f"diffusion fraction must be in (0, 1], got {fraction!r}")
         support = np.asarray(support, dtype=np.int64)
         nbr = self.neighbours[support]  # (S, W): self first, padding points at self with weight 0
-        w = np.exp(self.theta2[support] * (-0.5 / (sigma_rad * sigma_rad)))
+        w = self._kernel(sigma_rad)[support]
         w *= fraction / self.kernel_norm(sigma_rad)
         w[w < _FLUSH] = 0.0
         w[:, 0] = 1.0 - w[:, 1:].sum(axis=1)

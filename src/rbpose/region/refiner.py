@@ -116,6 +116,7 @@ class RegionRefiner:
         self._delta = np.arange(p.positions) - (p.positions - 1) / 2.0  # contour hypotheses, in segments
         xs = self._x[None, :] - self._delta[:, None]  # (positions, segments)
         self._hf = (0.5 - p.step_amplitude * np.tanh(xs / (2.0 * p.step_slope))).astype(np.float32)  # p(fg | offset)
+        self._hist_offsets = np.asarray(p.hist_offsets_px, dtype=np.float64)
 
     # -- the pieces ---------------------------------------------------------------------------------------
     def _project(self, T: np.ndarray, K: np.ndarray, shape: tuple[int, int]):
@@ -128,16 +129,16 @@ class RegionRefiner:
         n3 = m.normals[v].astype(np.float64) @ R.T
         z = X[:, 2]
         ok = z > 1e-3
-        uv = np.stack([K[0, 0] * X[:, 0] / np.where(ok, z, 1) + K[0, 2],
-                       K[1, 1] * X[:, 1] / np.where(ok, z, 1) + K[1, 2]], axis=1)
+        zs = np.where(ok, z, 1)
+        uv = np.stack([K[0, 0] * X[:, 0] / zs + K[0, 2], K[1, 1] * X[:, 1] / zs + K[1, 2]], axis=1)
         n2 = n3[:, :2] * np.array([K[0, 0], K[1, 1]])
-        nn = np.linalg.norm(n2, axis=1)
+        nn = np.sqrt((n2 * n2).sum(axis=1))
         ok &= nn > 1e-9
         n2 = n2 / np.maximum(nn, 1e-9)[:, None]
         h, w = shape
         ok &= (uv[:, 0] >= 0) & (uv[:, 0] <= w - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= h - 1)
-        f_px = 0.5 * (K[0, 0] + K[1, 1]) / np.where(ok, z, 1)
-        return X[ok], uv[ok], n2[ok], m.fg_dist[v][ok] * f_px[ok], m.bg_dist[v][ok] * f_px[ok]
+        f_px = 0.5 * (K[0, 0] + K[1, 1]) / zs[ok]
+        return X[ok], uv[ok], n2[ok], m.fg_dist[v][ok] * f_px, m.bg_dist[v][ok] * f_px
 
     @staticmethod
     def _sample(image: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -145,9 +146,9 @@ class RegionRefiner:
         h, w = image.shape[:2]
         ij = np.rint(pts).astype(np.int64)
         u, v = ij[..., 0], ij[..., 1]
-        inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        inside = (u.view(np.uint64) < w) & (v.view(np.uint64) < h)  # a negative index wraps to a huge one
         flat = np.where(inside, v * w + u, 0)
-        return _bins(image.reshape(-1, 3)[flat]), inside
+        return _bins(np.take(image.reshape(-1, 3), flat, axis=0)), inside  # take: 2x fancy indexing
 
     def histograms(self, image: np.ndarray, K: np.ndarray, T: np.ndarray) -> ColourHistograms | None:
         """Colour histograms learned along the lines of pose ``T``: foreground inside the contour (up to
@@ -158,11 +159,11 @@ class RegionRefiner:
         X, uv, n2, fg_px, bg_px = proj
         if len(X) < self.params.min_lines:
             return None
-        off = np.asarray(self.params.hist_offsets_px)
-        fg_pts = uv[:, None, :] - off[None, :, None] * n2[:, None, :]
-        bg_pts = uv[:, None, :] + off[None, :, None] * n2[:, None, :]
-        fb, fin = self._sample(image, fg_pts)
-        bb, bin_ = self._sample(image, bg_pts)
+        off = self._hist_offsets
+        step = off[None, :, None] * n2[:, None, :]
+        bins, inside = self._sample(image, np.concatenate([uv[:, None, :] - step, uv[:, None, :] + step], axis=1))
+        k = len(off)
+        fb, fin, bb, bin_ = bins[:, :k], inside[:, :k], bins[:, k:], inside[:, k:]
         fin &= off[None, :] < 0.9 * fg_px[:, None]
         bin_ &= off[None, :] < 0.9 * bg_px[:, None]
         fgh = np.bincount(fb[fin], minlength=_BINS ** 3).astype(np.float64) + 1e-3

@@ -23,6 +23,7 @@ from rbpose.services.tools.load import (
     object_cycle,
     resolve_object_names,
     summarise_stability,
+    summarise_tracks,
     sweep_shapes,
 )
 
@@ -62,12 +63,12 @@ def test_spawned_load_run_reports_every_track(tmp_path: Path) -> None:
     assert len(tracks) == 2 and len({t["track"] for t in tracks}) == 2
     (camera,) = {t["camera"] for t in tracks}
     assert camera.endswith("-r0-cam0") and all(t["track"].startswith(camera[: -len("cam0")]) for t in tracks)
-    # Each track publishes; its measured (non-stale) rate is at most its pose rate. Over this 4 s, 320x240 run one
-    # track may stay `stale` throughout (the refinement's status rule; seen once in a fresh-clone CI run, session
-    # 9), so only one of the two must have measured poses: how well it tracks is the benchmarks' subject.
-    assert any(t["measured_rate_hz"] > 0 for t in tracks), tracks
+    # Each track publishes and is scored (measured: a pose from a reply for its own frame), at most at its pose
+    # rate; whether its poses are `ok` is how well it tracks, the benchmarks' subject (a track may stay `stale`
+    # throughout a 4 s, 320x240 run: the refinement's status rule, seen in a fresh-clone CI run, session 9).
     for t in tracks:
-        assert 0 < t["poses"] and 0 <= t["measured_rate_hz"] <= t["pose_rate_hz"] <= FPS * 1.2
+        assert 0 < t["poses"] and 0 < t["measured_rate_hz"] <= t["pose_rate_hz"] <= FPS * 1.2, tracks
+        assert 0 <= t["ok_rate_hz"] <= t["pose_rate_hz"]
         lat = t["latency_ms"]
         assert 0 < lat["p50"] <= lat["p99"] <= lat["max"] < 5000
         assert abs(t["frames_published"] - FPS * DURATION) <= 0.25 * FPS * DURATION
@@ -135,6 +136,21 @@ def test_sweep_grows_the_track_count() -> None:
     assert shapes[:3] == [(1, 1), (1, 2), (2, 1)]
     counts = [c * o for c, o in shapes]
     assert counts == sorted(counts) and set(shapes) >= {(2, 2), (1, 4), (4, 1)}
+
+
+def test_a_pose_is_measured_when_its_frame_was_scored_whatever_its_status() -> None:
+    # Four poses of one track in a 1 s window: scored and `ok`, scored but `stale` (not confirmed), scored while
+    # `lost` (a search), and one only predicted (no reply: no encode time); a fifth lies outside the window.
+    nan = float("nan")
+    poses = [PoseRecord("a", "cam", 1, 100, 30.0, "ok", 12.0), PoseRecord("a", "cam", 2, 200, 30.0, "stale", 11.0),
+             PoseRecord("a", "cam", 3, 300, 30.0, "lost", 10.0), PoseRecord("a", "cam", 4, 400, 30.0, "stale", nan),
+             PoseRecord("a", "cam", 5, 2_000_000_000, 30.0, "ok", 12.0)]
+    frames = [("cam", k, 100 * k) for k in range(1, 6)]
+    (row,), (cam,) = summarise_tracks(poses, frames, {"a": ("obj", "cam")}, (0, 1_000_000_000))
+    assert row["poses"] == 4 and row["pose_rate_hz"] == 4.0
+    assert row["measured_rate_hz"] == 3.0 and row["ok_rate_hz"] == 1.0
+    assert row["statuses"] == {"lost": 1, "ok": 1, "stale": 2}
+    assert cam["frames"] == 5 and row["frames_skipped"] == 0  # the late pose of frame 5 still counts
 
 
 def _soak_records(period_ns: int, n_periods: int, latency, rss, queue):

@@ -30,13 +30,13 @@ a different load. ``--translation-speed`` / ``--rotation-speed`` make them move.
 """
 
 from .command import add_arguments, run
-from .config import MEASURED_STATUSES, Criteria, LoadConfig, LoadError, object_cycle, resolve_object_names, sweep_shapes
+from .config import Criteria, LoadConfig, LoadError, object_cycle, resolve_object_names, sweep_shapes
 from .recorder import PoseRecord, ProcessSampler, Recorder, local_rbpose_processes
 from .runner import Deployment, first_poses, run_config
 from .summary import summarise_processes, summarise_stability, summarise_tracks, summarise_workers, verdict
 
 __all__ = [
-    "MEASURED_STATUSES", "Criteria", "Deployment", "LoadConfig", "LoadError", "PoseRecord", "ProcessSampler",
+    "Criteria", "Deployment", "LoadConfig", "LoadError", "PoseRecord", "ProcessSampler",
     "Recorder", "add_arguments", "first_poses", "local_rbpose_processes", "object_cycle", "resolve_object_names",
     "run", "run_config", "summarise_processes", "summarise_stability", "summarise_tracks", "summarise_workers",
     "sweep_shapes", "verdict",

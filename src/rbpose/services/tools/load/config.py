@@ -5,8 +5,6 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-MEASURED_STATUSES = ("initialising", "ok", "lost")
-
 
 class LoadError(ValueError):
     """A load test that cannot run as asked (bad arguments, a service that failed or never answered)."""
@@ -63,8 +61,8 @@ class LoadConfig:
 
 @dataclass(frozen=True)
 class Criteria:
-    """When a configuration holds: every track publishes measured (non-stale) poses at no less than
-    ``target_hz × (1 - rate_tolerance)`` and its latency p99 is at most ``max_p99_ms``."""
+    """When a configuration holds: every track publishes measured poses (from a scoring reply of their own
+    frame) at no less than ``target_hz × (1 - rate_tolerance)`` and its latency p99 is at most ``max_p99_ms``."""
 
     target_hz: float = 15.0
     rate_tolerance: float = 0.05
@@ -78,7 +76,7 @@ class Criteria:
         return {
             "target_hz": self.target_hz,
             "min_rate_hz": round(self.min_rate_hz, 3),
-            "rate": "measured (non-stale) poses per second, every track",
+            "rate": "measured poses (from a scoring reply of their own frame) per second, every track",
             "max_p99_ms": self.max_p99_ms,
         }
 

@@ -210,6 +210,7 @@ def _summary(rows: list[dict], poses, procs: list[dict], run: _Run, window: tupl
     return {
         "measured_rate_hz_min": min(rates) if rates else 0.0,
         "measured_rate_hz_mean": round(float(np.mean(rates)), 2) if rates else 0.0,
+        "ok_rate_hz_min": min((r["ok_rate_hz"] for r in rows), default=0.0),
         "latency_ms_p99_max": max(p99s) if p99s else None,
         "latency_ms_all": percentiles([p.latency_ms for p in poses if t0 <= p.publish_ns <= t1
                                        and p.track in run.track_info]),

@@ -7,7 +7,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from .config import MEASURED_STATUSES, Criteria
+from .config import Criteria
 from .recorder import PoseRecord
 
 
@@ -31,7 +31,9 @@ def summarise_tracks(
     """Per-track and per-camera figures over the window ``(t0, t1)`` (wall ns, publish times).
 
     ``tracks``: track -> (object, camera). A track's ``pose_rate_hz`` counts its poses published in the window,
-    ``measured_rate_hz`` only those from a scoring reply (not ``stale``); ``frames_published`` are its camera's
+    ``measured_rate_hz`` only those from a scoring reply of their own frame (the reply's encode time is in the
+    pose's latency; a frame only predicted has none), whatever their status — a `stale` pose may be measured and
+    not confirmed (lifecycle.py) — and ``ok_rate_hz`` those published `ok`; ``frames_published`` are its camera's
     frames published in the window and ``frames_skipped`` those of them without a pose of the track (a pose
     published after the window still counts: the caller waits a moment before taking the snapshot).
     """
@@ -50,7 +52,7 @@ def summarise_tracks(
     for track, (obj, cam) in sorted(tracks.items()):
         items = by_track.get(track, [])
         inside = [p for p in items if t0 <= p.publish_ns <= t1]
-        measured = [p for p in inside if p.status in MEASURED_STATUSES]
+        measured = [p for p in inside if np.isfinite(p.encode_ms)]
         cam_frames = frames_in.get(cam, set())
         posed = {p.frame_id for p in items if p.frame_id in cam_frames}
         statuses: dict[str, int] = {}
@@ -64,6 +66,7 @@ def summarise_tracks(
                 "poses": len(inside),
                 "pose_rate_hz": round(len(inside) / dur, 2),
                 "measured_rate_hz": round(len(measured) / dur, 2),
+                "ok_rate_hz": round(sum(p.status == "ok" for p in inside) / dur, 2),
                 "latency_ms": percentiles([p.latency_ms for p in inside]),
                 "frames_published": len(cam_frames),
                 "frames_with_pose": len(posed),
