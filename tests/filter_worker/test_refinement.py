@@ -12,6 +12,7 @@ from rbpose.filter_worker.params import FilterParams, ParamsError
 from rbpose.filter_worker.particles import TranslationParticles
 from rbpose.filter_worker.refinement import (
     RefinedChain,
+    published_refined,
     recentred,
     refined_covariance,
     too_uncertain,
@@ -217,3 +218,21 @@ def test_with_depth_the_range_variance_is_the_filters_and_a_vague_range_is_not_o
     assert too_uncertain(refined_covariance(filt, T, K, codebook, p), T[:3, 3], 0.2, p)
     assert not too_uncertain(refined_covariance(filt, T, K, codebook, p, measured_depth=True), T[:3, 3], 0.2, p)
     assert not too_uncertain(colour * 100, T[:3, 3], 0.2, FilterParams(ok_max_range_sigma_d=None))
+
+
+def test_the_range_rule_reads_the_covariance_along_the_ray_it_was_built_about():
+    # The covariance is built about the ray through the codebook's reference point (here 1 m straight ahead);
+    # the mesh origin sits 0.4 m to the side (a long object), on a ray 22° off. 9.5 mm along the reference ray is
+    # 0.095 d (above 0.09 d: not `ok`); read along the origin's ray it would be 8.8 mm, 0.088 d.
+    K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
+    centre = np.array([-0.4, 0.0, 0.0])
+    codebook = SimpleNamespace(center_m=centre, diameter_m=0.1)
+    T = pose_matrix(np.eye(3), np.array([0.4, 0.0, 1.0]))  # reference point at (0, 0, 1)
+    p = FilterParams(refined_lateral_px=0.3, refined_scale_px=0.285, ok_max_range_sigma_d=0.09)
+    tracker = SimpleNamespace(params=p, codebook=codebook, K=K, life=SimpleNamespace(depth_agreement=None))
+    cov = np.diag([(5e-4) ** 2, (5e-4) ** 2, 0.0095 ** 2, 1e-4, 1e-4, 1e-4])
+    sight = T[:3, 3] + centre
+    assert too_uncertain(cov, sight, 0.1, p) and not too_uncertain(cov, T[:3, 3], 0.1, p)
+    # published_refined: the contour's range σ at that point is 0.285 px of a 30 px radius, 9.5 mm: `stale`
+    _, _, published, status = published_refined(T, cov, "ok", tracker)
+    assert np.isclose(published[2, 2], 0.0095 ** 2) and status == "stale"

@@ -177,13 +177,14 @@ def refined_covariance(covariance: np.ndarray, refined: np.ndarray, K: np.ndarra
     return out
 
 
-def too_uncertain(covariance: np.ndarray, translation: np.ndarray, diameter_m: float, params: FilterParams) -> bool:
+def too_uncertain(covariance: np.ndarray, sight_point: np.ndarray, diameter_m: float, params: FilterParams) -> bool:
     """Whether a pose's own range uncertainty forbids `ok` (docs/algorithm.md §15.5): its standard deviation
-    along the line of sight (``covariance`` (6, 6) m², at ``translation`` (3,) m) above ``ok_max_range_sigma_d``
-    diameters. False when that parameter is None."""
+    along the line of sight through ``sight_point`` (3,) m, camera frame — the codebook's reference point, the
+    ray :func:`refined_covariance` builds the covariance about — (``covariance`` (6, 6) m²) above
+    ``ok_max_range_sigma_d`` diameters. False when that parameter is None."""
     if params.ok_max_range_sigma_d is None:
         return False
-    t = np.asarray(translation, dtype=np.float64)
+    t = np.asarray(sight_point, dtype=np.float64)
     ray = t / max(float(np.linalg.norm(t)), 1e-12)
     var = float(ray @ np.asarray(covariance, np.float64)[:3, :3] @ ray)
     return var > (params.ok_max_range_sigma_d * diameter_m) ** 2
@@ -199,6 +200,7 @@ def published_refined(refined: np.ndarray, covariance: np.ndarray, status: str,
     cov = refined_covariance(covariance, refined, tracker.K, cb, p,
                              measured_depth=tracker.life.depth_agreement is not None)
     translation = refined[:3, 3].copy()
-    if status == "ok" and too_uncertain(cov, translation, float(cb.diameter_m), p):
+    sight = refined[:3, :3] @ np.asarray(getattr(cb, "center_m", (0.0, 0.0, 0.0)), np.float64) + translation
+    if status == "ok" and too_uncertain(cov, sight, float(cb.diameter_m), p):
         status = "stale"  # its range is not known to the precision `ok` promises
     return matrix_to_quaternion(refined[:3, :3]), translation, cov, status

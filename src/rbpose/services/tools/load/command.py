@@ -223,8 +223,9 @@ def _brief(r: dict) -> dict:
                       for w in r["workers"]]
     out["processes"] = {p["process"]: {"cpu": p["cpu_percent_mean"], "rss_mib": p["rss_mib_max"]}
                         for p in r["processes"]}
-    out["per_track"] = {t["track"]: {"hz": t["measured_rate_hz"], "p50": t["latency_ms"]["p50"],
-                                     "p99": t["latency_ms"]["p99"], "skipped": t["frames_skipped"]}
+    out["per_track"] = {t["track"]: {"hz": t["measured_rate_hz"], "ok_hz": t["ok_rate_hz"],
+                                     "p50": t["latency_ms"]["p50"], "p99": t["latency_ms"]["p99"],
+                                     "skipped": t["frames_skipped"]}
                         for t in r["per_track"]}
     return out
 
