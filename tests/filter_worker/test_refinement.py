@@ -81,6 +81,24 @@ def test_no_refined_pose_is_counted_and_resets():
     assert not chain.contradicts(3)  # the worker could not refine: no contradiction
 
 
+def test_after_a_search_find_no_frame_is_ok_until_a_refined_pose_of_it_is_agreed():
+    # A find (a lookalike can score above the object itself): the frames before the filter first agrees with a
+    # refined pose are not `ok` — the init frame that has no refinement, a rejected one — then they may be.
+    chain = RefinedChain()
+    est = _pose()
+    assert chain.fuse(_pose((2, 0, 0)), 0.9, 1, _estimate(est), P, D, None, CENTER) and not chain.contradicts(1)
+    chain.await_agreement()
+    assert chain.pose is None and chain.contradicts(2)  # the find's own frame: scored, never refined
+    assert not chain.fuse(_pose((0, 0, 0), (0.05, 0.0, 0.8)), 0.9, 3, _estimate(est), P, D, None, CENTER)
+    assert chain.contradicts(3) and chain.contradicts(4)  # rejected, and still nothing agreed
+    assert chain.fuse(_pose((2, 0, 0)), 0.9, 5, _estimate(est), P, D, None, CENTER)
+    assert not chain.contradicts(5) and not chain.contradicts(6)
+    # a worker that cannot refine the object gives no second opinion to wait for
+    chain.await_agreement()
+    assert not chain.fuse(None, 0.0, 7, _estimate(est), P, D, None, CENTER, available=False)
+    assert not chain.contradicts(7)
+
+
 def test_translations_are_compared_at_the_reference_point():
     # same centre, rotations 10 degrees apart: the mesh origins differ by R c, the centres do not
     est = _pose((0, 0, 0), (0.0, 0.0, 0.8))

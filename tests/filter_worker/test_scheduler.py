@@ -371,6 +371,45 @@ def test_lost_track_is_searched_and_found_again():
     assert np.linalg.norm(est.translation - rig.obj.pose(fid - 1)[:3, 3]) < 0.05
 
 
+def test_a_find_of_a_track_without_a_confident_level_is_not_ok_before_a_refined_pose_of_it_is_agreed():
+    """A track that never scored confidently has no level for a find's probation to meet (lifecycle.py), so a
+    search's find — a lookalike as easily as the object — was `ok` at once, on frames no refinement had checked
+    (measured: a held-out fast scene, 524 mm off). Now no frame after a find is `ok` until the filter agrees
+    with a refined pose of it; a worker that refines, but whose refinement disagrees, keeps it so."""
+    params = FilterParams()
+    rig = Rig()
+    rig.model = SyntheticSimilarity(grid_codebook(), K, centre_sigma=0.4, scale_sigma=0.3)
+    rig.start()
+    fid = 0
+    for _ in range(params.lost_after_frames + 2 * params.search_interval_frames + 2):  # gone from the start
+        actions = rig.frame(fid)
+        for s in sends(actions):
+            actions += rig.reply(s, present=False)
+        fid += 1
+    tr = rig.sched.tracks["t1"]
+    assert tr.tracker.life.reference is None and tr.tracker.status == "lost"
+    after, agreed_from = [], None
+    for _ in range(4 * params.search_interval_frames):
+        actions = rig.frame(fid)
+        for s in sends(actions):
+            reply = rig.answer(s, present=True)
+            if s.request.refine_from is not None:  # a tracking request: the worker refines
+                reply.refine_available, reply.refined_contour = True, 0.95
+                truth = rig.obj.pose(s.request.frame_id)
+                if tr.tracker.counters["recoveries"] and sum(1 for st, _ in after if st != "lost") >= 3:
+                    reply.refined, agreed_from = truth.copy(), agreed_from or s.request.frame_id
+                else:
+                    reply.refined = truth.copy()
+                    reply.refined[0, 3] += 0.3  # off the filter's pose: rejected
+            actions += rig.sched.on_reply(s.track, s.request.request_id, reply)
+        after += [(p.status, p.frame_id) for p in poses(actions)]
+        fid += 1
+    assert tr.tracker.counters["recoveries"] >= 1 and agreed_from is not None, after
+    before = [st for st, f in after if f < agreed_from]
+    assert "ok" not in before and {"initialising", "stale"} & set(before), after
+    assert "ok" in [st for st, f in after if f >= agreed_from], after
+
+
 @pytest.mark.parametrize("lockstep", [False, True])
 def test_in_lockstep_a_search_frames_pose_goes_out_with_the_searchs_result(lockstep):
     """A lost track publishes its predicted pose of a frame it searches at once — unless the cameras are in

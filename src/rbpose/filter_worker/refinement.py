@@ -28,8 +28,10 @@ The filter and the refiner disagreeing is the signal that one of them is wrong: 
 pose was rejected (or did not converge) is not published `ok` (:meth:`RefinedChain.contradicts`; measured on
 the hard-scene benchmark, docs/algorithm.md §15.4); nor is one whose agreed refined pose found its contour
 along fewer than ``refine_ok_contour`` of its lines (the image does not confirm the outline: a lookalike, a
-slide, a wrong rotation of a plain object). A worker without the object's viewpoint model refines
-nothing and contradicts nothing. The refined pose never revives a lost track.
+slide, a wrong rotation of a plain object); nor, after a global search's find, any frame before the filter first
+agrees with a refined pose of it (:meth:`RefinedChain.await_agreement`: a lookalike can score above the object
+itself, and a track that never had a confident level has no probation to catch it). A worker without the
+object's viewpoint model refines nothing and contradicts nothing. The refined pose never revives a lost track.
 
 A published refined pose carries the contour fit's translation covariance (:func:`refined_covariance`,
 docs/algorithm.md §15.5), and is not `ok` when that covariance leaves its range vaguer than
@@ -61,6 +63,7 @@ class RefinedChain:
     rejected_frame: int | None = None  # the last frame whose refined pose was rejected or did not converge
     weak_frame: int | None = None  # the last frame agreed with a contour below refine_ok_contour
     held: int = 0  # frames in a row the chain has been held against the filter
+    awaiting: bool = False  # a search find: no frame is `ok` until a refined pose of it is agreed (or none can be)
     counts: dict[str, int] = field(default_factory=lambda: {"agreed": 0, "disagreed": 0, "held": 0, "unrefined": 0})
 
     def start_pose(self, estimate_T: np.ndarray) -> np.ndarray:
@@ -69,6 +72,13 @@ class RefinedChain:
 
     def reset(self) -> None:
         self.pose, self.accepted_frame, self.held = None, None, 0
+
+    def await_agreement(self) -> None:
+        """A global search found the track again (or for the first time): its similarity alone confirms nothing
+        — a lookalike can score above the object itself — so no frame is `ok` until the filter agrees with a
+        refined pose (module docstring)."""
+        self.reset()
+        self.awaiting = True
 
     def fuse(self, refined: np.ndarray | None, contour: float, frame_id: int, estimate, params: FilterParams,
              diameter_m: float, symmetry: dict | None, center: np.ndarray, available: bool = True,
@@ -84,6 +94,8 @@ class RefinedChain:
             self.reset()
             if available:
                 self.rejected_frame = frame_id
+            else:
+                self.awaiting = False  # the worker cannot refine this object: no second opinion to wait for
             return False
         gate_t = params.refine_gate_d * diameter_m
         c_ref = refined[:3, :3] @ center + refined[:3, 3]
@@ -97,7 +109,7 @@ class RefinedChain:
         turned = float(symmetric_angle_deg(refined[:3, :3], estimate.T_cam_obj[:3, :3], symmetry))
         if near and turned <= params.refine_gate_deg and contour >= params.refine_min_contour:
             self.pose, self.accepted_frame = np.array(refined, dtype=np.float64), frame_id
-            self.agreed_frame, self.held = frame_id, 0
+            self.agreed_frame, self.held, self.awaiting = frame_id, 0, False
             self.counts["agreed"] += 1
             if params.refine_ok_contour is not None and contour < params.refine_ok_contour:
                 self.weak_frame = frame_id
@@ -123,8 +135,9 @@ class RefinedChain:
 
     def contradicts(self, frame_id: int) -> bool:
         """Whether the refinement of ``frame_id`` was rejected, did not converge, or was agreed with a contour
-        found along fewer than ``refine_ok_contour`` of its lines (the frame is not `ok`)."""
-        return frame_id in (self.rejected_frame, self.weak_frame)
+        found along fewer than ``refine_ok_contour`` of its lines, or no refined pose was agreed since a search
+        find (:meth:`await_agreement`): the frame is not `ok`."""
+        return self.awaiting or frame_id in (self.rejected_frame, self.weak_frame)
 
 
 def recentred(particles: TranslationParticles, t_center: np.ndarray, K: np.ndarray, share: float,

@@ -558,8 +558,8 @@ class FilterScheduler:
         else:
             try:
                 if out.plan.kind == "search":
-                    _accept_search(track, tracker, reply, info.frame_id)
-                elif tracker.update(reply, info.frame_id):
+                    _accept_search(track, tr, reply, info.frame_id)
+                elif tracker.update(reply, info.frame_id) and out.plan.kind == "track":  # init: nothing refined
                     self._fuse_refined(tr, reply, info.frame_id)
             except ScoreError as exc:
                 self.refuse("score_reply", f"track {track}: {exc}")
@@ -661,10 +661,14 @@ class FilterScheduler:
         )
 
 
-def _accept_search(track: str, tracker: RBPFTracker, reply: ScoreReply, frame_id: int) -> None:
-    """Give a search reply to its tracker and log a find, or a find the depth refused."""
+def _accept_search(track: str, tr: HostedTrack, reply: ScoreReply, frame_id: int) -> None:
+    """Give a search reply to its tracker and log a find, or a find the depth refused. A find is not `ok` before
+    the filter agreed with a refined pose of it, where the track is refined (refinement.py)."""
+    tracker = tr.tracker
     refused = tracker.counters["depth_refused_finds"]
     found = tracker.accept_global_search(reply, frame_id)
+    if found and tracker.params.refine_gate_d is not None and getattr(tracker.codebook, "diameter_m", None):
+        tr.refined.await_agreement()
     if not found and tracker.counters["depth_refused_finds"] == refused:
         return
     agreement, uvz = tracker.last_find
