@@ -498,9 +498,7 @@ class FilterScheduler:
     @staticmethod
     def _refine_from(tr: HostedTrack, plan: ScoringPlan) -> np.ndarray | None:
         """The pose a tracking request asks the worker to refine (refinement on, the object's size known)."""
-        if plan.kind != "track" or tr.tracker.params.refine_gate_d is None:
-            return None
-        if getattr(tr.tracker.codebook, "diameter_m", None) is None:
+        if plan.kind != "track" or not _refined(tr.tracker):
             return None
         return tr.refined.start_pose(tr.tracker.estimate().T_cam_obj)
 
@@ -509,7 +507,7 @@ class FilterScheduler:
         """Accept or reject the reply's refined pose against the updated filter (refinement.py)."""
         tracker = tr.tracker
         p = tracker.params
-        if p.refine_gate_d is None or getattr(tracker.codebook, "diameter_m", None) is None:
+        if not _refined(tracker):
             return
         if tracker.status == "lost":
             tr.refined.reset()
@@ -661,13 +659,18 @@ class FilterScheduler:
         )
 
 
+def _refined(tracker: RBPFTracker) -> bool:
+    """Whether a track's poses are refined: the refinement is on (``refine_gate_d``) and its object's size known."""
+    return tracker.params.refine_gate_d is not None and getattr(tracker.codebook, "diameter_m", None) is not None
+
+
 def _accept_search(track: str, tr: HostedTrack, reply: ScoreReply, frame_id: int) -> None:
     """Give a search reply to its tracker and log a find, or a find the depth refused. A find is not `ok` before
     the filter agreed with a refined pose of it, where the track is refined (refinement.py)."""
     tracker = tr.tracker
     refused = tracker.counters["depth_refused_finds"]
     found = tracker.accept_global_search(reply, frame_id)
-    if found and tracker.params.refine_gate_d is not None and getattr(tracker.codebook, "diameter_m", None):
+    if found and _refined(tracker):
         tr.refined.await_agreement()
     if not found and tracker.counters["depth_refused_finds"] == refused:
         return
