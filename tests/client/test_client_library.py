@@ -53,13 +53,14 @@ def _wait_matched(pub, timeout: float = 5.0) -> None:
     assert wait_until(lambda: pub.matching_status.matching, timeout), "the subscription never matched"
 
 
-# An end marker, published last by the same session (same priority, one link, so in order): once a subscription
-# that takes it has it, every estimate before it has been handed to every subscription of the client.
+# An end marker, published last by the same session (same priority, one link, so in order). Each subscription
+# is served by a thread of its own, so one that has the marker says nothing of another: a test waits on each
+# subscription's own count of arrivals (``arrived``) before it reads what that subscription kept.
 END = estimate("end", "obj_end", "cam_end", 99)
 
 
-def _wait_for_end(sub, received: int) -> None:
-    wait_until(lambda: sub.received >= received, 10, what="the end marker")
+def _wait_arrived(sub, n: int, what: str) -> None:
+    wait_until(lambda: sub.arrived >= n, 10, what=what)
 
 
 def test_client_imports_without_torch_or_pyrender():
@@ -149,7 +150,8 @@ def test_filters_by_track_object_and_camera(bus):
             _wait_matched(p)
         for e in [*sent, END]:
             pubs[e.track].put(e.encode())
-        _wait_for_end(subs["all"], 4)
+        for name, sub in subs.items():  # every subscription but "track b" listens on all tracks' keys
+            _wait_arrived(sub, 1 if name == "track b" else 4, f"the messages of subscription {name!r}")
         seen = {name: sorted(p.track for p in iter(lambda s=s: s.get(timeout=0.1), None)) for name, s in subs.items()}
     assert seen == {"all": ["a", "b", "c", "end"], "track b": ["b"], "obj1": ["a", "c"], "cam1": ["c"],
                     "obj1 on cam0": ["a"]}
@@ -199,15 +201,16 @@ def test_callback_errors_are_contained_and_close_from_inside_works(bus, caplog):
             if est.frame_id == 2:
                 box["sub"].close()  # stop from inside the callback
 
-        box["sub"] = client.on_pose(callback)
-        witness = client.poses(track=END.track)
-        pub, end = _publisher(pub_session, "t1"), _publisher(pub_session, END.track)
+        box["sub"] = sub = client.on_pose(callback)
+        pub = _publisher(pub_session, "t1")
         _wait_matched(pub)
-        _wait_matched(end)
         for i in range(5):
             pub.put(estimate(frame_id=i).encode())
-        end.put(END.encode())
-        _wait_for_end(witness, 1)
+        wait_until(lambda: len(seen) >= 3, 10, what="frames 0-2 at the callback")
+        assert sub.closed
+        # Frames 3 and 4 reach the subscription's thread unless the undeclare (started from inside the callback,
+        # on another thread) overtook them: bounded wait, no failure if they never come.
+        wait_until(lambda: sub.arrived >= 5, 5)
     assert seen == [0, 1, 2], "poses after close() reached the callback"
     assert "pose callback failed" in caplog.text
 

@@ -54,6 +54,33 @@ def test_bad_frames_in_a_row_lose_the_track_and_ask_for_a_search_at_once():
     assert life.search_due
 
 
+def test_doubted_frames_in_a_row_lose_the_track_and_an_ok_frame_or_a_start_resets_the_count():
+    params = FilterParams(ok_margin=None, doubt_lost_frames=4)
+    life = Lifecycle(params)
+    life.start(from_outside=True)
+    assert life.doubted(True) == ()  # not measured yet: still counted (INITIALISING)
+    for _ in range(2):
+        life.measured(GOOD)
+        assert life.doubted(True) == ()
+    life.measured(GOOD)
+    assert life.doubted(False) == () and life.doubted_frames == 0  # an `ok` frame: the count starts again
+    for _ in range(3):
+        life.measured(GOOD)
+        assert life.doubted(True) == ()
+    life.measured(GOOD)
+    assert life.doubted(True) == (Outcome.LOST,)
+    assert life.phase is Phase.LOST and life.status == "lost" and life.search_due
+    assert life.doubted(True) == ()  # lost: nothing more to doubt
+    life.start(from_outside=False)
+    assert life.doubted_frames == 0 and life.phase is Phase.INITIALISING
+    never = Lifecycle(FilterParams(ok_margin=None, doubt_lost_frames=None))
+    never.start(from_outside=True)
+    for _ in range(100):
+        never.measured(GOOD)
+        assert never.doubted(True) == ()
+    assert never.phase is Phase.TRACKING
+
+
 def test_the_reference_level_is_a_running_mean_of_confident_frames():
     life = started()
     life.measured(0.90)  # the first measurement moves INITIALISING -> TRACKING without setting the level

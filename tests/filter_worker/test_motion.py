@@ -34,6 +34,21 @@ def test_constant_velocity_drift_is_damped_and_proportional_to_the_interval(rati
     np.testing.assert_allclose(velocity_from_means(np.zeros(3), 2 * v, 2 * p.frame_interval_s, p), v)
 
 
+def test_speed_noise_widens_each_axis_with_the_predicted_displacement_and_nothing_at_rest():
+    p = FilterParams(speed_noise=0.5)
+    v = np.array([12.0, 0.0, 0.02])  # px, px, m per reference interval
+    uvz = np.tile([320.0, 240.0, 1.0], (40000, 1))
+    out = predict_uvz(uvz, 2 * p.frame_interval_s, p, np.random.default_rng(0), v)
+    base = np.array([p.sigma_uv_px, p.sigma_uv_px, p.sigma_z_m]) * np.sqrt(2.0)
+    np.testing.assert_allclose((out - uvz).std(axis=0), np.hypot(base, 0.5 * 2.0 * np.abs(v)), rtol=0.03)
+    np.testing.assert_allclose((out - uvz).mean(axis=0), p.velocity_damping * 2.0 * v, atol=0.2)
+    off, still = FilterParams(), FilterParams(speed_noise=0.5)
+    a = predict_uvz(uvz[:100], DT, off, np.random.default_rng(3), v)
+    b = predict_uvz(uvz[:100], DT, still, np.random.default_rng(3), np.zeros(3))
+    c = predict_uvz(uvz[:100], DT, off, np.random.default_rng(3), np.zeros(3))
+    assert np.array_equal(b, c) and not np.array_equal(a, c)  # at rest the noise is the base noise, bit for bit
+
+
 def test_random_walk_ignores_velocity_and_depth_is_clipped():
     p = FilterParams(motion_model="random_walk", sigma_z_m=5.0)
     out = predict_uvz(np.tile([0.0, 0.0, 0.1], (1000, 1)), DT, p, np.random.default_rng(1), np.ones(3))

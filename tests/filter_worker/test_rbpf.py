@@ -613,3 +613,30 @@ def test_bad_scored_translations_are_refused():
             tracker.update(_with_depth(res, np.full(n, 0.9), bad), 1)
     assert tracker.counters["rejected_replies"] == 3
     assert tracker.update(_with_depth(res, np.full(n, 0.9), good), 1)
+
+
+def test_the_estimate_is_computed_once_per_state_and_anew_for_every_step():
+    """The scheduler asks for the estimate of one state up to three times (the refinement's start, its fusion,
+    the pose); it is computed once per state, and every step (plan, update, a re-centring by the refinement)
+    gives a fresh one equal to computing it from scratch."""
+    from rbpose.filter_worker.rbpf import estimate_pose
+
+    rng, obj, model, tracker = _box_started()
+    for k in range(3):
+        step(tracker, model, obj.pose(k), rng, k)
+    first = tracker.estimate()
+    assert tracker.estimate() is first
+    plan = tracker.plan(DT, 3)
+    predicted = tracker.estimate()
+    assert predicted is not first and tracker.estimate() is predicted
+    tracker.update(score(model, plan, obj.pose(3), rng), 3)
+    updated = tracker.estimate()
+    assert updated is not predicted
+    fresh = estimate_pose(tracker.particles, tracker.rotations, tracker.graph, tracker.K, tracker._center,
+                          tracker.params, tracker._spacing_rad, tracker.life.confidence, tracker.status, 3,
+                          tracker.codebook)
+    assert np.array_equal(updated.T_cam_obj, fresh.T_cam_obj) and np.array_equal(updated.covariance, fresh.covariance)
+    tracker.particles = tracker.particles.moved(tracker.particles.uvz + 1.0)  # replaced from outside
+    assert tracker.estimate() is not updated
+    tracker.life.predicted()  # the status changes (measured -> predicted): a new estimate, same particles
+    assert tracker.estimate().status == "stale"

@@ -410,6 +410,40 @@ def test_a_find_of_a_track_without_a_confident_level_is_not_ok_before_a_refined_
     assert "ok" in [st for st, f in after if f >= agreed_from], after
 
 
+@pytest.mark.parametrize("limit", [30, None])
+def test_a_track_its_refinement_keeps_contradicting_is_given_up_after_doubt_lost_frames_and_searched(limit):
+    """A track measured frame after frame above its thresholds but never confirmed (here: its refinement
+    disagrees on every frame) stayed `stale` for good; a consumer saw a track that neither worked nor looked
+    again (the two-host link cut in CI: 60 s of `stale` after the link came back). Now the doubt_lost_frames-th
+    doubted frame in a row loses it and a global search follows at once; with the rule off (None) it stays
+    `stale`, as before."""
+    rig = Rig(params=FilterParams(doubt_lost_frames=limit))
+    fid = rig.tracked(3)
+    tr = rig.sched.tracks["t1"]
+    statuses, searches = [], []
+    for _ in range(40):
+        actions = rig.frame(fid)
+        for s in sends(actions):
+            if s.request.support is None:
+                searches.append(fid)
+            reply = rig.answer(s, present=True)
+            if s.request.refine_from is not None:  # the worker refines, always 0.3 m off the filter: rejected
+                reply.refine_available, reply.refined_contour = True, 0.95
+                reply.refined = rig.obj.pose(s.request.frame_id).copy()
+                reply.refined[0, 3] += 0.3
+            actions += rig.sched.on_reply(s.track, s.request.request_id, reply)
+        statuses += [p.status for p in poses(actions)]
+        fid += 1
+    assert "ok" not in statuses, statuses
+    if limit is None:
+        assert set(statuses) == {"stale"} and not searches and tr.tracker.counters["doubt_losses"] == 0
+        return
+    assert statuses[:limit] == ["stale"] * limit, statuses  # the limit-th doubted frame's pose goes out stale ...
+    assert statuses[limit] in ("lost", "initialising"), statuses  # ... and the track is lost after it
+    assert searches and searches[0] == 3 + limit, (searches, statuses)  # searched on the next frame
+    assert tr.tracker.counters["doubt_losses"] >= 1
+
+
 @pytest.mark.parametrize("lockstep", [False, True])
 def test_in_lockstep_a_search_frames_pose_goes_out_with_the_searchs_result(lockstep):
     """A lost track publishes its predicted pose of a frame it searches at once — unless the cameras are in

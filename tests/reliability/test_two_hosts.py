@@ -149,6 +149,7 @@ class PoseLog:
         self.lock = threading.Lock()
         self.poses: list[tuple[float, str, int]] = []
         self.published: list[tuple[float, float]] = []  # (published, arrived), monotonic s
+        self.why: list[dict] = []  # per pose, what a failure prints of it (see two_hosts_consumer.py)
         self.thread = threading.Thread(target=self._read, daemon=True)
         self.thread.start()
 
@@ -165,6 +166,12 @@ class PoseLog:
                 with self.lock:
                     self.poses.append((d["t"], d["status"], d["frame_id"]))
                     self.published.append((published, d["t"]))
+                    self.why.append(d.get("why", {}))
+
+    def last(self, n: int = 10) -> list[tuple]:
+        """The last ``n`` poses with what the consumer said of them, for a failure's message."""
+        with self.lock:
+            return [(*p, w) for p, w in zip(self.poses[-n:], self.why[-n:], strict=True)]
 
     def between(self, t0: float, t1: float = float("inf")) -> list[tuple[float, str, int]]:
         with self.lock:
@@ -182,6 +189,16 @@ class PoseLog:
             if len(run) >= n:
                 return run[0]
         return None
+
+
+def _log_tails(tmp_path: Path, n: int = 12) -> str:
+    """The last ``n`` lines of every service log of both hosts, for a failure's message (tmp_path is gone in CI)."""
+    out = []
+    for f in sorted(tmp_path.glob("logs-*/*")):
+        if f.is_file():
+            lines = f.read_text(errors="replace").splitlines()[-n:]
+            out.append(f"--- {f.parent.name}/{f.name}\n" + "\n".join(lines))
+    return "\n".join(out)
 
 
 def _services(ups: list[subprocess.Popen]) -> dict[int, psutil.Process]:
@@ -229,7 +246,7 @@ def test_two_hosts_survive_a_2s_link_cut(hosts, tls, tmp_path, mustard_model, re
 
     # poses reach host A: the camera's frames crossed to the GPU worker on B, its replies came back
     assert wait_until(lambda: len([p for p in log.between(0) if p[1] == "ok"]) >= 10, timeout=300, step=0.5), (
-        f"no tracking across the hosts: {log.between(0)[-5:]}; logs in {tmp_path}"
+        f"no tracking across the hosts: {log.last(5)}\n{_log_tails(tmp_path)}"
     )
     time.sleep(3.0)  # all services up and steady
     services = _services(ups)
@@ -242,7 +259,7 @@ def test_two_hosts_survive_a_2s_link_cut(hosts, tls, tmp_path, mustard_model, re
     t_up = time.monotonic()
     hosts.link(up=True)
     assert wait_until(lambda: log.first_ok_after(t_up) is not None, timeout=60, step=0.05), (
-        f"tracking did not resume within 60 s of the link coming back: {log.between(t_up)[-10:]}"
+        f"tracking did not resume within 60 s of the link coming back: {log.last()}\n{_log_tails(tmp_path)}"
     )
     resume_s = log.first_ok_after(t_up) - t_up
     wait_until(lambda: log.steady_after(t_up) is not None, timeout=30, step=0.1)

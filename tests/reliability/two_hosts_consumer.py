@@ -3,7 +3,9 @@
 Joins the bus with ``--config`` (the consumer certificate where the file has a ``security`` section) and prints
 ``{"ready": true}``, then one JSON line per pose: ``{"t": <CLOCK_MONOTONIC s>, "wall_ns", "track", "status", "frame_id",
 "publish_ns"}`` (the monotonic clock is the machine's, so the test can compare it with when it cut the link;
-``publish_ns`` is when the filter published the pose, on the same machine's wall clock). SIGTERM stops it.
+``publish_ns`` is when the filter published the pose, on the same machine's wall clock; ``why``: what a failing
+test prints of the pose: confidence, particles, refined, ambiguity and whether its frame was scored). SIGTERM
+stops it.
 """
 
 from __future__ import annotations
@@ -30,7 +32,9 @@ def main() -> int:
             est = poses.get(timeout=0.2)
             if est is not None:
                 line = {"t": time.monotonic(), "wall_ns": time.time_ns(), "track": est.track, "status": est.status,
-                        "frame_id": est.frame_id, "publish_ns": est.publish_ns}
+                        "frame_id": est.frame_id, "publish_ns": est.publish_ns,
+                        "why": {"confidence": round(est.confidence, 3), "n": est.n_particles, "refined": est.refined,
+                                "ambiguity": round(est.ambiguity, 3), "scored": "worker_encode" in est.latency_ms}}
                 print(json.dumps(line), flush=True)
     return 0
 

@@ -42,9 +42,11 @@ class NotReachableError(TimeoutError):
 class PoseSubscription:
     """A live subscription to pose estimates; iterate over it (blocking or ``async for``), or :meth:`close` it.
 
-    Created by :meth:`TrackerClient.poses` / :meth:`TrackerClient.on_pose`. Counters: ``received`` estimates
-    that passed the filters, ``malformed`` payloads skipped because they did not decode, ``dropped`` estimates
-    discarded because the queue (``maxsize``) was full (the oldest goes first: a slow reader sees the newest).
+    Created by :meth:`TrackerClient.poses` / :meth:`TrackerClient.on_pose`. Counters: ``arrived`` messages on
+    the subscription's key, whatever became of them (after :meth:`close` too; each subscription is served by
+    its own thread, in the order its messages were published), ``received`` estimates that passed the filters,
+    ``malformed`` payloads skipped because they did not decode, ``dropped`` estimates discarded because the
+    queue (``maxsize``) was full (the oldest goes first: a slow reader sees the newest).
     """
 
     def __init__(
@@ -67,6 +69,7 @@ class PoseSubscription:
         self._closed = threading.Event()
         self._callback_thread: int | None = None
         self.skipped = client.bad  # the client's per-kind log of refused messages (shared by its subscriptions)
+        self.arrived = 0
         self.received = 0
         self.malformed = 0
         self.dropped = 0
@@ -79,6 +82,7 @@ class PoseSubscription:
         return self._closed.is_set()
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
+        self.arrived += 1
         if self._closed.is_set():
             return
         try:

@@ -6,8 +6,9 @@ means for the track. Its states (:class:`Phase`):
 - ``EMPTY``: not started (no pose, no box); a global search is all it can do;
 - ``INITIALISING``: started from a pose or a box, or re-initialised from a search find, not yet measured;
 - ``TRACKING``: measured at least once since the start;
-- ``LOST``: ``lost_after_frames`` bad frames in a row (or a rejected find): predicted, not scored, searched every
-  ``search_interval_frames`` frames.
+- ``LOST``: ``lost_after_frames`` bad frames in a row, ``doubt_lost_frames`` doubted ones (measured, never `ok`:
+  :meth:`Lifecycle.doubted`), or a rejected find: predicted, not scored, searched every ``search_interval_frames``
+  frames.
 
 A find of a global search while the track has a reference level (the running mean of its confident frames) is
 on **probation** for ``confirm_frames`` measured frames: it must score at least ``reference − confirm_margin``
@@ -47,6 +48,7 @@ class Event(Enum):
     BAD = "bad"  # a measured frame below it, fewer than lost_after_frames in a row
     BAD_LIMIT = "bad_limit"  # the lost_after_frames-th bad frame in a row
     REJECTED = "rejected"  # the last frame of a probation that never reached the reference level
+    DOUBT_LIMIT = "doubt_limit"  # the doubt_lost_frames-th measured frame in a row whose pose was doubted
 
 
 class Outcome(Enum):
@@ -69,6 +71,8 @@ TRANSITIONS: dict[tuple[Phase, Event], Phase] = {
     (Phase.TRACKING, Event.BAD): Phase.TRACKING,
     (Phase.TRACKING, Event.BAD_LIMIT): Phase.LOST,
     (Phase.TRACKING, Event.REJECTED): Phase.LOST,
+    (Phase.INITIALISING, Event.DOUBT_LIMIT): Phase.LOST,
+    (Phase.TRACKING, Event.DOUBT_LIMIT): Phase.LOST,
 }
 
 
@@ -115,6 +119,7 @@ class Lifecycle:
     params: FilterParams
     phase: Phase = Phase.EMPTY
     bad_frames: int = 0  # measured frames below the confidence threshold in a row
+    doubted_frames: int = 0  # measured frames in a row published without `ok` for a doubt of the pose
     probation_left: int = 0  # measured frames a find has left to reach ``reference - confirm_margin``
     reference: float | None = None  # running mean of the confident frames' similarity (the track's level)
     frames_since_search: int = 0  # predicted frames since the last global search, while lost
@@ -169,6 +174,7 @@ class Lifecycle:
         or a search find / its refinement (the reference and the probation are kept)."""
         self._go(Event.START)
         self.bad_frames = 0
+        self.doubted_frames = 0
         self.measured_last = False
         if from_outside:
             self.reference = None
@@ -215,6 +221,22 @@ class Lifecycle:
         outcomes = self._transition(confidence, depth_bad, depth_holds)
         self.confirmed = not depth_bad and self._passes_thresholds() and self.level.judge(self.confidence)
         return outcomes
+
+    def doubted(self, doubt: bool) -> tuple[Outcome, ...]:
+        """The verdict the publisher gave a measured frame: ``doubt`` when it was not published `ok` for a reason
+        that doubts the pose (``params.doubt_lost_frames``), False when it was `ok`. The ``doubt_lost_frames``-th
+        doubted frame in a row loses the track (searched at once): a track that cannot be confirmed any more
+        must look again rather than stay `stale` for good."""
+        limit = self.params.doubt_lost_frames
+        if self.phase not in (Phase.INITIALISING, Phase.TRACKING):
+            return ()
+        self.doubted_frames = self.doubted_frames + 1 if doubt else 0
+        if limit is None or self.doubted_frames < limit:
+            return ()
+        self.doubted_frames = 0
+        self._go(Event.DOUBT_LIMIT)
+        self.frames_since_search = self.params.search_interval_frames
+        return (Outcome.LOST,)
 
     def _transition(self, confidence: float, depth_bad: bool = False, depth_holds: bool = False
                     ) -> tuple[Outcome, ...]:

@@ -9,7 +9,9 @@ interval dt:
   variance grows linearly with time).
 - ``constant_velocity`` (damped): ``uvz += α · v̄ · (dt / dt_ref) + noise`` with the same noise scaling, where
   ``v̄`` is the track's mean displacement per reference interval estimated from consecutive estimates
-  (:func:`velocity_from_means`) and α the damping.
+  (:func:`velocity_from_means`) and α the damping; with ``speed_noise`` k > 0 each axis's noise std grows with
+  the displacement the velocity predicts, ``σ' = hypot(σ, k · |v̄| · dt / dt_ref)`` (a fast track's next step
+  is less certain than a slow one's).
 
 Depth is clipped to ``[min_depth_m, max_depth_m]`` so no particle ever sits behind the camera. Rotations
 diffuse on the codebook graph, linearly in time (:func:`diffusion_schedule`, :func:`diffused_rotations`).
@@ -59,8 +61,11 @@ def predict_uvz(
         raise ValueError(f"uvz must be (N, 3), got {uvz.shape}")
     ratio = interval_ratio(dt, params)
     std = motion_noise_std(dt, params, inflation)
+    moving = params.motion_model == "constant_velocity" and velocity is not None
+    if moving and params.speed_noise > 0:  # the faster the track, the less its velocity says of the next step
+        std = np.hypot(std, params.speed_noise * ratio * np.abs(np.asarray(velocity, dtype=np.float64)))
     out = uvz + rng.standard_normal(uvz.shape) * std
-    if params.motion_model == "constant_velocity" and velocity is not None:
+    if moving:
         out += params.velocity_damping * ratio * np.asarray(velocity, dtype=np.float64)
     np.clip(out[:, 2], params.min_depth_m, params.max_depth_m, out=out[:, 2])
     return out

@@ -77,6 +77,9 @@ class FilterParams:
     sigma_uv_px: float = 5.0  # image-centre noise (px) per reference interval
     sigma_z_m: float = 0.015  # depth noise (m) per reference interval
     velocity_damping: float = 0.5  # α of the damped constant-velocity model: uvz += α · Δuvz̄ per interval
+    # constant_velocity: each axis's noise std grows with the track's speed, hypot(σ, speed_noise · |Δuvz̄|) per
+    # interval (docs/algorithm.md §7); 0 = off
+    speed_noise: float = 0.0
     frame_interval_s: float = 1.0 / 30.0  # reference frame interval dt_ref (s) the noise figures refer to
     min_depth_m: float = 0.05  # particle depths are clipped to [min_depth_m, max_depth_m]
     max_depth_m: float = 10.0
@@ -163,6 +166,13 @@ class FilterParams:
     # session 14); LM-O starts from a box are `ok` at 0.3-0.8.
     ok_max_ambiguity: float | None = 0.2
     lost_after_frames: int = 5  # consecutive bad frames before the track is "lost"
+    # A track measured doubt_lost_frames frames in a row without one `ok` frame, for reasons that doubt the pose
+    # (not confirmed by the thresholds or the track's level, contradicted by the refinement or awaiting its first
+    # agreement, ambiguous; the range rule of ok_max_range_sigma_d excepted: it doubts the precision, not the
+    # pose), is given up as lost and searched for again (docs/algorithm.md §11.8); None: never. Without it such a
+    # track stays `stale` for good: on the development hard scenes (lockstep, 30 Hz) the pose was wrong at the
+    # 30th stale frame of 12 of 13 such runs and half never became `ok` again; at the 15th, 14 of 39 were right.
+    doubt_lost_frames: int | None = 30
     lost_noise_factor: float = 3.0  # translation noise multiplier while lost
 
     # --- initialisation from a 2D box (§11.2)
@@ -225,7 +235,7 @@ class FilterParams:
             if not _is_real(v) or v <= 0:
                 raise ParamsError(f"{name} must be a positive number, got {v!r}")
         floats_nonneg = ("sigma_uv_px", "sigma_z_m", "rotation_diffusion_deg", "box_uv_spread_px", "search_refine_frac",
-                         "confirm_margin")
+                         "confirm_margin", "speed_noise")
         for name in floats_nonneg:
             v = getattr(self, name)
             if not _is_real(v) or v < 0:
@@ -248,6 +258,9 @@ class FilterParams:
             raise ParamsError(
                 f"min_depth_m ({self.min_depth_m}) must be below max_depth_m ({self.max_depth_m})"
             )
+        doubt = self.doubt_lost_frames
+        if doubt is not None and (not isinstance(doubt, int) or isinstance(doubt, bool) or doubt < 1):
+            raise ParamsError(f"doubt_lost_frames must be None or a positive integer, got {doubt!r}")
         ratio = self.box_to_crop_ratio
         if ratio is not None and (not _is_real(ratio) or ratio <= 0):
             raise ParamsError(f"box_to_crop_ratio must be None or a positive number, got {ratio!r}")

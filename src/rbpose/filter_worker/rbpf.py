@@ -98,6 +98,7 @@ COUNTERS = (
     "rejected_replies",
     "degenerate_updates",
     "losses",
+    "doubt_losses",
     "recoveries",
     "global_searches",
     "search_misses",
@@ -192,7 +193,10 @@ class RBPFTracker:
         self.rotations: RotationPosterior | None = None
         self.counters: dict[str, int] = dict.fromkeys(COUNTERS, 0)
         self.life = Lifecycle(self.params)  # the track's life: docs/algorithm.md §11, lifecycle.py
+        # the side (px) of the crop at depth z (m; scalar or array) here (rbpose.common.roi.crop_side_px)
+        self._crop_side_px = lambda z: crop_side_px(z, self.camera, self.codebook)
         self.lookalikes = LookalikeMemory(self._crop_side_px)  # rejected finds' regions (lookalikes.py)
+        self._estimated: tuple[tuple, TrackEstimate] | None = None  # the last estimate and the state it is of
         self._pending: list[PendingPlan] = []  # oldest first; two only when pipelined (docs/algorithm.md §11.7)
         self._pending_search: PendingPlan | None = None
         self._box_candidates: np.ndarray | None = None
@@ -244,7 +248,8 @@ class RBPFTracker:
         uvz = np.repeat(translation_to_uvz(t, self.K)[None, :], n, axis=0)
         nearest = int(self.graph.nearest(q_allo))
         self._reset(TranslationParticles.uniform(uvz), RotationPosterior.concentrated(n, nearest))
-        self._forget_appearance()
+        self.life.start(from_outside=True)  # from outside: no reference level, no probation ...
+        self.lookalikes.clear()  # ... and nothing hidden
 
     def init_from_box(self, x: float, y: float, w: float, h: float) -> None:
         """Start from a 2D box (pixels, top-left x, y, size w × h) (docs/algorithm.md §11.2).
@@ -262,11 +267,7 @@ class RBPFTracker:
         p = self.params
         z0 = box_depth(w, h, self.camera, self.codebook, p.box_depth_spread, p.box_to_crop_ratio)
         self._init_candidates(x + 0.5 * w, y + 0.5 * h, z0, p.box_uv_spread_px, p.box_depth_spread)
-        self._forget_appearance()
-
-    def _forget_appearance(self) -> None:
-        """A start from outside (pose, box): no reference similarity, no find on probation, nothing hidden."""
-        self.life.start(from_outside=True)
+        self.life.start(from_outside=True)  # as init_from_pose
         self.lookalikes.clear()
 
     def _init_candidates(self, u: float, v: float, z: float, uv_spread_px: float, depth_spread: float) -> None:
@@ -424,7 +425,8 @@ class RBPFTracker:
         for q in newer:
             q.replay = prior_particles
         self.counters["updates"] += 1
-        self._after_measurement(scores.s_max, _depth_agreement(scores, particles.weights) if informative else None)
+        agreement = _depth_agreement(scores, particles.weights) if informative else None
+        _act_on(self, self.life.measured(scores.s_max, agreement))
         self._update_velocity()
         if self.life.lost and newer:  # nothing to measure any more: bring the state to the newest frame
             self._replay()
@@ -433,10 +435,14 @@ class RBPFTracker:
         return True
 
     def estimate(self) -> TrackEstimate:
-        """The current pose estimate (see :class:`TrackEstimate` and :func:`estimate_pose`)."""
+        """The current pose estimate (see :class:`TrackEstimate` and :func:`estimate_pose`), computed once per state:
+        every step replaces the particles and rotations (never changes them in place), so they identify it."""
         self._require_started("estimate")
-        return estimate_pose(self.particles, self.rotations, self.graph, self.K, self._center, self.params,
-                             self._spacing_rad, self.life.confidence, self.status, self._frame_id, self.codebook)
+        state = (self.particles, self.rotations, self.life.confidence, self.status, self._frame_id)
+        if self._estimated is None or not _same_state(self._estimated[0], state):
+            self._estimated = state, estimate_pose(self.particles, self.rotations, self.graph, self.K, self._center,
+                                                   self.params, self._spacing_rad, *state[2:], self.codebook)
+        return self._estimated[1]
 
     # -------------------------------------------------------------------------------------------- internals
     def _require_started(self, what: str) -> None:
@@ -479,18 +485,17 @@ class RBPFTracker:
         self.counters["predictions"] += 1
         return idx
 
-    def _after_measurement(self, confidence: float, depth_agreement: float | None = None) -> None:
-        """What a measured frame means for the track is the lifecycle's call; the filter acts on it."""
-        for outcome in self.life.measured(confidence, depth_agreement):
-            if outcome is Outcome.CONFIRMED:
-                self.counters["confirmed_finds"] += 1
-            elif outcome is Outcome.REJECTED:  # never looked like the object it was: not it
-                self.lookalikes.reject(self.particles.weights @ self.particles.uvz)
-                self.counters["rejected_finds"] += 1
-                self._velocity = np.zeros(3)
-            elif outcome is Outcome.LOST:
-                self.counters["losses"] += 1
-                self._velocity = np.zeros(3)
+    def doubted(self, doubt: bool) -> bool:
+        """The publisher's verdict on the last measured frame (``doubt``: not `ok` for a doubt of the pose,
+        :meth:`Lifecycle.doubted`). True when it lost the track."""
+        outcomes = self.life.doubted(doubt)
+        self.counters["doubt_losses"] += len(outcomes)
+        lost = _act_on(self, outcomes)
+        if lost and self._pending:  # as a loss by a measurement: the state goes to the newest frame (update)
+            self._replay()
+            self.counters["missed_replies"] += len(self._pending)
+            self._pending = []
+        return lost
 
     def _update_velocity(self) -> None:
         mean = self.particles.weights @ self.particles.uvz
@@ -535,10 +540,6 @@ class RBPFTracker:
         self._frames_have_depth = scores.depth is not None
         return scores
 
-    def _crop_side_px(self, z):
-        """Side (px) of the crop at depth ``z`` (m; scalar or array) here (:func:`rbpose.common.roi.crop_side_px`)."""
-        return crop_side_px(z, self.camera, self.codebook)
-
     def _initialise_from_scores(
         self, uvz: np.ndarray, jitter: np.ndarray, scores: Scores, frame_id: int | None, refuse: bool = True
     ) -> bool:
@@ -557,7 +558,7 @@ class RBPFTracker:
         self._reset(particles, rotations)
         self._frame_id = frame_id if frame_id is not None else self._frame_id
         self.counters["updates"] += 1
-        self._after_measurement(scores.s_max, agreement)
+        _act_on(self, self.life.measured(scores.s_max, agreement))
         self._last_mean_uvz = particles.uvz.mean(axis=0)
         return True
 
@@ -669,6 +670,27 @@ def _depth_term(scores: Scores, p: FilterParams) -> np.ndarray | float:
     if scores.depth is None or p.depth_sigma is None:
         return 0.0
     return depth_log_likelihood(scores.depth, p.depth_sigma)
+
+
+def _same_state(a: tuple, b: tuple) -> bool:
+    """Whether two (particles, rotations, confidence, status, frame id) keys are of one filter state."""
+    return a[0] is b[0] and a[1] is b[1] and a[2:] == b[2:]
+
+
+def _act_on(tracker: RBPFTracker, outcomes: tuple[Outcome, ...]) -> bool:
+    """What a measured frame (or the verdict on it) means for the track is the lifecycle's call; the filter acts
+    on its ``outcomes``. True when one of them lost the track."""
+    for outcome in outcomes:
+        if outcome is Outcome.CONFIRMED:
+            tracker.counters["confirmed_finds"] += 1
+        elif outcome is Outcome.REJECTED:  # never looked like the object it was: not it
+            tracker.lookalikes.reject(tracker.particles.weights @ tracker.particles.uvz)
+            tracker.counters["rejected_finds"] += 1
+            tracker._velocity = np.zeros(3)
+        elif outcome is Outcome.LOST:
+            tracker.counters["losses"] += 1
+            tracker._velocity = np.zeros(3)
+    return any(o in (Outcome.REJECTED, Outcome.LOST) for o in outcomes)
 
 
 def estimate_pose(

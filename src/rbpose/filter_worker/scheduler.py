@@ -563,13 +563,14 @@ class FilterScheduler:
                 self.refuse("score_reply", f"track {track}: {exc}")
                 tr.counters["errors"] += 1
                 status = "stale"
-        if tracker.status == "lost":
-            tr.in_flight = [o for o in tr.in_flight if o.plan.kind != "track"]  # nothing left to measure
         actions: list[Action] = []
         # A search reply may come after predicted poses of later frames went out: never publish backwards.
         if tracker.particles is not None and info.frame_id > tr.last_published_fid:
+            measured = reply is not None and status is None and out.plan.kind == "track"
             actions.append(self._pose(track, tr, info, status=status, t_reply=t_reply, reply=reply,
-                                      sent_s=out.sent_s))
+                                      sent_s=out.sent_s, measured=measured))
+        if tracker.status == "lost":  # lost by this reply, or by the verdict on its pose (_judged)
+            tr.in_flight = [o for o in tr.in_flight if o.plan.kind != "track"]  # nothing left to measure
         nxt, tr.next_info = tr.next_info, None
         if nxt is not None and track in self.tracks:
             self._track_frame(track, tr, nxt, actions)
@@ -595,16 +596,12 @@ class FilterScheduler:
         t_reply: float | None = None,
         reply: ScoreReply | None = None,
         sent_s: float | None = None,
+        measured: bool = False,
     ) -> PublishPose:
         t0 = time.perf_counter()  # the filter's own compute time, a measurement (not a decision)
         est = tr.tracker.estimate()
-        status = status or est.status
-        if est.status == "lost":
-            status = "lost"
+        status = _judged(tr, est, info.frame_id, status, measured)
         quaternion, translation, covariance = est.quaternion, est.translation, est.covariance
-        if status == "ok" and (tr.refined.contradicts(info.frame_id)
-                               or too_ambiguous(est.ambiguity, tr.tracker.params)):
-            status = "stale"  # the refiner and the filter disagree, or another rotation fits as well (lifecycle.py)
         refined = tr.refined.pose_for(info.frame_id) if status != "lost" else None
         if refined is not None:  # the precise pose the filter agreed with, its covariance, status (refinement.py)
             quaternion, translation, covariance, status = published_refined(refined, covariance, status, tr.tracker)
@@ -657,6 +654,23 @@ class FilterScheduler:
                 for t, tr in sorted(self.tracks.items())
             ],
         )
+
+
+def _judged(tr: HostedTrack, est, frame_id: int, status: str | None, measured: bool) -> str:
+    """The status published for ``frame_id`` from the filter's ``est`` (a TrackEstimate) and the caller's
+    ``status`` (None: the estimate's). An `ok` frame is published `stale` when the refiner and the filter disagree
+    or another rotation fits as well (lifecycle.py); a ``measured`` frame's verdict goes to the track's life, where
+    ``doubt_lost_frames`` doubted frames in a row lose it (:meth:`Lifecycle.doubted`)."""
+    if est.status == "lost":
+        return "lost"
+    status = status or est.status
+    if status == "ok" and (tr.refined.contradicts(frame_id) or too_ambiguous(est.ambiguity, tr.tracker.params)):
+        status = "stale"
+    if measured and est.status in ("ok", "stale") and tr.tracker.doubted(status != "ok"):
+        tr.refined.reset()
+        log.info("track %s: lost on frame %d, %d measured frames in a row not confirmed; searching again",
+                 tr.cmd.track, frame_id, tr.tracker.params.doubt_lost_frames)
+    return status
 
 
 def _refined(tracker: RBPFTracker) -> bool:
