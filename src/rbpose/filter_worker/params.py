@@ -170,9 +170,10 @@ class FilterParams:
     # (not confirmed by the thresholds or the track's level, contradicted by the refinement or awaiting its first
     # agreement, ambiguous; the range rule of ok_max_range_sigma_d excepted: it doubts the precision, not the
     # pose), is given up as lost and searched for again (docs/algorithm.md §11.8); None: never. Without it such a
-    # track stays `stale` for good: on the development hard scenes (lockstep, 30 Hz) the pose was wrong at the
-    # 30th stale frame of 12 of 13 such runs and half never became `ok` again; at the 15th, 14 of 39 were right.
-    doubt_lost_frames: int | None = 30
+    # track stays `stale` for good. Chosen on the development hard scenes (lockstep) among 30 / 60 / 100: pooled
+    # ADD / ADD-S AUC 58.85 / 66.03, 58.17 / 65.30, 60.89 / 68.30 against 59.62 / 66.84 without (RESULTS.md
+    # session 20): a shorter wait gives up tracks that were converging back (hidden jump, orbit, occluder kinds).
+    doubt_lost_frames: int | None = 100
     lost_noise_factor: float = 3.0  # translation noise multiplier while lost
 
     # --- initialisation from a 2D box (§11.2)
