@@ -35,10 +35,16 @@ def test_an_agreeing_refined_pose_is_accepted_and_starts_the_next_request():
     chain = RefinedChain()
     est = _pose()
     refined = _pose((5, 0, 0), (0.01, 0.0, 0.8))
-    assert np.array_equal(chain.start_pose(est), est)  # no chain yet: the filter's estimate
+    asked = []
+
+    def estimate_T():
+        asked.append(1)
+        return est
+
+    assert np.array_equal(chain.start_pose(estimate_T), est) and asked == [1]  # no chain yet: the filter's estimate
     assert chain.fuse(refined, 0.9, 7, _estimate(est), P, D, None, CENTER)
     assert np.array_equal(chain.pose_for(7), refined) and chain.pose_for(8) is None
-    assert np.array_equal(chain.start_pose(est), refined)
+    assert np.array_equal(chain.start_pose(estimate_T), refined) and asked == [1]  # the estimate not even asked
     assert chain.counts == {"agreed": 1, "disagreed": 0, "held": 0, "unrefined": 0}
 
 
@@ -54,7 +60,7 @@ def test_a_disagreeing_refined_pose_breaks_the_chain(refined, contour, why):
     assert chain.fuse(_pose((2, 0, 0)), 0.9, 1, _estimate(est), P, D, None, CENTER)
     assert not chain.fuse(refined, contour, 2, _estimate(est), P, D, None, CENTER), why
     assert chain.pose is None and chain.pose_for(2) is None and chain.counts["disagreed"] == 1
-    assert np.array_equal(chain.start_pose(est), est)
+    assert np.array_equal(chain.start_pose(lambda: est), est)
     assert chain.contradicts(2) and not chain.contradicts(1)
 
 
@@ -151,7 +157,7 @@ def test_a_chain_the_filter_agreed_with_is_held_for_a_few_frames_when_the_filter
         refined = _pose((1, 0, 0), (0.001 * fid, 0.0, 0.8))
         assert not chain.fuse(refined, 0.9, fid, away, hold, D, None, CENTER)
         assert np.array_equal(chain.pose_for(fid), refined) and chain.contradicts(fid) and not chain.agreed_on(fid)
-        assert np.array_equal(chain.start_pose(away.T_cam_obj), refined)
+        assert np.array_equal(chain.start_pose(lambda: away.T_cam_obj), refined)
     assert not chain.fuse(_pose(), 0.9, 4, away, hold, D, None, CENTER)  # held long enough: back to the filter
     assert chain.pose is None and chain.pose_for(4) is None and chain.counts["held"] == 2
     # a chain whose contour is lost is not held

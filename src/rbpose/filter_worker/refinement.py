@@ -41,6 +41,7 @@ publishes.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -66,9 +67,10 @@ class RefinedChain:
     awaiting: bool = False  # a search find: no frame is `ok` until a refined pose of it is agreed (or none can be)
     counts: dict[str, int] = field(default_factory=lambda: {"agreed": 0, "disagreed": 0, "held": 0, "unrefined": 0})
 
-    def start_pose(self, estimate_T: np.ndarray) -> np.ndarray:
-        """The pose the next request asks to refine: the chain's, else the filter's estimate (4, 4)."""
-        return np.array(self.pose if self.pose is not None else estimate_T, dtype=np.float64)
+    def start_pose(self, estimate_T: Callable[[], np.ndarray]) -> np.ndarray:
+        """The pose the next request asks to refine (4, 4): the chain's, else the filter's estimate, asked of
+        ``estimate_T`` only then (an estimate costs ~1 ms of the filter's time per frame)."""
+        return np.array(self.pose if self.pose is not None else estimate_T(), dtype=np.float64)
 
     def reset(self) -> None:
         self.pose, self.accepted_frame, self.held = None, None, 0

@@ -500,7 +500,7 @@ class FilterScheduler:
         """The pose a tracking request asks the worker to refine (refinement on, the object's size known)."""
         if plan.kind != "track" or not _refined(tr.tracker):
             return None
-        return tr.refined.start_pose(tr.tracker.estimate().T_cam_obj)
+        return tr.refined.start_pose(lambda: tr.tracker.estimate().T_cam_obj)
 
     @staticmethod
     def _fuse_refined(tr: HostedTrack, reply: ScoreReply, frame_id: int) -> None:
