@@ -191,6 +191,9 @@ class FilterParams:
     # after a global search finds the object, n_init candidates around it within ± this fraction of the crop side
     # (and ± box_depth_spread in depth) are scored on the next frame (coarse to fine); 0 = no refinement
     search_refine_frac: float = 0.3
+    # ... around the find and the next best grid cells that would be finds themselves (at least a crop side from
+    # each other), up to this many in all, the n_init candidates shared out: 1 = the find alone
+    search_refine_cells: int = 1
     # with depth: search candidates (one layer of cells) and a box start's / a find's candidates are moved onto the
     # observed surface by the scorer (docs/algorithm.md §18.5), their particles spread ± surface_depth_spread_m in z
     search_on_surface: bool = True
@@ -216,7 +219,8 @@ class FilterParams:
     def validate(self) -> None:
         """Raise :class:`ParamsError` naming the first field that is out of range."""
         ints_pos = ("n_particles", "min_particles", "n_init", "estimate_top_k", "max_modes", "lost_after_frames",
-                    "support_max_size", "max_diffusion_steps", "search_max_rois", "search_interval_frames")
+                    "support_max_size", "max_diffusion_steps", "search_max_rois", "search_interval_frames",
+                    "search_refine_cells")
         for name in ints_pos:
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:

@@ -74,7 +74,7 @@ from rbpose.filter_worker.rotation import (
     rotation_ambiguity,
     rotation_statistics,
 )
-from rbpose.filter_worker.search import search_candidates
+from rbpose.filter_worker.search import candidates_around, find_cells, search_candidates
 from rbpose.proto.camera import Intrinsics
 
 __all__ = ["RBPFTracker", "ScoringPlan", "TrackEstimate", "ScoreError", "TrackStateError", "COUNTERS"]
@@ -266,19 +266,15 @@ class RBPFTracker:
         x, y, w, h = (float(v) for v in vals)
         p = self.params
         z0 = box_depth(w, h, self.camera, self.codebook, p.box_depth_spread, p.box_to_crop_ratio)
-        self._init_candidates(x + 0.5 * w, y + 0.5 * h, z0, p.box_uv_spread_px, p.box_depth_spread)
+        self._init_candidates(np.array([[x + 0.5 * w, y + 0.5 * h, z0]]), np.array([p.box_uv_spread_px]),
+                              p.box_depth_spread)
         self.life.start(from_outside=True)  # as init_from_pose
         self.lookalikes.clear()
 
-    def _init_candidates(self, u: float, v: float, z: float, uv_spread_px: float, depth_spread: float) -> None:
-        """``n_init`` candidates (u, v) ± U(uv_spread_px), z · U(1 ± depth_spread), scored by the next plan
-        against the full codebook (see :meth:`init_from_box`)."""
-        p = self.params
-        n = p.n_init
-        uvz = np.empty((n, 3))
-        uvz[:, 0] = u + self.rng.uniform(-uv_spread_px, uv_spread_px, n)
-        uvz[:, 1] = v + self.rng.uniform(-uv_spread_px, uv_spread_px, n)
-        uvz[:, 2] = np.clip(z * self.rng.uniform(1 - depth_spread, 1 + depth_spread, n), p.min_depth_m, p.max_depth_m)
+    def _init_candidates(self, centres: np.ndarray, uv_spread_px: np.ndarray, depth_spread: float) -> None:
+        """``n_init`` candidates around ``centres`` (m, 3) (:func:`~rbpose.filter_worker.search.candidates_around`),
+        scored by the next plan against the full codebook (see :meth:`init_from_box`)."""
+        uvz = candidates_around(centres, uv_spread_px, depth_spread, self.params.n_init, self.params, self.rng)
         self._reset(TranslationParticles.uniform(uvz), None)
         self._box_candidates = uvz
 
@@ -325,10 +321,12 @@ class RBPFTracker:
             self.counters["recoveries"] += 1
         if self.params.search_refine_frac > 0:
             # Coarse to fine: the grid is off by up to half a step in centre and depth; score n_init candidates
-            # around the find against the full codebook on the next frame (like a detector box).
-            c = self.particles.weights @ self.particles.uvz
-            side = float(self._crop_side_px(c[2]))
-            self._init_candidates(c[0], c[1], c[2], self.params.search_refine_frac * side, self.params.box_depth_spread)
+            # around the find (and the next best cells, search_refine_cells) against the full codebook on the
+            # next frame (like a detector box).
+            p, c = self.params, self.particles.weights @ self.particles.uvz
+            floor = p.confidence_threshold if threshold is None else threshold  # a cell that is a find itself
+            cells = find_cells(c, uvz, scores.best, self._crop_side_px, p.search_refine_cells, floor)
+            self._init_candidates(cells, p.search_refine_frac * self._crop_side_px(cells[:, 2]), p.box_depth_spread)
         return True
 
     # ------------------------------------------------------------------------------------------------ frames
