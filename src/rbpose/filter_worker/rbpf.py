@@ -248,8 +248,7 @@ class RBPFTracker:
         uvz = np.repeat(translation_to_uvz(t, self.K)[None, :], n, axis=0)
         nearest = int(self.graph.nearest(q_allo))
         self._reset(TranslationParticles.uniform(uvz), RotationPosterior.concentrated(n, nearest))
-        self.life.start(from_outside=True)  # from outside: no reference level, no probation ...
-        self.lookalikes.clear()  # ... and nothing hidden
+        _started_from_outside(self)
 
     def init_from_box(self, x: float, y: float, w: float, h: float) -> None:
         """Start from a 2D box (pixels, top-left x, y, size w × h) (docs/algorithm.md §11.2).
@@ -268,8 +267,7 @@ class RBPFTracker:
         z0 = box_depth(w, h, self.camera, self.codebook, p.box_depth_spread, p.box_to_crop_ratio)
         self._init_candidates(np.array([[x + 0.5 * w, y + 0.5 * h, z0]]), np.array([p.box_uv_spread_px]),
                               p.box_depth_spread)
-        self.life.start(from_outside=True)  # as init_from_pose
-        self.lookalikes.clear()
+        _started_from_outside(self)
 
     def _init_candidates(self, centres: np.ndarray, uv_spread_px: np.ndarray, depth_spread: float) -> None:
         """``n_init`` candidates around ``centres`` (m, 3) (:func:`~rbpose.filter_worker.search.candidates_around`),
@@ -426,10 +424,7 @@ class RBPFTracker:
         agreement = _depth_agreement(scores, particles.weights) if informative else None
         _act_on(self, self.life.measured(scores.s_max, agreement))
         self._update_velocity()
-        if self.life.lost and newer:  # nothing to measure any more: bring the state to the newest frame
-            self._replay()
-            self.counters["missed_replies"] += len(newer)
-            self._pending = []
+        self._settle_loss()
         return True
 
     def estimate(self) -> TrackEstimate:
@@ -489,11 +484,16 @@ class RBPFTracker:
         outcomes = self.life.doubted(doubt)
         self.counters["doubt_losses"] += len(outcomes)
         lost = _act_on(self, outcomes)
-        if lost and self._pending:  # as a loss by a measurement: the state goes to the newest frame (update)
+        self._settle_loss()
+        return lost
+
+    def _settle_loss(self) -> None:
+        """A lost track has nothing left to measure: its pending plans' replies are missed and the state is
+        brought to the newest planned frame."""
+        if self.life.lost and self._pending:
             self._replay()
             self.counters["missed_replies"] += len(self._pending)
             self._pending = []
-        return lost
 
     def _update_velocity(self) -> None:
         mean = self.particles.weights @ self.particles.uvz
@@ -668,6 +668,12 @@ def _depth_term(scores: Scores, p: FilterParams) -> np.ndarray | float:
     if scores.depth is None or p.depth_sigma is None:
         return 0.0
     return depth_log_likelihood(scores.depth, p.depth_sigma)
+
+
+def _started_from_outside(tracker: RBPFTracker) -> None:
+    """A start from outside (pose, box): no reference similarity, no find on probation, nothing hidden."""
+    tracker.life.start(from_outside=True)
+    tracker.lookalikes.clear()
 
 
 def _same_state(a: tuple, b: tuple) -> bool:
