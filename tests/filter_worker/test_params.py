@@ -42,6 +42,10 @@ def test_from_dict_and_override_coerce_and_keep_the_rest():
         ({"search_threshold": 2.0}, "search_threshold"),
         ({"ok_max_ambiguity": 1.5}, "ok_max_ambiguity"),
         ({"ok_max_ambiguity": float("nan")}, "ok_max_ambiguity"),
+        ({"doubt_lost_frames": 0}, "doubt_lost_frames"),
+        ({"doubt_lost_frames": 2.5}, "doubt_lost_frames"),
+        ({"speed_noise": -0.5}, "speed_noise"),
+        ({"search_refine_cells": 0}, "search_refine_cells"),
         ({"velocity": 1.0}, "unknown"),
     ],
 )
