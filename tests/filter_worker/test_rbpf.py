@@ -640,3 +640,37 @@ def test_the_estimate_is_computed_once_per_state_and_anew_for_every_step():
     assert tracker.estimate() is not updated
     tracker.life.predicted()  # the status changes (measured -> predicted): a new estimate, same particles
     assert tracker.estimate().status == "stale"
+
+
+@pytest.mark.parametrize("cells", [1, 8])
+def test_a_find_is_refined_around_the_best_distinct_cells_so_an_object_between_them_beats_a_lookalike(cells):
+    """The encoder's similarity falls off within a tenth of a crop side, so an object between grid cells scores
+    below a lookalike sitting on one (docs/algorithm.md §11.3). Refined around the find alone (1), the track starts
+    on the lookalike; refined on a pattern around the 8 best distinct cells (the default), on the object."""
+    rng = np.random.default_rng(0)
+    tracker = _tracker(FilterParams(search_refine_cells=cells))
+    real = SyntheticSimilarity(grid_codebook(), K, centre_sigma=0.12, scale_sigma=0.12)
+    dim = SyntheticSimilarity(grid_codebook(), K, peak=0.85, centre_sigma=0.12, scale_sigma=0.12)
+    plan = tracker.global_search_plan(WIDTH, HEIGHT, 0)
+    grid = plan.translations.astype(np.float64)
+    ghost = pose_matrix(np.eye(3), grid[np.argmin(10 * np.abs(grid[:, 2] - 0.75) + np.abs(grid[:, 0] + 0.15))])
+    home = grid[np.argmin(10 * np.abs(grid[:, 2] - 0.75) + np.abs(grid[:, 0] - 0.1) + np.abs(grid[:, 1] - 0.05))]
+    uv = project_points(home[None], K)[0] + 0.12 * 1.2 * grid_codebook().diameter_m * K[0, 0] / home[2]
+    z = home[2] * 1.12  # 0.12 of a crop side off a cell in u and v, 12 % in scale
+    obj = pose_matrix(np.eye(3), np.array([(uv[0] - K[0, 2]) * z / K[0, 0], (uv[1] - K[1, 2]) * z / K[1, 1], z]))
+
+    def scene(p):
+        full = np.maximum(dim.similarities(p.translations, ghost, rng), real.similarities(p.translations, obj, rng))
+        return scores_from_similarities(full, p.support, p.top_k)
+
+    reply = scene(plan)
+    near = np.argsort(np.linalg.norm(grid - obj[:3, 3], axis=1))[:8]
+    assert reply.best[near].max() < 0.5 < 0.75 < reply.best.max()  # the grid's find is the lookalike
+    assert tracker.accept_global_search(reply, 0)
+    for k in range(1, 6):
+        tracker.update(scene(tracker.plan(DT, k)), k)
+    t = tracker.estimate().translation
+    if cells == 1:
+        assert np.linalg.norm(t - ghost[:3, 3]) < 0.01
+    else:
+        assert np.linalg.norm(t - obj[:3, 3]) < 0.01 and tracker.status == "ok"

@@ -3,27 +3,41 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from rbpose.filter_worker.params import FilterParams
-from rbpose.filter_worker.search import candidates_around, find_cells
+from rbpose.filter_worker.search import candidates_around, pattern_around, refine_cells
 
 
 def side(z):
     return 100.0 / np.asarray(z)  # px: 100 px at 1 m
 
 
-def test_a_find_is_refined_alone_by_default_and_with_the_best_distinct_cells_that_would_be_finds():
-    find = np.array([100.0, 100.0, 1.0])
-    uvz = np.array([[100, 100, 1.0], [150, 100, 1.0], [400, 300, 1.0], [200, 400, 0.5], [600, 50, 1.0],
-                    [420, 310, 1.0]])
-    best = np.array([0.90, 0.89, 0.86, 0.80, 0.70, 0.88])
-    assert np.array_equal(find_cells(find, uvz, best, side, 1, 0.75), find[None])
-    cells = find_cells(find, uvz, best, side, 3, 0.75)
-    # cell 1 is within a crop side (100 px) of the find; cell 5 (0.88) beats cell 2 (0.86), 21 px from it
-    assert np.array_equal(cells, np.array([find, uvz[5], uvz[3]]))
-    cells = find_cells(find, uvz, best, side, 5, 0.75)
-    assert len(cells) == 3  # cell 4 is below the floor
-    assert len(find_cells(find, uvz, best, side, 5, 0.95)) == 1
+def test_refined_cells_are_the_best_distinct_in_the_image_or_in_depth_and_never_hidden_ones():
+    uvz = np.array([[100, 100, 1.0], [130, 100, 1.0], [100, 100, 0.5], [400, 300, 1.0], [420, 310, 1.0],
+                    [600, 50, 1.0], [300, 300, 1.0]])
+    best = np.array([0.90, 0.89, 0.88, 0.86, 0.87, 0.70, -1.0])
+    # cell 1 is 30 px from cell 0 at its depth (half a crop side is 50 px): the same place; cell 2 is that place
+    # at half the depth, another hypothesis (a zoomed-in view); cell 3 is 22 px from cell 4, which beats it
+    assert list(refine_cells(uvz, best, side, 8, 0.2)) == [0, 2, 4, 5]
+    assert list(refine_cells(uvz, best, side, 2, 0.2)) == [0, 2]
+    assert list(refine_cells(uvz, best, side, 8, 1.0)) == [0, 4, 5]  # depth ignored: the zoomed view suppressed
+    assert -1.0 not in best[refine_cells(uvz, best, side, 8, 0.2)]  # a hidden cell (similarity -1) never refined
+
+
+def test_the_pattern_is_three_by_three_points_a_step_of_the_crop_side_apart_at_three_depths():
+    cells = np.array([[100.0, 200.0, 1.0], [300.0, 50.0, 2.0]])
+    pts = pattern_around(cells, np.array([100.0, 50.0]), np.array([0.3, 0.15]), 0.1, 3)
+    assert pts.shape == (54, 3)
+    a, b = pts[:27], pts[27:]
+    assert np.allclose(sorted(set(a[:, 0])), [90, 100, 110]) and np.allclose(sorted(set(a[:, 1])), [190, 200, 210])
+    assert np.allclose(sorted(set(np.round(a[:, 2], 9))), [0.8, 1.0, 1.2])
+    assert np.allclose(sorted(set(b[:, 0])), [295, 300, 305])
+    assert np.allclose(sorted(set(np.round(b[:, 2], 9))), [1.8, 2, 2.2])
+    flat = pattern_around(cells[:1], np.array([100.0]), np.array([0.3]), 0.1, 1)
+    assert flat.shape == (9, 3) and np.all(flat[:, 2] == 1.0)  # with depth: one layer, the scorer moves it
+    with pytest.raises(ValueError, match="n_depths"):
+        pattern_around(cells, np.array([100.0, 50.0]), np.array([0.3, 0.15]), 0.1, 2)
 
 
 def test_candidates_are_shared_out_over_the_cells_and_one_cell_draws_as_a_box_does():

@@ -191,8 +191,8 @@ class FilterParams:
     # after a global search finds the object, n_init candidates around it within ± this fraction of the crop side
     # (and ± box_depth_spread in depth) are scored on the next frame (coarse to fine); 0 = no refinement
     search_refine_frac: float = 0.3
-    # ... around the find and the next best grid cells that would be finds themselves (at least a crop side from
-    # each other), up to this many in all, the n_init candidates shared out: 1 = the find alone
+    # ... or, above 1: a regular pattern (9 points × 3 depths; 9 with depth) around each of the this many best
+    # distinct grid cells (apart in the image or in depth), the rest of n_init around the find (search.py)
     search_refine_cells: int = 1
     # with depth: search candidates (one layer of cells) and a box start's / a find's candidates are moved onto the
     # observed surface by the scorer (docs/algorithm.md §18.5), their particles spread ± surface_depth_spread_m in z

@@ -74,7 +74,7 @@ from rbpose.filter_worker.rotation import (
     rotation_ambiguity,
     rotation_statistics,
 )
-from rbpose.filter_worker.search import candidates_around, find_cells, search_candidates
+from rbpose.filter_worker.search import REFINE_STEP, candidates_around, pattern_around, refine_cells, search_candidates
 from rbpose.proto.camera import Intrinsics
 
 __all__ = ["RBPFTracker", "ScoringPlan", "TrackEstimate", "ScoreError", "TrackStateError", "COUNTERS"]
@@ -265,14 +265,14 @@ class RBPFTracker:
         x, y, w, h = (float(v) for v in vals)
         p = self.params
         z0 = box_depth(w, h, self.camera, self.codebook, p.box_depth_spread, p.box_to_crop_ratio)
-        self._init_candidates(np.array([[x + 0.5 * w, y + 0.5 * h, z0]]), np.array([p.box_uv_spread_px]),
-                              p.box_depth_spread)
+        self._set_candidates(candidates_around(np.array([[x + 0.5 * w, y + 0.5 * h, z0]]),
+                                               np.array([p.box_uv_spread_px]), p.box_depth_spread, p.n_init, p,
+                                               self.rng))
         _started_from_outside(self)
 
-    def _init_candidates(self, centres: np.ndarray, uv_spread_px: np.ndarray, depth_spread: float) -> None:
-        """``n_init`` candidates around ``centres`` (m, 3) (:func:`~rbpose.filter_worker.search.candidates_around`),
-        scored by the next plan against the full codebook (see :meth:`init_from_box`)."""
-        uvz = candidates_around(centres, uv_spread_px, depth_spread, self.params.n_init, self.params, self.rng)
+    def _set_candidates(self, uvz: np.ndarray) -> None:
+        """Candidates ``uvz`` (n, 3) the next plan scores against the full codebook (an "init" plan; see
+        :meth:`init_from_box`)."""
         self._reset(TranslationParticles.uniform(uvz), None)
         self._box_candidates = uvz
 
@@ -318,14 +318,30 @@ class RBPFTracker:
         if was_lost and self.life.phase is Phase.TRACKING:
             self.counters["recoveries"] += 1
         if self.params.search_refine_frac > 0:
-            # Coarse to fine: the grid is off by up to half a step in centre and depth; score n_init candidates
-            # around the find (and the next best cells, search_refine_cells) against the full codebook on the
-            # next frame (like a detector box).
-            p, c = self.params, self.particles.weights @ self.particles.uvz
-            floor = p.confidence_threshold if threshold is None else threshold  # a cell that is a find itself
-            cells = find_cells(c, uvz, scores.best, self._crop_side_px, p.search_refine_cells, floor)
-            self._init_candidates(cells, p.search_refine_frac * self._crop_side_px(cells[:, 2]), p.box_depth_spread)
+            self._refine_find(uvz, jitter, scores, pending.plan.on_surface)
         return True
+
+    def _refine_find(self, uvz: np.ndarray, jitter: np.ndarray, scores: Scores, on_surface: bool) -> None:
+        """Coarse to fine (docs/algorithm.md §11.3): the grid is off by up to half a step in centre and depth, so the
+        next frame scores ``n_init`` candidates against the full codebook (like a detector box's): a regular pattern
+        around each of the ``search_refine_cells`` best distinct grid cells (:func:`refine_cells`,
+        :func:`pattern_around`), the rest drawn around the find (± ``search_refine_frac`` of the crop side,
+        × U(1 ± ``box_depth_spread``)). ``uvz`` (C, 3) and ``jitter`` (C, 3) the scored grid and its half-widths."""
+        p, c = self.params, self.particles.weights @ self.particles.uvz
+        n_depths = 1 if on_surface else 3
+        k = min(p.search_refine_cells, p.n_init // (9 * n_depths)) if p.search_refine_cells > 1 else 0
+        parts = []
+        if k > 0:
+            gaps = np.diff(np.log(np.sort(np.asarray(p.search_depths_m, np.float64))))
+            idx = refine_cells(uvz, scores.best, self._crop_side_px, k, 0.5 * gaps.min() if gaps.size else 0.1)
+            cells = uvz[idx]
+            parts.append(pattern_around(cells, self._crop_side_px(cells[:, 2]), jitter[idx, 2] / cells[:, 2],
+                                        REFINE_STEP, n_depths))
+        rest = p.n_init - sum(len(q) for q in parts)
+        if rest > 0:
+            parts.append(candidates_around(c[None], p.search_refine_frac * self._crop_side_px(c[None, 2]),
+                                           p.box_depth_spread, rest, p, self.rng))
+        self._set_candidates(np.concatenate(parts))
 
     # ------------------------------------------------------------------------------------------------ frames
     def plan(

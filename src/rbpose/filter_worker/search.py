@@ -16,7 +16,12 @@ import numpy as np
 from rbpose.common.roi import search_grid
 from rbpose.filter_worker.params import FilterParams
 
-__all__ = ["candidates_around", "find_cells", "search_candidates"]
+__all__ = ["REFINE_STEP", "candidates_around", "pattern_around", "refine_cells", "search_candidates"]
+
+# The refinement pattern's step (fraction of the crop side): the encoder's similarity at the true pose falls from
+# ~0.95 to ~0.85 at 0.05 of a crop side off and to ~0.7 at 0.1 (measured on the hard-scene caches, session 21), so
+# points 0.1 apart leave any object inside a cell within 0.05 of one of them.
+REFINE_STEP = 0.1
 
 
 def search_candidates(width: int, height: int, params: FilterParams, crop_side_px, on_surface: bool
@@ -34,23 +39,48 @@ def search_candidates(width: int, height: int, params: FilterParams, crop_side_p
                        params.search_max_rois)
 
 
-def find_cells(find_uvz: np.ndarray, uvz: np.ndarray, best: np.ndarray, crop_side_px, k: int, floor: float
-               ) -> np.ndarray:
-    """The centres (m ≤ k, 3) (u px, v px, z m) a search's find is refined around on the next frame
-    (docs/algorithm.md §11.3): the find itself ``find_uvz`` (3,) (its particles' mean), then the best other grid
-    cells — candidates ``uvz`` (C, 3) of best similarity ``best`` (C,) at least ``floor`` — whose image centre is
-    farther than the crop side (``crop_side_px(z)``) from every centre kept. A lookalike can top the coarse grid
-    while the object, a cell or two behind it, scores higher once its crop is centred and scaled."""
-    centres = [np.asarray(find_uvz, dtype=np.float64)]
-    if k <= 1:
-        return np.array(centres)
-    for i in np.argsort(-np.asarray(best), kind="stable"):
-        if best[i] < floor or len(centres) >= k:
+def refine_cells(uvz: np.ndarray, best: np.ndarray, crop_side_px, k: int, depth_sep: float) -> np.ndarray:
+    """Indices (m ≤ k,) of the grid cells a search's find is refined around on the next frame (docs/algorithm.md
+    §11.3), best first: candidates ``uvz`` (C, 3) (u px, v px, z m) of best similarity ``best`` (C,), each kept
+    unless a kept cell is both nearer in the image than half the smaller crop side (``crop_side_px(z)``) and
+    within ``depth_sep`` in log-depth of it. Cells the rejection memory hid (similarity -1) are never kept.
+
+    Why depth counts: a grid cell is off by up to half a step in centre and scale, and the encoder's similarity
+    falls from ~0.95 to ~0.6 over a tenth of a crop side or ~15 % of scale (measured on the hard scenes, session
+    21), so the cell on the object often ranks below a lookalike, or below a zoomed-in view of the object itself
+    at another depth of the same place; suppressing by image position alone dropped the cell at the right depth."""
+    best = np.asarray(best, dtype=np.float64)
+    log_z, kept = np.log(uvz[:, 2]), []
+    for i in np.argsort(-best, kind="stable"):
+        if len(kept) >= k or best[i] <= -1.0:
             break
-        near = [np.hypot(*(uvz[i, :2] - c[:2])) <= min(crop_side_px(uvz[i, 2]), crop_side_px(c[2])) for c in centres]
+        near = [np.hypot(*(uvz[i, :2] - uvz[j, :2])) <= 0.5 * min(crop_side_px(uvz[i, 2]), crop_side_px(uvz[j, 2]))
+                and abs(log_z[i] - log_z[j]) <= depth_sep for j in kept]
         if not any(near):
-            centres.append(np.asarray(uvz[i], dtype=np.float64))
-    return np.array(centres)
+            kept.append(int(i))
+    return np.array(kept, dtype=np.int64)
+
+
+def pattern_around(cells: np.ndarray, sides_px: np.ndarray, depth_half: np.ndarray, step: float, n_depths: int
+                   ) -> np.ndarray:
+    """Candidates (m · 9 · n_depths, 3) on a regular pattern around each of ``cells`` (m, 3) (u px, v px, z m):
+    u and v at -1, 0, +1 × ``step`` × the cell's crop side ``sides_px`` (m,), crossed with ``n_depths`` (1 or 3)
+    depths z · (1 + d · 2/3 · ``depth_half`` (m,)), d in (-1, 0, 1) (one depth: the cell's). With ``step`` 0.1 and
+    the grid's half-gap in depth, a cell's best pattern point is within 0.05 of a crop side and ~7 % of scale of
+    any object inside the cell."""
+    cells = np.atleast_2d(np.asarray(cells, dtype=np.float64))
+    d = np.array([-1.0, 0.0, 1.0]) if n_depths == 3 else np.zeros(1)
+    if n_depths not in (1, 3):
+        raise ValueError(f"n_depths must be 1 or 3, got {n_depths!r}")
+    a, b, c = np.meshgrid([-1.0, 0.0, 1.0], [-1.0, 0.0, 1.0], d, indexing="ij")
+    offs = np.stack([a.ravel(), b.ravel(), c.ravel()], axis=1)  # (9 · n_depths, 3)
+    s = np.asarray(sides_px, np.float64).reshape(-1, 1) * step
+    h = np.asarray(depth_half, np.float64).reshape(-1, 1) * (2.0 / 3.0)
+    out = np.empty((cells.shape[0], offs.shape[0], 3))
+    out[..., 0] = cells[:, :1] + offs[:, 0] * s
+    out[..., 1] = cells[:, 1:2] + offs[:, 1] * s
+    out[..., 2] = cells[:, 2:3] * (1.0 + offs[:, 2] * h)
+    return out.reshape(-1, 3)
 
 
 def candidates_around(centres: np.ndarray, uv_spread_px: np.ndarray, depth_spread: float, n: int,
