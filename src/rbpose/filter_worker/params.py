@@ -191,9 +191,11 @@ class FilterParams:
     # after a global search finds the object, n_init candidates around it within ± this fraction of the crop side
     # (and ± box_depth_spread in depth) are scored on the next frame (coarse to fine); 0 = no refinement
     search_refine_frac: float = 0.3
-    # ... or, above 1: a regular pattern (9 points × 3 depths; 9 with depth) around each of the this many best
-    # distinct grid cells (apart in the image or in depth), the rest of n_init around the find (search.py)
-    search_refine_cells: int = 1
+    # ... or, above 1: on a regular pattern (9 points × 3 depths; 9 with depth) around each of this many best
+    # distinct grid cells (apart in the image or in depth), the rest of n_init around the find (search.py). 8:
+    # `rbpose bench search` right finds 79 → 94 of 244 (4: 92, 11: 88); hard scenes development 60.89 / 68.30 →
+    # 59.74 / 68.09, held-out 46.90 / 54.99 → 51.14 / 59.20 (session 21). 1 = the find alone
+    search_refine_cells: int = 8
     # with depth: search candidates (one layer of cells) and a box start's / a find's candidates are moved onto the
     # observed surface by the scorer (docs/algorithm.md §18.5), their particles spread ± surface_depth_spread_m in z
     search_on_surface: bool = True

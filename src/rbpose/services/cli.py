@@ -44,7 +44,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "codebook": ("jobs.codebook", "rebuild the rotation codebook of a model folder"),
     "model": ("jobs.model", "model folder tools (report)"),
     "protocol": ("jobs.protocol", "write the protocol document and JSON Schemas (from the message declarations)"),
-    "bench": ("bench", "benchmarks (JSON): bus, render, encoder, score, gpu, filter, link"),
+    "bench": ("bench", "benchmarks (JSON): bus, render, encoder, score, gpu, filter, accuracy, refiner, link, "
+                        "confidence, search"),
 }
 
 
