@@ -81,6 +81,40 @@ def test_doubted_frames_in_a_row_lose_the_track_and_an_ok_frame_or_a_start_reset
     assert never.phase is Phase.TRACKING
 
 
+def test_a_find_never_ok_within_find_ok_frames_is_rejected_and_one_ok_frame_leaves_it_to_the_doubt_rule():
+    params = FilterParams(ok_margin=None, doubt_lost_frames=10, find_ok_frames=3, confirm_frames=0)
+    life = Lifecycle(params)
+    life.start(from_outside=True)
+    life.measured(GOOD)
+    for _ in range(5):  # started from outside: no find to reject, the doubt rule's count goes on
+        assert life.doubted(True) == ()
+    life.start(from_outside=False)  # a search find
+    life.found()
+    for _ in range(2):
+        life.measured(GOOD)
+        assert life.doubted(True) == ()
+    life.measured(GOOD)
+    assert life.doubted(True) == (Outcome.REJECTED,)  # the caller hides its region (rbpf._act_on)
+    assert life.phase is Phase.LOST and life.search_due and not life.unconfirmed_find
+    life.start(from_outside=False)
+    life.found()
+    life.measured(GOOD)
+    assert life.doubted(False) == ()  # `ok` once: the find is the object
+    for _ in range(9):
+        life.measured(GOOD)
+        assert life.doubted(True) == ()
+    life.measured(GOOD)
+    assert life.doubted(True) == (Outcome.LOST,)  # the doubt rule's limit, a plain loss
+    off = Lifecycle(params.override(find_ok_frames=None))
+    off.start(from_outside=False)
+    off.found()
+    for _ in range(9):
+        off.measured(GOOD)
+        assert off.doubted(True) == ()
+    off.measured(GOOD)
+    assert off.doubted(True) == (Outcome.LOST,)
+
+
 def test_the_reference_level_is_a_running_mean_of_confident_frames():
     life = started()
     life.measured(0.90)  # the first measurement moves INITIALISING -> TRACKING without setting the level

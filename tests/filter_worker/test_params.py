@@ -44,6 +44,7 @@ def test_from_dict_and_override_coerce_and_keep_the_rest():
         ({"ok_max_ambiguity": float("nan")}, "ok_max_ambiguity"),
         ({"doubt_lost_frames": 0}, "doubt_lost_frames"),
         ({"doubt_lost_frames": 2.5}, "doubt_lost_frames"),
+        ({"find_ok_frames": 0}, "find_ok_frames"),
         ({"speed_noise": -0.5}, "speed_noise"),
         ({"search_refine_cells": 0}, "search_refine_cells"),
         ({"velocity": 1.0}, "unknown"),

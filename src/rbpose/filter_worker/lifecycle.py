@@ -7,8 +7,8 @@ means for the track. Its states (:class:`Phase`):
 - ``INITIALISING``: started from a pose or a box, or re-initialised from a search find, not yet measured;
 - ``TRACKING``: measured at least once since the start;
 - ``LOST``: ``lost_after_frames`` bad frames in a row, ``doubt_lost_frames`` doubted ones (measured, never `ok`:
-  :meth:`Lifecycle.doubted`), or a rejected find: predicted, not scored, searched every ``search_interval_frames``
-  frames.
+  :meth:`Lifecycle.doubted`), or a rejected find (its probation failed, or ``find_ok_frames`` doubted frames
+  before its first `ok`): predicted, not scored, searched every ``search_interval_frames`` frames.
 
 A find of a global search while the track has a reference level (the running mean of its confident frames) is
 on **probation** for ``confirm_frames`` measured frames: it must score at least ``reference − confirm_margin``
@@ -47,7 +47,7 @@ class Event(Enum):
     CONFIDENT = "confident"  # a measured frame at or above the confidence threshold, or held by its depth
     BAD = "bad"  # a measured frame below it, fewer than lost_after_frames in a row
     BAD_LIMIT = "bad_limit"  # the lost_after_frames-th bad frame in a row
-    REJECTED = "rejected"  # the last frame of a probation that never reached the reference level
+    REJECTED = "rejected"  # a probation's last frame below the reference level, or a find's find_ok_frames-th doubt
     DOUBT_LIMIT = "doubt_limit"  # the doubt_lost_frames-th measured frame in a row whose pose was doubted
 
 
@@ -120,6 +120,7 @@ class Lifecycle:
     phase: Phase = Phase.EMPTY
     bad_frames: int = 0  # measured frames below the confidence threshold in a row
     doubted_frames: int = 0  # measured frames in a row published without `ok` for a doubt of the pose
+    unconfirmed_find: bool = False  # a search find not yet published `ok` (find_ok_frames)
     probation_left: int = 0  # measured frames a find has left to reach ``reference - confirm_margin``
     reference: float | None = None  # running mean of the confident frames' similarity (the track's level)
     frames_since_search: int = 0  # predicted frames since the last global search, while lost
@@ -177,12 +178,15 @@ class Lifecycle:
         self.doubted_frames = 0
         self.measured_last = False
         if from_outside:
+            self.unconfirmed_find = False
             self.reference = None
             self.probation_left = 0
             self.level.reset()
 
     def found(self) -> None:
-        """A global search found a candidate: on probation if the track has a reference level to meet."""
+        """A global search found a candidate: on probation if the track has a reference level to meet, and
+        unconfirmed until its first `ok` frame (:meth:`doubted`)."""
+        self.unconfirmed_find = True
         if self.reference is not None and self.params.confirm_frames > 0:
             self.probation_left = self.params.confirm_frames  # the reference stays fixed meanwhile
 
@@ -226,17 +230,23 @@ class Lifecycle:
         """The verdict the publisher gave a measured frame: ``doubt`` when it was not published `ok` for a reason
         that doubts the pose (``params.doubt_lost_frames``), False when it was `ok`. The ``doubt_lost_frames``-th
         doubted frame in a row loses the track (searched at once): a track that cannot be confirmed any more
-        must look again rather than stay `stale` for good."""
-        limit = self.params.doubt_lost_frames
+        must look again rather than stay `stale` for good. A search find that has not been `ok` once is given
+        ``find_ok_frames`` such frames: then it is rejected like a failed probation (REJECTED: its region hidden)."""
+        p = self.params
         if self.phase not in (Phase.INITIALISING, Phase.TRACKING):
             return ()
         self.doubted_frames = self.doubted_frames + 1 if doubt else 0
-        if limit is None or self.doubted_frames < limit:
+        self.unconfirmed_find = self.unconfirmed_find and doubt
+        if self.unconfirmed_find and p.find_ok_frames is not None and self.doubted_frames >= p.find_ok_frames:
+            event, outcome = Event.REJECTED, Outcome.REJECTED
+        elif p.doubt_lost_frames is not None and self.doubted_frames >= p.doubt_lost_frames:
+            event, outcome = Event.DOUBT_LIMIT, Outcome.LOST
+        else:
             return ()
-        self.doubted_frames = 0
-        self._go(Event.DOUBT_LIMIT)
-        self.frames_since_search = self.params.search_interval_frames
-        return (Outcome.LOST,)
+        self.doubted_frames, self.unconfirmed_find = 0, False
+        self._go(event)
+        self.frames_since_search = p.search_interval_frames
+        return (outcome,)
 
     def _transition(self, confidence: float, depth_bad: bool = False, depth_holds: bool = False
                     ) -> tuple[Outcome, ...]:

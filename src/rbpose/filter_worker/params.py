@@ -174,6 +174,11 @@ class FilterParams:
     # ADD / ADD-S AUC 58.85 / 66.03, 58.17 / 65.30, 60.89 / 68.30 against 59.62 / 66.84 without (RESULTS.md
     # session 20): a shorter wait gives up tracks that were converging back (hidden jump, orbit, occluder kinds).
     doubt_lost_frames: int | None = 100
+    # A search find (or its confirmation on probation) followed by this many measured frames without one `ok` is
+    # rejected like a failed probation: lost again, its region hidden from the next searches (§11.8); None: the
+    # doubt rule alone. Over the development hard scenes a right find was `ok` within 12 frames (median 3), while
+    # 16 of 38 wrong ones lived 10-173 frames, never `ok` (RESULTS.md session 21); 30 leaves 2.5x that margin.
+    find_ok_frames: int | None = 30
     lost_noise_factor: float = 3.0  # translation noise multiplier while lost
 
     # --- initialisation from a 2D box (§11.2)
@@ -265,9 +270,10 @@ class FilterParams:
             raise ParamsError(
                 f"min_depth_m ({self.min_depth_m}) must be below max_depth_m ({self.max_depth_m})"
             )
-        doubt = self.doubt_lost_frames
-        if doubt is not None and (not isinstance(doubt, int) or isinstance(doubt, bool) or doubt < 1):
-            raise ParamsError(f"doubt_lost_frames must be None or a positive integer, got {doubt!r}")
+        for name in ("doubt_lost_frames", "find_ok_frames"):
+            doubt = getattr(self, name)
+            if doubt is not None and (not isinstance(doubt, int) or isinstance(doubt, bool) or doubt < 1):
+                raise ParamsError(f"{name} must be None or a positive integer, got {doubt!r}")
         ratio = self.box_to_crop_ratio
         if ratio is not None and (not _is_real(ratio) or ratio <= 0):
             raise ParamsError(f"box_to_crop_ratio must be None or a positive number, got {ratio!r}")

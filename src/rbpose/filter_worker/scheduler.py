@@ -666,10 +666,13 @@ def _judged(tr: HostedTrack, est, frame_id: int, status: str | None, measured: b
     status = status or est.status
     if status == "ok" and (tr.refined.contradicts(frame_id) or too_ambiguous(est.ambiguity, tr.tracker.params)):
         status = "stale"
+    rejected_before = tr.tracker.counters["rejected_finds"]
     if measured and est.status in ("ok", "stale") and tr.tracker.doubted(status != "ok"):
         tr.refined.reset()
-        log.info("track %s: lost on frame %d, %d measured frames in a row not confirmed; searching again",
-                 tr.cmd.track, frame_id, tr.tracker.params.doubt_lost_frames)
+        p, rejected = tr.tracker.params, tr.tracker.counters["rejected_finds"] > rejected_before
+        log.info("track %s: lost on frame %d, %d measured frames in a row not confirmed%s; searching again",
+                 tr.cmd.track, frame_id, p.find_ok_frames if rejected else p.doubt_lost_frames,
+                 " since its find (rejected, its region hidden)" if rejected else "")
     return status
 
 
