@@ -81,7 +81,7 @@ def test_doubted_frames_in_a_row_lose_the_track_and_an_ok_frame_or_a_start_reset
     assert never.phase is Phase.TRACKING
 
 
-def test_a_find_never_ok_within_find_ok_frames_is_rejected_and_one_ok_frame_leaves_it_to_the_doubt_rule():
+def test_a_find_never_ok_within_find_ok_frames_is_lost_and_one_ok_frame_leaves_it_to_the_doubt_rule():
     params = FilterParams(ok_margin=None, doubt_lost_frames=10, find_ok_frames=3, confirm_frames=0)
     life = Lifecycle(params)
     life.start(from_outside=True)
@@ -94,7 +94,7 @@ def test_a_find_never_ok_within_find_ok_frames_is_rejected_and_one_ok_frame_leav
         life.measured(GOOD)
         assert life.doubted(True) == ()
     life.measured(GOOD)
-    assert life.doubted(True) == (Outcome.REJECTED,)  # the caller hides its region (rbpf._act_on)
+    assert life.doubted(True) == (Outcome.LOST,)  # searched again at once; nothing hidden (rbpf._act_on)
     assert life.phase is Phase.LOST and life.search_due and not life.unconfirmed_find
     life.start(from_outside=False)
     life.found()

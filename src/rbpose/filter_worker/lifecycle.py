@@ -7,8 +7,8 @@ means for the track. Its states (:class:`Phase`):
 - ``INITIALISING``: started from a pose or a box, or re-initialised from a search find, not yet measured;
 - ``TRACKING``: measured at least once since the start;
 - ``LOST``: ``lost_after_frames`` bad frames in a row, ``doubt_lost_frames`` doubted ones (measured, never `ok`:
-  :meth:`Lifecycle.doubted`), or a rejected find (its probation failed, or ``find_ok_frames`` doubted frames
-  before its first `ok`): predicted, not scored, searched every ``search_interval_frames`` frames.
+  :meth:`Lifecycle.doubted`; ``find_ok_frames`` for a find not yet `ok`), or a rejected find: predicted, not
+  scored, searched every ``search_interval_frames`` frames.
 
 A find of a global search while the track has a reference level (the running mean of its confident frames) is
 on **probation** for ``confirm_frames`` measured frames: it must score at least ``reference − confirm_margin``
@@ -47,8 +47,8 @@ class Event(Enum):
     CONFIDENT = "confident"  # a measured frame at or above the confidence threshold, or held by its depth
     BAD = "bad"  # a measured frame below it, fewer than lost_after_frames in a row
     BAD_LIMIT = "bad_limit"  # the lost_after_frames-th bad frame in a row
-    REJECTED = "rejected"  # a probation's last frame below the reference level, or a find's find_ok_frames-th doubt
-    DOUBT_LIMIT = "doubt_limit"  # the doubt_lost_frames-th measured frame in a row whose pose was doubted
+    REJECTED = "rejected"  # the last frame of a probation that never reached the reference level
+    DOUBT_LIMIT = "doubt_limit"  # the doubt_lost_frames-th (a find never `ok`: find_ok_frames-th) doubted frame
 
 
 class Outcome(Enum):
@@ -229,24 +229,21 @@ class Lifecycle:
     def doubted(self, doubt: bool) -> tuple[Outcome, ...]:
         """The verdict the publisher gave a measured frame: ``doubt`` when it was not published `ok` for a reason
         that doubts the pose (``params.doubt_lost_frames``), False when it was `ok`. The ``doubt_lost_frames``-th
-        doubted frame in a row loses the track (searched at once): a track that cannot be confirmed any more
-        must look again rather than stay `stale` for good. A search find that has not been `ok` once is given
-        ``find_ok_frames`` such frames: then it is rejected like a failed probation (REJECTED: its region hidden)."""
+        doubted frame in a row loses the track (searched at once, nothing hidden): a track that cannot be
+        confirmed any more must look again rather than stay `stale` for good. A search find that has not been
+        `ok` once loses it sooner, at the ``find_ok_frames``-th."""
         p = self.params
         if self.phase not in (Phase.INITIALISING, Phase.TRACKING):
             return ()
         self.doubted_frames = self.doubted_frames + 1 if doubt else 0
         self.unconfirmed_find = self.unconfirmed_find and doubt
-        if self.unconfirmed_find and p.find_ok_frames is not None and self.doubted_frames >= p.find_ok_frames:
-            event, outcome = Event.REJECTED, Outcome.REJECTED
-        elif p.doubt_lost_frames is not None and self.doubted_frames >= p.doubt_lost_frames:
-            event, outcome = Event.DOUBT_LIMIT, Outcome.LOST
-        else:
+        limits = [p.doubt_lost_frames, p.find_ok_frames if self.unconfirmed_find else None]
+        if not any(n is not None and self.doubted_frames >= n for n in limits):
             return ()
         self.doubted_frames, self.unconfirmed_find = 0, False
-        self._go(event)
+        self._go(Event.DOUBT_LIMIT)
         self.frames_since_search = p.search_interval_frames
-        return (outcome,)
+        return (Outcome.LOST,)
 
     def _transition(self, confidence: float, depth_bad: bool = False, depth_holds: bool = False
                     ) -> tuple[Outcome, ...]:

@@ -174,10 +174,12 @@ class FilterParams:
     # ADD / ADD-S AUC 58.85 / 66.03, 58.17 / 65.30, 60.89 / 68.30 against 59.62 / 66.84 without (RESULTS.md
     # session 20): a shorter wait gives up tracks that were converging back (hidden jump, orbit, occluder kinds).
     doubt_lost_frames: int | None = 100
-    # A search find (or its confirmation on probation) followed by this many measured frames without one `ok` is
-    # rejected like a failed probation: lost again, its region hidden from the next searches (§11.8); None: the
-    # doubt rule alone. Over the development hard scenes a right find was `ok` within 12 frames (median 3), while
-    # 16 of 38 wrong ones lived 10-173 frames, never `ok` (RESULTS.md session 21); 30 leaves 2.5x that margin.
+    # A search find not published `ok` once in find_ok_frames doubted frames (counted as for doubt_lost_frames) is
+    # given up sooner: lost, searched again, nothing hidden (§11.8); None: the doubt rule alone. Over the
+    # development hard scenes a right find was `ok` within 12 frames (median 3) while 16 of 38 wrong ones lived
+    # 10-173 frames never `ok`; 30 (2.5x) then gave development 59.74 / 68.09 -> 62.29 / 70.93, held-out 51.14 /
+    # 59.20 -> 51.51 / 59.31; hiding the find's region as a rejected probation does: 60.28 / 68.48 and 53.05 /
+    # 60.93 (it hid a right find converging slowly; RESULTS.md session 21).
     find_ok_frames: int | None = 30
     lost_noise_factor: float = 3.0  # translation noise multiplier while lost
 

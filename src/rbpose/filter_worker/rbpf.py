@@ -498,7 +498,7 @@ class RBPFTracker:
         """The publisher's verdict on the last measured frame (``doubt``: not `ok` for a doubt of the pose,
         :meth:`Lifecycle.doubted`). True when it lost the track."""
         outcomes = self.life.doubted(doubt)
-        self.counters["doubt_losses"] += outcomes.count(Outcome.LOST)
+        self.counters["doubt_losses"] += len(outcomes)
         lost = _act_on(self, outcomes)
         self._settle_loss()
         return lost

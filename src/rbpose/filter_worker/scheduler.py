@@ -666,13 +666,11 @@ def _judged(tr: HostedTrack, est, frame_id: int, status: str | None, measured: b
     status = status or est.status
     if status == "ok" and (tr.refined.contradicts(frame_id) or too_ambiguous(est.ambiguity, tr.tracker.params)):
         status = "stale"
-    rejected_before = tr.tracker.counters["rejected_finds"]
+    n_doubted, find = tr.tracker.life.doubted_frames + 1, tr.tracker.life.unconfirmed_find
     if measured and est.status in ("ok", "stale") and tr.tracker.doubted(status != "ok"):
         tr.refined.reset()
-        p, rejected = tr.tracker.params, tr.tracker.counters["rejected_finds"] > rejected_before
         log.info("track %s: lost on frame %d, %d measured frames in a row not confirmed%s; searching again",
-                 tr.cmd.track, frame_id, p.find_ok_frames if rejected else p.doubt_lost_frames,
-                 " since its find (rejected, its region hidden)" if rejected else "")
+                 tr.cmd.track, frame_id, n_doubted, " since its find" if find else "")
     return status
 
 
