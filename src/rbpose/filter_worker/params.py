@@ -176,7 +176,7 @@ class FilterParams:
     doubt_lost_frames: int | None = 100
     # A search find not published `ok` once in find_ok_frames doubted frames (counted as for doubt_lost_frames) is
     # given up sooner: lost, searched again, nothing hidden (§11.8); None: the doubt rule alone. Over the
-    # development hard scenes a right find was `ok` within 12 frames (median 3) while 16 of 38 wrong ones lived
+    # development hard scenes a right find was `ok` within 12 frames (median 3) while 12 of 38 wrong ones lived
     # 10-173 frames never `ok`; 30 (2.5x) then gave development 59.74 / 68.09 -> 62.29 / 70.93, held-out 51.14 /
     # 59.20 -> 51.51 / 59.31; hiding the find's region as a rejected probation does: 60.28 / 68.48 and 53.05 /
     # 60.93 (it hid a right find converging slowly; RESULTS.md session 21).

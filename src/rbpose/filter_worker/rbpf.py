@@ -74,7 +74,7 @@ from rbpose.filter_worker.rotation import (
     rotation_ambiguity,
     rotation_statistics,
 )
-from rbpose.filter_worker.search import REFINE_STEP, candidates_around, pattern_around, refine_cells, search_candidates
+from rbpose.filter_worker.search import candidates_around, refinement_candidates, search_candidates
 from rbpose.proto.camera import Intrinsics
 
 __all__ = ["RBPFTracker", "ScoringPlan", "TrackEstimate", "ScoreError", "TrackStateError", "COUNTERS"]
@@ -317,31 +317,11 @@ class RBPFTracker:
         self.life.found()  # on probation when there is a level to meet
         if was_lost and self.life.phase is Phase.TRACKING:
             self.counters["recoveries"] += 1
-        if self.params.search_refine_frac > 0:
-            self._refine_find(uvz, jitter, scores, pending.plan.on_surface)
+        if self.params.search_refine_frac > 0:  # coarse to fine: candidates for the next frame (§11.3)
+            find = self.particles.weights @ self.particles.uvz
+            self._set_candidates(refinement_candidates(uvz, jitter, scores.best, find, self._crop_side_px, self.params,
+                                                       pending.plan.on_surface, self.rng))
         return True
-
-    def _refine_find(self, uvz: np.ndarray, jitter: np.ndarray, scores: Scores, on_surface: bool) -> None:
-        """Coarse to fine (docs/algorithm.md §11.3): the grid is off by up to half a step in centre and depth, so the
-        next frame scores ``n_init`` candidates against the full codebook (like a detector box's): a regular pattern
-        around each of the ``search_refine_cells`` best distinct grid cells (:func:`refine_cells`,
-        :func:`pattern_around`), the rest drawn around the find (± ``search_refine_frac`` of the crop side,
-        × U(1 ± ``box_depth_spread``)). ``uvz`` (C, 3) and ``jitter`` (C, 3) the scored grid and its half-widths."""
-        p, c = self.params, self.particles.weights @ self.particles.uvz
-        n_depths = 1 if on_surface else 3
-        k = min(p.search_refine_cells, p.n_init // (9 * n_depths)) if p.search_refine_cells > 1 else 0
-        parts = []
-        if k > 0:
-            gaps = np.diff(np.log(np.sort(np.asarray(p.search_depths_m, np.float64))))
-            idx = refine_cells(uvz, scores.best, self._crop_side_px, k, 0.5 * gaps.min() if gaps.size else 0.1)
-            cells = uvz[idx]
-            parts.append(pattern_around(cells, self._crop_side_px(cells[:, 2]), jitter[idx, 2] / cells[:, 2],
-                                        REFINE_STEP, n_depths))
-        rest = p.n_init - sum(len(q) for q in parts)
-        if rest > 0:
-            parts.append(candidates_around(c[None], p.search_refine_frac * self._crop_side_px(c[None, 2]),
-                                           p.box_depth_spread, rest, p, self.rng))
-        self._set_candidates(np.concatenate(parts))
 
     # ------------------------------------------------------------------------------------------------ frames
     def plan(

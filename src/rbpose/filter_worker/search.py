@@ -16,7 +16,8 @@ import numpy as np
 from rbpose.common.roi import search_grid
 from rbpose.filter_worker.params import FilterParams
 
-__all__ = ["REFINE_STEP", "candidates_around", "pattern_around", "refine_cells", "search_candidates"]
+__all__ = ["REFINE_STEP", "candidates_around", "pattern_around", "refine_cells", "refinement_candidates",
+           "search_candidates"]
 
 # The refinement pattern's step (fraction of the crop side): the encoder's similarity at the true pose falls from
 # ~0.95 to ~0.85 at 0.05 of a crop side off and to ~0.7 at 0.1 (measured on the hard-scene caches, session 21), so
@@ -98,3 +99,28 @@ def candidates_around(centres: np.ndarray, uv_spread_px: np.ndarray, depth_sprea
     uvz[:, 2] = np.clip(at[:, 2] * rng.uniform(1 - depth_spread, 1 + depth_spread, n), params.min_depth_m,
                         params.max_depth_m)
     return uvz
+
+
+def refinement_candidates(uvz: np.ndarray, jitter: np.ndarray, best: np.ndarray, find_uvz: np.ndarray, crop_side_px,
+                          params: FilterParams, on_surface: bool, rng: np.random.Generator) -> np.ndarray:
+    """The ``n_init`` candidates (n_init, 3) a search's find is refined on, the next frame (docs/algorithm.md
+    §11.3): a regular pattern (:func:`pattern_around`) around each of the ``search_refine_cells`` best distinct
+    grid cells (:func:`refine_cells`), the rest drawn around the find ``find_uvz`` (3,) (its particles' mean;
+    :func:`candidates_around`, ± ``search_refine_frac`` of the crop side, × U(1 ± ``box_depth_spread``)).
+    ``uvz`` (C, 3), ``jitter`` (C, 3) and ``best`` (C,): the scored grid, its half-widths and best similarities;
+    ``on_surface``: the search ran on the observed surface (one depth per pattern)."""
+    p, n_depths = params, 1 if on_surface else 3
+    k = min(p.search_refine_cells, p.n_init // (9 * n_depths)) if p.search_refine_cells > 1 else 0
+    parts = []
+    if k > 0:
+        gaps = np.diff(np.log(np.sort(np.asarray(p.search_depths_m, np.float64))))
+        idx = refine_cells(uvz, best, crop_side_px, k, 0.5 * gaps.min() if gaps.size else 0.1)
+        cells = uvz[idx]
+        parts.append(pattern_around(cells, crop_side_px(cells[:, 2]), jitter[idx, 2] / cells[:, 2], REFINE_STEP,
+                                    n_depths))
+    rest = p.n_init - sum(len(q) for q in parts)
+    if rest > 0:
+        c = np.asarray(find_uvz, dtype=np.float64)[None]
+        parts.append(candidates_around(c, p.search_refine_frac * crop_side_px(c[:, 2]), p.box_depth_spread, rest, p,
+                                       rng))
+    return np.concatenate(parts)
