@@ -405,28 +405,30 @@ def test_init_from_pose_and_box_geometry():
 
 def test_a_region_rejected_again_is_hidden_twice_as_long():
     """A static lookalike is found and rejected again and again: each rejection of the same region (within a
-    crop side, at any depth) doubles how many searches skip it; another region starts at the base count."""
+    crop side, at about its depth) doubles how many searches skip it; another region starts at the base count, and
+    the same place at another grid depth (a zoomed view of it, which may be the object) is never hidden."""
     from rbpose.filter_worker import lookalikes
     from rbpose.filter_worker.replies import Scores
 
     tracker = _tracker()
     spot = np.array([300.0, 200.0, 0.8])
-    cand = np.array([[310.0, 195.0, 1.1], [600.0, 50.0, 0.8]])  # near the spot (another depth), far away
+    # near the spot (0.95 m: within DEPTH_BAND), far away, the spot's place at another grid depth
+    cand = np.array([[310.0, 195.0, 0.95], [600.0, 50.0, 0.8], [300.0, 200.0, 1.6]])
 
     def hidden_searches() -> int:
         n = 0
         while True:
-            scores = Scores(np.zeros((2, 0)), np.zeros((2, 1), np.int64), np.full((2, 1), 0.9, np.float16),
-                            np.full(2, 0.9, np.float32), 0.9)
+            scores = Scores(np.zeros((3, 0)), np.zeros((3, 1), np.int64), np.full((3, 1), 0.9, np.float16),
+                            np.full(3, 0.9, np.float32), 0.9)
             out = tracker.lookalikes.suppressed(cand, scores)
             if out.best[0] > 0:
                 return n
-            assert out.best[1] > 0  # the far candidate is never hidden
+            assert out.best[1] > 0 and out.best[2] > 0  # far away or another depth: never hidden
             n += 1
 
     tracker.lookalikes.reject(spot)
     assert hidden_searches() == lookalikes.HIDE_SEARCHES
-    tracker.lookalikes.reject(spot + [20.0, -10.0, 0.3])  # the same patch again
+    tracker.lookalikes.reject(spot + [20.0, -10.0, 0.15])  # the same patch again
     assert hidden_searches() == 2 * lookalikes.HIDE_SEARCHES
     tracker.lookalikes.reject(np.array([600.0, 50.0, 0.8]))  # a new region: the base count
     assert tracker.lookalikes.regions[-1].searches_left == lookalikes.HIDE_SEARCHES
@@ -439,7 +441,7 @@ def test_hiding_a_lookalike_keeps_the_replys_depth_scores_and_scored_translation
     from rbpose.filter_worker.replies import Scores
 
     tracker = _tracker()
-    cand = np.array([[310.0, 195.0, 1.1], [600.0, 50.0, 0.8]])
+    cand = np.array([[310.0, 195.0, 0.9], [600.0, 50.0, 0.8]])
     tracker.lookalikes.reject(np.array([300.0, 200.0, 0.8]))
     depth, moved = np.array([0.7, 0.3]), np.array([[0.0, 0.0, 1.0], [0.2, 0.1, 0.9]])
     scores = Scores(np.zeros((2, 0)), np.zeros((2, 1), np.int64), np.full((2, 1), 0.9, np.float16),
