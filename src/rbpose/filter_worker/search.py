@@ -103,19 +103,24 @@ def candidates_around(centres: np.ndarray, uv_spread_px: np.ndarray, depth_sprea
 
 def refinement_candidates(uvz: np.ndarray, jitter: np.ndarray, best: np.ndarray, find_uvz: np.ndarray, crop_side_px,
                           params: FilterParams, on_surface: bool, rng: np.random.Generator) -> np.ndarray:
-    """The candidates a search's find is refined on, the next frame (docs/algorithm.md §11.3): ``n_init`` drawn
-    around the find ``find_uvz`` (3,) (its particles' mean; :func:`candidates_around`, ± ``search_refine_frac`` of
-    the crop side, × U(1 ± ``box_depth_spread``)), then, with ``search_refine_cells`` above 1, a regular pattern
-    (:func:`pattern_around`) around each of that many best distinct grid cells (:func:`refine_cells`): (n_init +
-    27 k, 3), 9 k with ``on_surface`` (the search ran on the observed surface: one depth per pattern). ``uvz`` (C,
-    3), ``jitter`` (C, 3) and ``best`` (C,): the scored grid, its half-widths and best similarities."""
+    """The ``n_init`` candidates (n_init, 3) a search's find is refined on, the next frame (docs/algorithm.md
+    §11.3): a regular pattern (:func:`pattern_around`) around each of the ``search_refine_cells`` best distinct
+    grid cells (:func:`refine_cells`), the rest drawn around the find ``find_uvz`` (3,) (its particles' mean;
+    :func:`candidates_around`, ± ``search_refine_frac`` of the crop side, × U(1 ± ``box_depth_spread``)).
+    ``uvz`` (C, 3), ``jitter`` (C, 3) and ``best`` (C,): the scored grid, its half-widths and best similarities;
+    ``on_surface``: the search ran on the observed surface (one depth per pattern)."""
     p, n_depths = params, 1 if on_surface else 3
-    c = np.asarray(find_uvz, dtype=np.float64)[None]
-    parts = [candidates_around(c, p.search_refine_frac * crop_side_px(c[:, 2]), p.box_depth_spread, p.n_init, p, rng)]
-    if p.search_refine_cells > 1:
+    k = min(p.search_refine_cells, p.n_init // (9 * n_depths)) if p.search_refine_cells > 1 else 0
+    parts = []
+    if k > 0:
         gaps = np.diff(np.log(np.sort(np.asarray(p.search_depths_m, np.float64))))
-        idx = refine_cells(uvz, best, crop_side_px, p.search_refine_cells, 0.5 * gaps.min() if gaps.size else 0.1)
+        idx = refine_cells(uvz, best, crop_side_px, k, 0.5 * gaps.min() if gaps.size else 0.1)
         cells = uvz[idx]
         parts.append(pattern_around(cells, crop_side_px(cells[:, 2]), jitter[idx, 2] / cells[:, 2], REFINE_STEP,
                                     n_depths))
+    rest = p.n_init - sum(len(q) for q in parts)
+    if rest > 0:
+        c = np.asarray(find_uvz, dtype=np.float64)[None]
+        parts.append(candidates_around(c, p.search_refine_frac * crop_side_px(c[:, 2]), p.box_depth_spread, rest, p,
+                                       rng))
     return np.concatenate(parts)
