@@ -51,11 +51,11 @@ def refine_cells(uvz: np.ndarray, best: np.ndarray, crop_side_px, k: int, depth_
     21), so the cell on the object often ranks below a lookalike, or below a zoomed-in view of the object itself
     at another depth of the same place; suppressing by image position alone dropped the cell at the right depth."""
     best = np.asarray(best, dtype=np.float64)
-    log_z, kept = np.log(uvz[:, 2]), []
+    log_z, sides, kept = np.log(uvz[:, 2]), np.asarray(crop_side_px(uvz[:, 2]), np.float64), []
     for i in np.argsort(-best, kind="stable"):
         if len(kept) >= k or best[i] <= -1.0:
             break
-        near = [np.hypot(*(uvz[i, :2] - uvz[j, :2])) <= 0.5 * min(crop_side_px(uvz[i, 2]), crop_side_px(uvz[j, 2]))
+        near = [np.hypot(*(uvz[i, :2] - uvz[j, :2])) <= 0.5 * min(sides[i], sides[j])
                 and abs(log_z[i] - log_z[j]) <= depth_sep for j in kept]
         if not any(near):
             kept.append(int(i))
@@ -69,10 +69,10 @@ def pattern_around(cells: np.ndarray, sides_px: np.ndarray, depth_half: np.ndarr
     depths z · (1 + d · 2/3 · ``depth_half`` (m,)), d in (-1, 0, 1) (one depth: the cell's). With ``step`` 0.1 and
     the grid's half-gap in depth, a cell's best pattern point is within 0.05 of a crop side and ~7 % of scale of
     any object inside the cell."""
-    cells = np.atleast_2d(np.asarray(cells, dtype=np.float64))
-    d = np.array([-1.0, 0.0, 1.0]) if n_depths == 3 else np.zeros(1)
     if n_depths not in (1, 3):
         raise ValueError(f"n_depths must be 1 or 3, got {n_depths!r}")
+    cells = np.atleast_2d(np.asarray(cells, dtype=np.float64))
+    d = np.array([-1.0, 0.0, 1.0]) if n_depths == 3 else np.zeros(1)
     a, b, c = np.meshgrid([-1.0, 0.0, 1.0], [-1.0, 0.0, 1.0], d, indexing="ij")
     offs = np.stack([a.ravel(), b.ravel(), c.ravel()], axis=1)  # (9 · n_depths, 3)
     s = np.asarray(sides_px, np.float64).reshape(-1, 1) * step

@@ -113,7 +113,7 @@ def run(args: argparse.Namespace) -> int:
     from rbpose.common.paths import model_folder
     from rbpose.filter_worker.params import FilterParams
     from rbpose.filter_worker.rbpf import RBPFTracker
-    from rbpose.filter_worker.rotation import RotationGraph
+    from rbpose.filter_worker.scheduler import ModelCatalog
     from rbpose.gpu_worker.scorer import Scorer
     from rbpose.scene.assets import ensure_assets
     from rbpose.scene.bop import BopDataset
@@ -132,20 +132,21 @@ def run(args: argparse.Namespace) -> int:
     ensure_assets(progress=not args.quiet)
     cache = Path(args.cache) if args.cache else None
     folder = (lambda n: Path(args.models) / n) if args.models else model_folder
-    models: dict[str, tuple] = {}
+    catalog, models = ModelCatalog(), {}  # codebooks and rotation graphs as the filter worker loads them
     rows: list[dict] = []
     for kind in kinds:
         fam = FAMILIES[kind.family]
         dataset = ensure_dataset(fam, args.frames, args.first_seed + args.seeds, cache=cache, progress=not args.quiet)
         if kind.object not in models:
-            cb = RotationCodebook.load(folder(kind.object))
-            models[kind.object] = (cb, RotationGraph.from_codebook(cb, params.rotation_diffusion_deg),
-                                   Scorer.from_model_folders([folder(kind.object)], device=args.device),
+            if args.models:
+                catalog.add(kind.object, RotationCodebook.load(folder(kind.object)), params)
+            models[kind.object] = (Scorer.from_model_folders([folder(kind.object)], device=args.device),
                                    float(get_object(kind.object).diameter_m))
-        cb, graph, scorer, diameter = models[kind.object]
+        (cb, graph), (scorer, diameter) = catalog.get(kind.object, params), models[kind.object]
         dt = 1.0 / fam.config(args.frames).fps
+        bop = BopDataset(dataset)
         for seed in range(args.first_seed, args.first_seed + args.seeds):
-            scene = BopDataset(dataset).scene(seed)
+            scene = bop.scene(seed)
             ids = range(0, min(len(scene), args.frames) - 1, args.every)
             for im_id in tqdm(ids, desc=f"{kind.name} seed {seed}", disable=args.quiet, leave=False):
                 frame = scene.frame(im_id, load_depth=False)
